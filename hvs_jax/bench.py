@@ -1,0 +1,202 @@
+"""`hvs bench`: throughput and compile-time ratios, measured side by side in one run.
+
+Each figure is the best of a few repeats, and each ratio compares two measurements taken
+in the same process on the same model and batch, since these machines are shared and
+noisy. Later stages of the project add their own entries to the same summary.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from importlib import metadata
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from hvs_jax import kinematics, parallel, physics
+from hvs_jax import workcell as workcell_lib
+
+PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "optax", "numpy", "rerun-sdk",
+            "matplotlib", "torch", "pytorch-kinematics")
+
+
+def versions() -> dict:
+    out = {"python": platform.python_version()}
+    for p in PACKAGES:
+        try:
+            out[p] = metadata.version(p)
+        except metadata.PackageNotFoundError:
+            out[p] = None
+    return out
+
+
+def machine() -> dict:
+    cpu = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    mem_gib = None
+    try:
+        mem_gib = round(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30, 1)
+    except (ValueError, OSError, AttributeError):
+        pass
+    return {
+        "platform": platform.platform(),
+        "cpu": cpu,
+        "cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "memory_gib": mem_gib,
+        "jax_backend": jax.default_backend(),
+        "jax_devices": [str(d) for d in jax.devices()],
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+    }
+
+
+def best_time(fn, repeats: int = 3) -> float:
+    """Best wall time of `fn()` (which must block until its work is done)."""
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def _physics_inputs(wc, batch: int, steps: int, seed: int):
+    rng = np.random.default_rng(seed)
+    q0 = np.broadcast_to(wc.home_q, (batch, 6)).astype(np.float32)
+    # A step of up to 0.2 rad on every joint: the servos move, so the solver does real work.
+    target = q0 + rng.uniform(-0.2, 0.2, (batch, 6)).astype(np.float32)
+    q_ref = np.broadcast_to(target, (steps, batch, 6)).astype(np.float32)
+    return q0, q_ref
+
+
+def sharded_rollout_fn(wc):
+    """jit of the batched physics rollout, batch sharded over all devices."""
+    return jax.jit(lambda q0, q_ref: physics.rollout(wc, q0, q_ref))
+
+
+def mjx_physics_steps_per_s(wc, batch: int, steps: int, seed: int, repeats: int = 3):
+    q0, q_ref = _physics_inputs(wc, batch, steps, seed)
+    q0 = parallel.shard_batch(jnp.asarray(q0))
+    q_ref = parallel.shard_batch(jnp.asarray(q_ref), axis=1)
+    f = sharded_rollout_fn(wc)
+    jax.block_until_ready(f(q0, q_ref))
+    dt = best_time(lambda: jax.block_until_ready(f(q0, q_ref)), repeats)
+    return batch * steps / dt, f(q0, q_ref)
+
+
+def native_physics_steps_per_s(wc, batch: int, steps: int, seed: int, repeats: int = 3):
+    """mujoco.rollout on all cores, same model, same initial states and references."""
+    from mujoco import rollout
+
+    m = wc.mj_model
+    q0, q_ref = _physics_inputs(wc, batch, steps, seed)
+    kind = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    state0 = np.zeros((batch, mujoco.mj_stateSize(m, kind)))
+    d = mujoco.MjData(m)
+    for i in range(batch):
+        d.qpos[:6] = q0[i]
+        d.qvel[:] = 0
+        mujoco.mj_getState(m, d, state0[i], kind)
+    control = np.ascontiguousarray(q_ref.transpose(1, 0, 2), dtype=np.float64)
+    nthread = machine()["cores"]
+    with rollout.Rollout(nthread=nthread) as r:
+        datas = [mujoco.MjData(m) for _ in range(nthread)]
+        r.rollout(m, datas, state0, control)
+        dt = best_time(lambda: r.rollout(m, datas, state0, control), repeats)
+        state, _ = r.rollout(m, datas, state0, control)
+    return batch * steps / dt, state[:, -1, 1:7]
+
+
+def mjx_kinematics_per_s(wc, batch: int, seed: int, repeats: int = 5) -> float:
+    lo, hi = wc.joint_limits
+    q = np.random.default_rng(seed).uniform(np.maximum(lo, -np.pi), np.minimum(hi, np.pi), (batch, 6))
+    q = parallel.shard_batch(jnp.asarray(q, jnp.float32))
+    f = jax.jit(lambda q: kinematics.pose_and_jacobian(wc, q))
+    jax.block_until_ready(f(q))
+    return batch / best_time(lambda: jax.block_until_ready(f(q)), repeats)
+
+
+def _compile_probe_main(batch: int, steps: int) -> None:
+    """Run in a fresh process: time lowering + compiling the physics rollout (JSON on stdout)."""
+    wc = workcell_lib.load()
+    q0, q_ref = _physics_inputs(wc, batch, steps, 0)
+    q0 = parallel.shard_batch(jnp.asarray(q0))
+    q_ref = parallel.shard_batch(jnp.asarray(q_ref), axis=1)
+    f = sharded_rollout_fn(wc)
+    t0 = time.perf_counter()
+    f.lower(q0, q_ref).compile()
+    print(json.dumps({"compile_s": time.perf_counter() - t0}))
+
+
+def compile_times(batch: int, steps: int) -> tuple[float, float]:
+    """Cold (empty persistent cache) and warm (cache filled by the cold run) compile times [s]."""
+    with tempfile.TemporaryDirectory(prefix="hvs_cache_") as cache:
+        env = dict(os.environ, HVS_JAX_CACHE_DIR=cache)
+        env.pop("JAX_COMPILATION_CACHE_DIR", None)
+        code = f"import hvs_jax.bench as b; b._compile_probe_main({batch}, {steps})"
+        out = []
+        for _ in range(2):
+            res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+            out.append(json.loads(res.stdout.strip().splitlines()[-1])["compile_s"])
+    return out[0], out[1]
+
+
+def run(out_dir: Path, seed: int = 0, batch: int = 1024, steps: int = 200, progress=print) -> dict:
+    """Run every benchmark and write out_dir/summary.json; returns the summary."""
+    wc = workcell_lib.load()
+    batch = parallel.padded_size(batch)
+    progress(f"physics: MJX vs mujoco.rollout, {batch} rollouts x {steps} steps")
+    mjx_sps, (mjx_q, _) = mjx_physics_steps_per_s(wc, batch, steps, seed)
+    native_sps, native_q = native_physics_steps_per_s(wc, batch, steps, seed)
+    progress(f"  MJX {mjx_sps:,.0f} steps/s, native {native_sps:,.0f} steps/s")
+
+    kin_batch = parallel.padded_size(4096)
+    progress(f"kinematics + Jacobian: MJX vs pytorch-kinematics, batch {kin_batch}")
+    mjx_kps = mjx_kinematics_per_s(wc, kin_batch, seed)
+    try:
+        from hvs_jax import oracles
+
+        pk_kps = oracles.pk_throughput(wc, batch=kin_batch)
+    except ImportError as e:
+        progress(f"  pytorch-kinematics unavailable ({e}); ratio not measured")
+        pk_kps = None
+    progress(f"  MJX {mjx_kps:,.0f} /s, pytorch-kinematics {pk_kps and f'{pk_kps:,.0f}'} /s")
+
+    progress("compile: cold and warm persistent cache, fresh processes")
+    cold, warm = compile_times(batch, steps)
+    progress(f"  cold {cold:.2f} s, warm {warm:.2f} s")
+
+    summary = {
+        "mjx_vs_native_physics": mjx_sps / native_sps,
+        "kinematics_vs_pytorch_kinematics": (mjx_kps / pk_kps) if pk_kps else None,
+        "compile_cold_s": cold,
+        "compile_warm_s": warm,
+        "mjx_physics_steps_per_s": mjx_sps,
+        "native_physics_steps_per_s": native_sps,
+        "physics_final_qpos_max_diff_rad": float(np.max(np.abs(np.asarray(mjx_q) - native_q))),
+        "mjx_kinematics_jacobian_per_s": mjx_kps,
+        "pytorch_kinematics_jacobian_per_s": pk_kps,
+        "physics_batch": batch,
+        "physics_steps": steps,
+        "kinematics_batch": kin_batch,
+        "seed": seed,
+        "machine": machine(),
+        "versions": versions(),
+    }
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary

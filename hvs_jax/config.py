@@ -1,0 +1,235 @@
+"""Configs: TOML files loaded into frozen dataclasses, checked key by key.
+
+Each term is declared once, here, with its default, unit, source and allowed range; the
+TOML files in `configs/` carry the same comments for the reader. Loading rejects unknown
+keys, wrong types and out-of-range values with one `ConfigError` naming the key.
+
+Config values are host-side (Python floats, tuples, strings): they build the workcell
+and the static shapes. The loop turns the tunable ones into `jax.Array` parameters.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+PI = math.pi
+
+
+class ConfigError(ValueError):
+    """A config that cannot be used; the message names the key and says why."""
+
+
+def param(default, unit: str, source: str, lo=None, hi=None, choices=None, length=None):
+    """A config term with its unit, source and bounds, kept in the field's metadata."""
+    meta = dict(unit=unit, source=source, lo=lo, hi=hi, choices=choices, length=length)
+    return field(default=default, metadata=meta)
+
+
+def _vec(*xs) -> tuple[float, ...]:
+    return tuple(float(x) for x in xs)
+
+
+@dataclass(frozen=True)
+class WorkcellConfig:
+    """Geometry of the cell (paper Sec. 2, Fig. 1 and 4)."""
+
+    mount_height_m: float = param(1.6, "m", "assumed (paper gives none; DESIGN.md)", 1.0, 2.5)
+    kinect_positions_m: tuple = param(
+        ((1.2, 1.2, 1.8), (-1.2, 1.2, 1.8), (-1.2, -1.2, 1.8), (1.2, -1.2, 1.8)),
+        "m", "assumed: the four top corners of the cell frame (paper Fig. 1, 4)", -3.0, 3.0, length=(4, 3),
+    )
+    kinect_look_at_m: tuple = param(
+        _vec(0.0, 0.0, 0.5), "m", "assumed: the centre of the workspace box", -3.0, 3.0, length=3
+    )
+    tool: str = param(
+        "touch", "-", "paper Sec. 3: touch tip (3.2, 3.3), straw (3.4), gripper (3.5)",
+        choices=("touch", "straw", "gripper"),
+    )
+
+
+@dataclass(frozen=True)
+class ArmConfig:
+    """The UR10 and its joint servos (UR10 datasheet, URScript manual)."""
+
+    kp_nm_per_rad: tuple = param(
+        _vec(4000, 4000, 2000, 500, 500, 300), "N m/rad", "assumed: stiff position servo", 1.0, 1e5, length=6
+    )
+    kv_nms_per_rad: tuple = param(
+        _vec(250, 250, 120, 25, 25, 12), "N m s/rad", "assumed: about critical damping", 0.0, 1e4, length=6
+    )
+    joint_min_rad: tuple = param(
+        _vec(-2 * PI, -2 * PI, -PI, -2 * PI, -2 * PI, -2 * PI), "rad",
+        "UR10 datasheet +-360 deg; elbow +-180 deg as the ROS URDF", -2 * PI, 2 * PI, length=6,
+    )
+    joint_max_rad: tuple = param(
+        _vec(2 * PI, 2 * PI, PI, 2 * PI, 2 * PI, 2 * PI), "rad", "as joint_min_rad", -2 * PI, 2 * PI, length=6
+    )
+    max_velocity_rad_s: tuple = param(
+        _vec(*(math.radians(v) for v in (120, 120, 180, 180, 180, 180))), "rad/s",
+        "UR10 datasheet: 120 deg/s shoulders, 180 deg/s elbow and wrists", 0.01, 10.0, length=6,
+    )
+    max_acceleration_rad_s2: tuple = param(
+        _vec(1.4, 1.4, 1.4, 1.4, 1.4, 1.4), "rad/s^2", "URScript movej default (not published)", 0.01, 50.0, length=6,
+    )
+    home_q_rad: tuple = param(
+        _vec(PI / 2, -2.0, 1.6, -1.17, -PI / 2, 0.0), "rad",
+        "assumed: tool above the table pointing at the operator (+y)", -2 * PI, 2 * PI, length=6,
+    )
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Physics and control timing."""
+
+    timestep_s: float = param(0.002, "s", "assumed: 500 Hz physics", 1e-4, 0.02)
+    integrator: str = param(
+        "implicitfast", "-", "MuJoCo: implicit in the actuators' kv damping",
+        choices=("euler", "implicitfast", "implicit", "rk4"),
+    )
+    control_dt_s: float = param(0.008, "s", "UR CB3 servo rate, 125 Hz", 1e-3, 0.1)
+
+
+@dataclass(frozen=True)
+class WorkspaceConfig:
+    """Bounds on the planned end-effector goal (paper Sec. 2.3)."""
+
+    box_min_m: tuple = param(_vec(-0.9, -0.9, 0.2), "m", "paper Sec. 2.3", -3.0, 3.0, length=3)
+    box_max_m: tuple = param(_vec(0.9, 0.9, 1.2), "m", "paper Sec. 2.3", -3.0, 3.0, length=3)
+    yaw_limit_rad: float = param(PI / 4, "rad", "paper Sec. 2.3: |gamma*| <= pi/4", 0.0, PI)
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole configuration; `Config()` is the default workcell and experiment."""
+
+    workcell: WorkcellConfig = field(default_factory=WorkcellConfig)
+    arm: ArmConfig = field(default_factory=ArmConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    workspace: WorkspaceConfig = field(default_factory=WorkspaceConfig)
+
+    def __post_init__(self):
+        ws, arm = self.workspace, self.arm
+        for i, axis in enumerate("xyz"):
+            if ws.box_min_m[i] >= ws.box_max_m[i]:
+                raise ConfigError(f"workspace.box_min_m[{i}] must be below workspace.box_max_m[{i}] ({axis})")
+        for i in range(6):
+            if arm.joint_min_rad[i] >= arm.joint_max_rad[i]:
+                raise ConfigError(f"arm.joint_min_rad[{i}] must be below arm.joint_max_rad[{i}]")
+            if not arm.joint_min_rad[i] <= arm.home_q_rad[i] <= arm.joint_max_rad[i]:
+                raise ConfigError(f"arm.home_q_rad[{i}] is outside the joint limits")
+        if self.sim.control_dt_s < self.sim.timestep_s:
+            raise ConfigError("sim.control_dt_s must be at least sim.timestep_s")
+
+
+def _is_number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _check_value(key: str, value, default, meta: Mapping[str, Any]):
+    """Return `value` converted to the type of `default`, or raise ConfigError."""
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise ConfigError(f"config key '{key}' must be a string, got {type(value).__name__}")
+        if meta["choices"] and value not in meta["choices"]:
+            raise ConfigError(f"config key '{key}' = {value!r} is not one of {', '.join(meta['choices'])}")
+        return value
+    length = meta["length"]
+    if isinstance(default, tuple):
+        shape = length if isinstance(length, tuple) else (length,)
+        return _check_array(key, value, shape, meta)
+    if not _is_number(value):
+        raise ConfigError(f"config key '{key}' must be a number, got {type(value).__name__}")
+    value = float(value)
+    _check_range(key, value, meta)
+    return value
+
+
+def _check_range(key, value: float, meta) -> None:
+    lo, hi = meta["lo"], meta["hi"]
+    if not math.isfinite(value) or (lo is not None and value < lo) or (hi is not None and value > hi):
+        unit = f" {meta['unit']}" if meta["unit"] not in ("-", "") else ""
+        raise ConfigError(f"config key '{key}' = {value} is out of range [{lo}, {hi}]{unit}")
+
+
+def _check_array(key, value, shape, meta):
+    if len(shape) == 0:
+        if not _is_number(value):
+            raise ConfigError(f"config key '{key}' must be numbers, got {type(value).__name__}")
+        _check_range(key, float(value), meta)
+        return float(value)
+    if not isinstance(value, (list, tuple)):
+        raise ConfigError(f"config key '{key}' must be a list of {shape[0]}, got {type(value).__name__}")
+    if len(value) != shape[0]:
+        raise ConfigError(f"config key '{key}' must have {shape[0]} entries, got {len(value)}")
+    return tuple(_check_array(key, v, shape[1:], meta) for v in value)
+
+
+def _build(cls, table: Mapping[str, Any], prefix: str):
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"config key '{prefix}' must be a table")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, value in table.items():
+        full = f"{prefix}.{key}" if prefix else key
+        if key not in fields:
+            raise ConfigError(f"unknown config key '{full}' (known: {', '.join(fields)})")
+        f = fields[key]
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        if dataclasses.is_dataclass(default):
+            kwargs[key] = _build(type(default), value, full)
+        else:
+            kwargs[key] = _check_value(full, value, default, f.metadata)
+    return cls(**kwargs)
+
+
+def from_dict(table: Mapping[str, Any]) -> Config:
+    """A Config from a nested mapping (as TOML gives), checked key by key."""
+    return _build(Config, table, "")
+
+
+def load(path: str | Path | None = None) -> Config:
+    """Load a TOML config; None gives the defaults (identical to configs/default.toml)."""
+    if path is None:
+        return Config()
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file not found: {path}")
+    try:
+        table = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"config file {path} is not valid TOML: {e}") from None
+    return from_dict(table)
+
+
+def replace(cfg: Config, overrides: Mapping[str, Any]) -> Config:
+    """`cfg` with dotted keys overridden, e.g. {"workcell.mount_height_m": 1.5}, checked."""
+    table = to_dict(cfg)
+    for dotted, value in overrides.items():
+        node = table
+        *parents, leaf = dotted.split(".")
+        for p in parents:
+            if not isinstance(node.get(p), dict):
+                raise ConfigError(f"unknown config key '{dotted}'")
+            node = node[p]
+        if leaf not in node:
+            raise ConfigError(f"unknown config key '{dotted}'")
+        node[leaf] = value
+    return from_dict(table)
+
+
+def to_dict(cfg) -> dict:
+    """A nested plain dict (lists for tuples), as written to summary.json."""
+    out = {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        out[f.name] = to_dict(v) if dataclasses.is_dataclass(v) else _plain(v)
+    return out
+
+
+def _plain(v):
+    return [_plain(x) for x in v] if isinstance(v, tuple) else v

@@ -1,0 +1,59 @@
+"""Sharding a rollout batch over every device (JAX's own `jax.sharding`).
+
+On CPU hvs_jax exposes one single-threaded device per core (see `hvs_jax._env`), so a
+batch sharded over `jax.devices()` runs one shard per core; on GPUs the same code shards
+over the GPUs. Batches are padded to a multiple of the device count and cut back after.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+BATCH_AXIS = "batch"
+
+
+@functools.cache
+def mesh() -> Mesh:
+    """A 1-D mesh over all devices, the rollout batch laid along it."""
+    return Mesh(np.array(jax.devices()), (BATCH_AXIS,))
+
+
+def n_devices() -> int:
+    return mesh().devices.size
+
+
+def padded_size(n: int) -> int:
+    """The smallest multiple of the device count that holds `n` rollouts."""
+    k = n_devices()
+    return -(-n // k) * k
+
+
+def batch_sharding(ndim: int, axis: int = 0) -> NamedSharding:
+    """Sharding of an array of rank `ndim` whose `axis` is the rollout batch."""
+    spec = [None] * ndim
+    spec[axis] = BATCH_AXIS
+    return NamedSharding(mesh(), P(*spec))
+
+
+def pad_batch(tree, n_to: int, axis: int = 0):
+    """Pad every leaf along `axis` to `n_to` by repeating its last entry (a valid rollout)."""
+
+    def pad(x):
+        x = jnp.asarray(x)
+        extra = n_to - x.shape[axis]
+        if extra == 0:
+            return x
+        last = jax.lax.slice_in_dim(x, x.shape[axis] - 1, x.shape[axis], axis=axis)
+        return jnp.concatenate([x, jnp.repeat(last, extra, axis=axis)], axis=axis)
+
+    return jax.tree.map(pad, tree)
+
+
+def shard_batch(tree, axis: int = 0):
+    """Place every leaf with its `axis` split over the devices (sizes must divide)."""
+    return jax.tree.map(lambda x: jax.device_put(x, batch_sharding(np.ndim(x), axis)), tree)

@@ -1,0 +1,1 @@
+"""The planner: goal poses to joint targets (paper Sec. 2.3)."""

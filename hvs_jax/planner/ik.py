@@ -1,0 +1,229 @@
+"""The planner's inverse kinematics: q* minimising the task cost of Eq. 2 (Sec. 2.3).
+
+    f(q) = ||y* - y(q)||^2_W1 + ||a* - a(q)||^2_W2 + ||q - q_ref||^2_C
+
+y(q) is the world position of the tool tip site, a(q) the tool's approach axis (the
+flange z axis in the world; the tip sites carry the flange's rotation), q_ref the joint
+vector the plan should stay close to (the previous plan's end, by default the warm start).
+The paper minimises f with MoveIt!; here it is a fixed number of Levenberg-Marquardt
+iterations (adaptive damping, accept/reject, steps projected onto the joint limits) on the
+12 weighted residuals, with their Jacobian by forward-mode autodiff through mjx.kinematics.
+
+`solve_one` is one problem, pure and vmap-able; `solve` maps it over leading batch dims.
+Neither raises or returns NaN inside jit: failure is the `status` of the `IKResult`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hvs_jax import kinematics
+from hvs_jax.workcell import Workcell
+
+STATUS_CONVERGED = 0  # within pos_tol_m and ang_tol_rad of the goal
+STATUS_NOT_CONVERGED = 1  # still descending when the iterations ran out
+STATUS_STALLED = 2  # at a stationary point away from the goal: out of reach or a local minimum
+
+POS_TOL_M = 1e-3  # 1 mm
+ANG_TOL_RAD = math.radians(0.5)
+DEFAULT_ITERATIONS = 40
+
+# Levenberg-Marquardt damping, relative to diag(J^T J) (Marquardt scaling).
+_LAM_INIT, _LAM_MIN, _LAM_MAX = 1e-2, 1e-7, 1e7
+_LAM_DOWN, _LAM_UP = 0.3, 4.0
+_MAX_STEP_RAD = 0.6  # per joint and iteration: no leaps across a singular pose
+# A non-converged solution whose weighted gradient has turned this orthogonal to the
+# residual is at a stationary point (cosine of the angle between r and the range of J).
+_STATIONARY_COS = 1e-3
+_EPS = 1e-12
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class IKWeights:
+    """Diagonals of W1, W2 and C in Eq. 2 (Sec. 2.3); leaves are jax arrays, so sweeps vmap them."""
+
+    w1: jax.Array  # (..., 3) 1/m^2, on the tip position error (x, y, z)
+    w2: jax.Array  # (..., 3) unitless, on the approach axis error (a is a unit vector)
+    c: jax.Array  # (..., 6) 1/rad^2, on the distance from q_ref
+
+    def replace(self, **kw) -> "IKWeights":
+        return dataclasses.replace(self, **kw)
+
+
+def default_weights(w1_m: float = 1e-3, w2_rad: float = 1e-2, c_rad: float = 1.0) -> IKWeights:
+    """W1, W2, C of Eq. 2 as 1/scale^2; assumed, the paper only says "empirically set".
+
+    Each term costs 1 at its scale: 1 mm of tip error, 0.01 rad (0.57 deg) of approach
+    axis error (|a* - a| is the angle for small angles), 1 rad away from q_ref. So C only
+    picks among solutions: it moves a reachable optimum by ~c/w1 * dq ~ 1 um per rad.
+    """
+    return IKWeights(
+        w1=jnp.full((3,), 1.0 / w1_m**2, jnp.float32),
+        w2=jnp.full((3,), 1.0 / w2_rad**2, jnp.float32),
+        c=jnp.full((6,), 1.0 / c_rad**2, jnp.float32),
+    )
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class IKResult:
+    """The solution of Eq. 2 and how good it is; shapes (..., 6) for q, (...) for the rest."""
+
+    q: jax.Array  # joint vector, inside the joint limits, always finite
+    pos_err_m: jax.Array  # |y* - y(q)|
+    ang_err_rad: jax.Array  # angle between a* and a(q); 0 when a* is degenerate (zero)
+    converged: jax.Array  # bool: pos_err_m <= pos_tol_m and ang_err_rad <= ang_tol_rad
+    status: jax.Array  # int32: STATUS_CONVERGED, STATUS_NOT_CONVERGED or STATUS_STALLED
+
+
+def _safe_norm(x, axis=-1):
+    sq = jnp.sum(x * x, axis=axis)
+    ok = sq > _EPS
+    return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
+
+
+def _tip_site(wc: Workcell, tool: str | None) -> int:
+    return wc.ids.tip_site if tool is None else wc.ids.tip_sites[tool]
+
+
+def tip_and_axis(wc: Workcell, q: jax.Array, tool: str | None = None):
+    """y(q) (3,) and a(q) (3,) of Eq. 2 at one joint vector: tip position, flange z axis."""
+    site = _tip_site(wc, tool)
+    d = kinematics.mjx_kinematics(wc, q)
+    return d.site_xpos[site], d.site_xmat[site].reshape(3, 3)[:, 2]
+
+
+def solve_one(
+    wc: Workcell,
+    q_init: jax.Array,
+    y_goal: jax.Array,
+    a_goal: jax.Array,
+    weights: IKWeights,
+    q_ref: jax.Array | None = None,
+    iterations: int = DEFAULT_ITERATIONS,
+    tool: str | None = None,
+    pos_tol_m: float = POS_TOL_M,
+    ang_tol_rad: float = ANG_TOL_RAD,
+) -> IKResult:
+    """q* minimising Eq. 2 (Sec. 2.3) for one goal, warm-started at q_init (6,)."""
+    lo, hi = (jnp.asarray(x) for x in wc.joint_limits)
+    q_init = jnp.clip(jnp.asarray(q_init, jnp.float32), lo, hi)
+    q_ref = q_init if q_ref is None else jnp.asarray(q_ref, jnp.float32)
+    y_goal = jnp.asarray(y_goal, jnp.float32)
+    a_goal = jnp.asarray(a_goal, jnp.float32)
+
+    # a* is a direction: normalise it; a zero (degenerate) a* drops the orientation term.
+    a_norm = _safe_norm(a_goal)
+    a_ok = a_norm > 1e-6
+    a_hat = jnp.where(a_ok, a_goal / jnp.where(a_ok, a_norm, 1.0), 0.0)
+    sw1 = jnp.sqrt(jnp.maximum(weights.w1, 0.0))
+    sw2 = jnp.where(a_ok, jnp.sqrt(jnp.maximum(weights.w2, 0.0)), 0.0)
+    sc = jnp.sqrt(jnp.maximum(weights.c, 0.0))
+
+    def residual(q):
+        y, a = tip_and_axis(wc, q, tool)
+        r = jnp.concatenate([sw1 * (y - y_goal), sw2 * (a - a_hat), sc * (q - q_ref)])
+        return r, (y, a)
+
+    def evaluate(q):  # one forward-mode pass gives r, its Jacobian and the pose
+        def f(x):
+            r, ya = residual(x)
+            return r, (r, ya)
+
+        J, (r, ya) = jax.jacfwd(f, has_aux=True)(q)
+        return r, J, ya
+
+    def cost(r):
+        c = jnp.sum(r * r)
+        return jnp.where(jnp.isfinite(c), c, jnp.inf)
+
+    def step(_, carry):
+        q, r, J, ya, lam = carry
+        H = J.T @ J
+        g = J.T @ r
+        dH = jnp.diagonal(H)
+        dH = jnp.maximum(dH, 1e-6 * jnp.max(dH) + _EPS)
+        dq = -jnp.linalg.solve(H + lam * jnp.diag(dH), g)
+        dq = jnp.where(jnp.all(jnp.isfinite(dq)), dq, 0.0)
+        dq = dq * jnp.minimum(1.0, _MAX_STEP_RAD / (jnp.max(jnp.abs(dq)) + _EPS))
+        q_new = jnp.clip(q + dq, lo, hi)
+        r_new, J_new, ya_new = evaluate(q_new)
+        accept = cost(r_new) < cost(r)
+        pick = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
+        q, r, J = pick(q_new, q), pick(r_new, r), pick(J_new, J)
+        ya = jax.tree.map(pick, ya_new, ya)
+        lam = jnp.where(accept, jnp.maximum(lam * _LAM_DOWN, _LAM_MIN), jnp.minimum(lam * _LAM_UP, _LAM_MAX))
+        return q, r, J, ya, lam
+
+    r0, J0, ya0 = evaluate(q_init)
+    carry = (q_init, r0, J0, ya0, jnp.float32(_LAM_INIT))
+    q, r, J, (y, a), lam = jax.lax.fori_loop(0, iterations, step, carry)
+
+    pos_err = _safe_norm(y - y_goal)
+    ang_err = jnp.where(a_ok, jnp.arctan2(_safe_norm(jnp.cross(a, a_hat)), jnp.dot(a, a_hat)), 0.0)
+    pos_ok = (pos_err <= pos_tol_m) | jnp.all(weights.w1 <= 0.0)
+    ang_ok = (ang_err <= ang_tol_rad) | jnp.all(sw2 <= 0.0)
+    converged = pos_ok & ang_ok
+    g = J.T @ r
+    cos_gr = _safe_norm(g) / (_safe_norm(r) * jnp.sqrt(jnp.sum(J * J)) + _EPS)
+    stalled = (cos_gr < _STATIONARY_COS) | (lam >= 0.5 * _LAM_MAX)
+    status = jnp.where(converged, STATUS_CONVERGED, jnp.where(stalled, STATUS_STALLED, STATUS_NOT_CONVERGED))
+    finite = jnp.all(jnp.isfinite(q))
+    return IKResult(
+        q=jnp.where(finite, q, q_init),
+        pos_err_m=jnp.where(jnp.isfinite(pos_err), pos_err, jnp.inf),
+        ang_err_rad=jnp.where(jnp.isfinite(ang_err), ang_err, jnp.pi),
+        converged=converged & finite,
+        status=jnp.where(finite, status, STATUS_STALLED).astype(jnp.int32),
+    )
+
+
+def _core(x, n: int, name: str) -> jax.Array:
+    x = jnp.asarray(x, jnp.float32)
+    if x.ndim < 1 or x.shape[-1] != n:
+        raise ValueError(f"{name} must have shape (..., {n}), got {x.shape}")
+    return x
+
+
+def solve(
+    wc: Workcell,
+    q_init,
+    y_goal,
+    a_goal,
+    weights: IKWeights | None = None,
+    q_ref=None,
+    iterations: int = DEFAULT_ITERATIONS,
+    tool: str | None = None,
+    pos_tol_m: float = POS_TOL_M,
+    ang_tol_rad: float = ANG_TOL_RAD,
+) -> IKResult:
+    """Eq. 2 (Sec. 2.3) over the broadcast leading batch dims of every argument.
+
+    q_init (..., 6), y_goal (..., 3) m, a_goal (..., 3), weights leaves (..., 3/3/6),
+    q_ref (..., 6) (default q_init). Returns an IKResult with the broadcast batch shape.
+    `iterations`, `tool` and `wc` are static; everything else may be traced.
+    """
+    weights = default_weights() if weights is None else weights
+    q_init = _core(q_init, 6, "q_init")
+    y_goal = _core(y_goal, 3, "y_goal")
+    a_goal = _core(a_goal, 3, "a_goal")
+    q_ref = q_init if q_ref is None else _core(q_ref, 6, "q_ref")
+    w = IKWeights(w1=_core(weights.w1, 3, "weights.w1"), w2=_core(weights.w2, 3, "weights.w2"),
+                  c=_core(weights.c, 6, "weights.c"))
+    args = (q_init, y_goal, a_goal, q_ref, w.w1, w.w2, w.c)
+    batch = np.broadcast_shapes(*(x.shape[:-1] for x in args))
+    n = int(np.prod(batch, dtype=int))
+    flat = [jnp.broadcast_to(x, batch + x.shape[-1:]).reshape(n, x.shape[-1]) for x in args]
+
+    def one(qi, yi, ai, qr, w1, w2, c):
+        return solve_one(wc, qi, yi, ai, IKWeights(w1, w2, c), qr, iterations, tool, pos_tol_m, ang_tol_rad)
+
+    out = jax.vmap(one)(*flat)
+    return jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), out)

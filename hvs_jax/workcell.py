@@ -1,0 +1,181 @@
+"""The workcell: the shipped MJCF with the config applied, and every name resolved to an id.
+
+`load(config)` compiles `assets/workcell.xml` through `mujoco.MjSpec` after writing the
+config's values (mount height, Kinect poses, servo gains, joint limits, timestep) into the
+spec, then puts it on the device for MJX. Jitted code only ever sees the integer ids in
+`Workcell.ids`; names are resolved once, here, on the host.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from hvs_jax import config as config_lib
+
+ARM_JOINTS = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
+KINECTS = ("kinect_0", "kinect_1", "kinect_2", "kinect_3")
+EINH_CAMERA = "einh_stereo"
+TOOL_TIPS = {"touch": "tip_touch", "straw": "tip_straw", "gripper": "tip_gripper"}
+# Geom groups (see workcell.xml): 0 cell and arm, 1-3 the tools, 4 targets, 5 operator.
+TOOL_GEOM_GROUP = {"touch": 1, "straw": 2, "gripper": 3}
+TARGET_GEOM_GROUP = 4
+OPERATOR_GEOM_GROUP = 5
+TARGETS = {  # mocap body -> the site the task aims at
+    "target_ball": "ball_centre",
+    "target_bullseye": "bullseye_centre",
+    "target_face": "mouth",
+    "target_hand": "palm_centre",
+}
+OPERATOR_BODIES = ("operator_torso", "operator_upper_arm", "operator_forearm")
+PARK_Z_M = -3.0  # where unused targets wait, below the floor and out of every frustum
+
+
+def xml_path() -> Path:
+    """The shipped MJCF of the default workcell."""
+    return Path(str(resources.files("hvs_jax") / "assets" / "workcell.xml"))
+
+
+@dataclass(frozen=True)
+class Ids:
+    """Integer ids of everything the loop addresses, resolved once on the host."""
+
+    arm_qpos: tuple  # qpos addresses of ARM_JOINTS, in order
+    arm_dof: tuple
+    arm_actuators: tuple
+    flange_site: int
+    tip_sites: dict  # tool -> site id
+    tip_site: int  # the configured tool's tip
+    tool_body: int  # tool0, the flange body
+    kinect_cams: tuple
+    einh_cam: int
+    target_mocap: dict  # target body name -> mocap index
+    target_sites: dict  # target body name -> aim site id
+    operator_mocap: tuple
+    tool_geom_group: int
+
+    def __hash__(self):  # dict fields: hash by identity (a workcell is built once)
+        return id(self)
+
+
+@dataclass(frozen=True, eq=False)
+class Workcell:
+    """A compiled workcell. Hashes by identity, so it can be a static jit argument."""
+
+    config: config_lib.Config
+    mj_model: mujoco.MjModel
+    mjx_model: mjx.Model
+    ids: Ids
+
+    @property
+    def home_q(self) -> np.ndarray:
+        return np.asarray(self.config.arm.home_q_rad, dtype=np.float32)
+
+    @property
+    def joint_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        a = self.config.arm
+        return np.asarray(a.joint_min_rad, np.float32), np.asarray(a.joint_max_rad, np.float32)
+
+    def summary(self) -> dict:
+        m = self.mj_model
+        return {
+            "nq": m.nq,
+            "nv": m.nv,
+            "nu": m.nu,
+            "nbody": m.nbody,
+            "ngeom": m.ngeom,
+            "nmocap": m.nmocap,
+            "cameras": [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(m.ncam)],
+            "arm_joints": list(ARM_JOINTS),
+            "tool": self.config.workcell.tool,
+            "timestep_s": float(m.opt.timestep),
+            "integrator": mujoco.mjtIntegrator(m.opt.integrator).name,
+            "mount_height_m": self.config.workcell.mount_height_m,
+        }
+
+
+def look_at_quat(pos, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """MuJoCo camera quaternion (w, x, y, z) at `pos` looking at `target` (camera looks along -z)."""
+    pos, target, up = (np.asarray(v, float) for v in (pos, target, up))
+    forward = target - pos
+    forward /= np.linalg.norm(forward)
+    x = np.cross(forward, up)
+    if np.linalg.norm(x) < 1e-9:  # looking straight up or down: any horizontal x will do
+        x = np.array([1.0, 0.0, 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(x, forward)
+    R = np.stack([x, y, -forward], axis=1)
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, R.reshape(-1))
+    return quat
+
+
+def _apply_config(spec: mujoco.MjSpec, cfg: config_lib.Config) -> None:
+    wc, arm, sim = cfg.workcell, cfg.arm, cfg.sim
+    spec.body("ur10_base").pos = [0.0, 0.0, wc.mount_height_m]
+    for name, pos in zip(KINECTS, wc.kinect_positions_m):
+        cam = spec.camera(name)
+        cam.pos = list(pos)
+        cam.alt.type = mujoco.mjtOrientation.mjORIENTATION_QUAT
+        cam.quat = list(look_at_quat(pos, wc.kinect_look_at_m))
+    for i, name in enumerate(ARM_JOINTS):
+        spec.joint(name).range = [arm.joint_min_rad[i], arm.joint_max_rad[i]]
+        act = spec.actuator(name)
+        kp, kv = arm.kp_nm_per_rad[i], arm.kv_nms_per_rad[i]
+        act.gainprm[0] = kp
+        act.biasprm[:3] = [0.0, -kp, -kv]
+        act.ctrlrange = [arm.joint_min_rad[i], arm.joint_max_rad[i]]
+        act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+    spec.option.timestep = sim.timestep_s
+    spec.option.integrator = getattr(mujoco.mjtIntegrator, f"mjINT_{sim.integrator.upper()}")
+
+
+def _resolve_ids(m: mujoco.MjModel, cfg: config_lib.Config) -> Ids:
+    def oid(kind, name):
+        i = mujoco.mj_name2id(m, kind, name)
+        if i < 0:
+            raise ValueError(f"workcell model has no {kind.name[6:].lower()} named {name!r}")
+        return i
+
+    J, S, C, B, A = (mujoco.mjtObj.mjOBJ_JOINT, mujoco.mjtObj.mjOBJ_SITE, mujoco.mjtObj.mjOBJ_CAMERA,
+                     mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_ACTUATOR)
+    joints = [oid(J, n) for n in ARM_JOINTS]
+    tips = {tool: oid(S, site) for tool, site in TOOL_TIPS.items()}
+    return Ids(
+        arm_qpos=tuple(int(m.jnt_qposadr[j]) for j in joints),
+        arm_dof=tuple(int(m.jnt_dofadr[j]) for j in joints),
+        arm_actuators=tuple(oid(A, n) for n in ARM_JOINTS),
+        flange_site=oid(S, "flange"),
+        tip_sites=tips,
+        tip_site=tips[cfg.workcell.tool],
+        tool_body=oid(B, "tool0"),
+        kinect_cams=tuple(oid(C, n) for n in KINECTS),
+        einh_cam=oid(C, EINH_CAMERA),
+        target_mocap={b: int(m.body_mocapid[oid(B, b)]) for b in TARGETS},
+        target_sites={b: oid(S, s) for b, s in TARGETS.items()},
+        operator_mocap=tuple(int(m.body_mocapid[oid(B, b)]) for b in OPERATOR_BODIES),
+        tool_geom_group=TOOL_GEOM_GROUP[cfg.workcell.tool],
+    )
+
+
+def load(config: config_lib.Config | str | Path | None = None) -> Workcell:
+    """Compile the workcell for `config` (a Config, a TOML path, or None for the defaults)."""
+    cfg = config if isinstance(config, config_lib.Config) else config_lib.load(config)
+    spec = mujoco.MjSpec.from_file(str(xml_path()))
+    _apply_config(spec, cfg)
+    mj_model = spec.compile()
+    ids = _resolve_ids(mj_model, cfg)
+    assert ids.arm_qpos == tuple(range(6)), "the arm joints must be qpos[0:6] (interface contract)"
+    mj_model.qpos0[:6] = cfg.arm.home_q_rad
+    return Workcell(config=cfg, mj_model=mj_model, mjx_model=mjx.put_model(mj_model), ids=ids)
+
+
+def with_config(wc: Workcell, **sections) -> Workcell:
+    """A new workcell whose config has the given sections replaced."""
+    return load(dataclasses.replace(wc.config, **sections))

@@ -1,0 +1,55 @@
+"""The `hvs` command line: bad input exits 2 with one line on stderr, never a traceback."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from hvs_jax import cli
+
+
+def _hvs(*args):
+    return subprocess.run([sys.executable, "-m", "hvs_jax.cli", *args], capture_output=True, text=True)
+
+
+@pytest.mark.parametrize(
+    "argv, fragment",
+    [
+        (["nonsense"], "invalid choice"),
+        ([], "required"),
+        (["info", "--config", "/nonexistent.toml"], "config file not found"),
+        (["bench"], "--out"),
+        (["bench", "--out", "x", "--seed", "abc"], "integer seed"),
+        (["bench", "--out", "x", "--batch", "0"], "positive integer"),
+    ],
+)
+def test_bad_input_exits_2_with_one_line(argv, fragment, capsys):
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert fragment in err and len(err.splitlines()) == 1 and "Traceback" not in err
+
+
+def test_bad_config_value_in_a_real_process(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[sim]\ntimestep_s = 5.0\n")
+    res = _hvs("info", "--config", str(bad))
+    assert res.returncode == 2
+    assert res.stderr.strip().splitlines() == [res.stderr.strip()]
+    assert "sim.timestep_s" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_out_that_is_a_file(tmp_path):
+    f = tmp_path / "file"
+    f.write_text("")
+    with pytest.raises(cli.UsageError, match="not a folder"):
+        cli.out_dir(str(f))
+
+
+def test_info_json():
+    res = _hvs("info", "--json")
+    assert res.returncode == 0, res.stderr
+    info = json.loads(res.stdout)
+    assert info["workcell"]["arm_joints"][0] == "shoulder_pan"
+    assert "--xla_cpu_use_fusion_emitters=false" in info["machine"]["xla_flags"]
+    assert info["versions"]["mujoco"]
