@@ -264,7 +264,8 @@ def pk_throughput(wc, batch: int = 4096, repeats: int = 10, seed: int = 0, end: 
 
     torch float32, all the cores this process may use (torch.set_num_threads, restored
     afterwards), one `jacobian(th, ret_eef_pose=True)` call per batch (pose and Jacobian
-    from one FK pass, as MJX's pose_and_jacobian), after one warm-up call. Raises
+    from one FK pass, as MJX's pose_and_jacobian), after one warm-up call; the rate of the
+    fastest of `repeats` calls (timeit's advice: the others measure background load). Raises
     ImportError if pytorch_kinematics (or torch) is missing.
     """
     pk, torch = _import_pk()
@@ -283,10 +284,11 @@ def pk_throughput(wc, batch: int = 4096, repeats: int = 10, seed: int = 0, end: 
     try:
         with torch.no_grad():
             chain.jacobian(th, ret_eef_pose=True)  # warm-up
-            t0 = time.perf_counter()
+            times = []
             for _ in range(repeats):
-                J, T = chain.jacobian(th, ret_eef_pose=True)
-            elapsed = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                chain.jacobian(th, ret_eef_pose=True)
+                times.append(time.perf_counter() - t0)
     finally:
         torch.set_num_threads(old_threads)
-    return batch * repeats / elapsed
+    return batch / min(times)
