@@ -104,6 +104,60 @@ class WorkspaceConfig:
 
 
 @dataclass(frozen=True)
+class KinectConfig:
+    """Kinect v2 depth sensing (EtoH), paper Sec. 2.2 and 3; Kinect v2 datasheet."""
+
+    fov_h_deg: float = param(70.6, "deg", "Kinect v2 datasheet (depth camera)", 10.0, 120.0)
+    fov_v_deg: float = param(60.0, "deg", "Kinect v2 datasheet (depth camera)", 10.0, 120.0)
+    width_px: float = param(512.0, "px", "Kinect v2 datasheet", 16.0, 4096.0)
+    height_px: float = param(424.0, "px", "Kinect v2 datasheet", 16.0, 4096.0)
+    range_min_m: float = param(0.5, "m", "Kinect v2 datasheet", 0.0, 10.0)
+    range_max_m: float = param(4.5, "m", "Kinect v2 datasheet", 0.1, 10.0)
+    rate_hz: float = param(5.0, "Hz", "paper Sec. 3: EtoH detections at ~5 Hz", 0.1, 100.0)
+    latency_s: float = param(0.1, "s", "assumed: one detection pipeline stage", 0.0, 2.0)
+    min_pixels: float = param(40.0, "px", "assumed: segmentation threshold (morphological clean-up)", 0.0, 1e5)
+    # Axial ToF noise sigma_z(z) = a0 + a1 z + a2 z^2 [mm], z in m: Fankhauser et al.,
+    # "Kinect v2 for Mobile Robot Navigation: Evaluation and Modeling", ICAR 2015 (Fig. 7 fit).
+    depth_noise_mm: tuple = param(_vec(1.5, -0.5, 0.3), "mm, mm/m, mm/m^2", "Fankhauser et al. 2015", -10.0, 10.0, length=3)
+    edge_smear_m: float = param(0.02, "m", "assumed: over-smoothing pulls silhouette pixels back (paper Sec. 3.3)", 0.0, 0.2)
+    registration_trans_m: float = param(0.012, "m", "fitted to paper Sec. 3.1 (see configs/default.toml)", 0.0, 0.2)
+    registration_rot_deg: float = param(0.8, "deg", "fitted to paper Sec. 3.1 (see configs/default.toml)", 0.0, 10.0)
+    calibration_centre_m: tuple = param(_vec(0.0, 0.0, 0.5), "m", "assumed: registration is best at the cell centre", -3.0, 3.0, length=3)
+
+
+@dataclass(frozen=True)
+class StereoConfig:
+    """EinH stereo sensor on the bracket (paper Sec. 2; Honegger et al. 2017)."""
+
+    fov_h_deg: float = param(45.0, "deg", "paper Sec. 2: 45 deg wide frustum", 5.0, 120.0)
+    width_px: float = param(720.0, "px", "paper Sec. 2", 16.0, 4096.0)
+    height_px: float = param(480.0, "px", "paper Sec. 2", 16.0, 4096.0)
+    range_min_m: float = param(0.20, "m", "paper Sec. 2: frustum from 20 cm", 0.0, 2.0)
+    range_max_m: float = param(0.40, "m", "paper Sec. 2: frustum to 40 cm", 0.05, 5.0)
+    depth_planes: float = param(30.0, "-", "paper Sec. 2: 30 depth planes (~0.7 cm steps)", 2.0, 1000.0)
+    rate_hz: float = param(10.0, "Hz", "paper Sec. 3: EinH detections at ~10 Hz", 0.1, 100.0)
+    latency_s: float = param(0.1, "s", "assumed", 0.0, 2.0)
+    min_pixels: float = param(40.0, "px", "assumed: segmentation threshold", 0.0, 1e6)
+    point_noise_m: float = param(0.002, "m", "assumed: per-point stereo matching noise", 0.0, 0.1)
+    hand_eye_trans_m: float = param(0.006, "m", "fitted to paper Sec. 3.1 EinH median (see configs/default.toml)", 0.0, 0.1)
+    hand_eye_rot_deg: float = param(1.0, "deg", "fitted to paper Sec. 3.1 EinH median", 0.0, 10.0)
+    glossy_probability: float = param(0.1, "-", "assumed: paper Sec. 3.2 failures from glossy-ball depth", 0.0, 1.0)
+    glossy_depth_bias_m: float = param(0.015, "m", "assumed: depth read short on a glossy surface", 0.0, 0.2)
+
+
+@dataclass(frozen=True)
+class MasterConfig:
+    """The Master's EtoH/EinH switching (paper Sec. 2.1)."""
+
+    mode: str = param("hybrid", "-", "paper Sec. 3: Hybrid or Kinect-only", choices=("hybrid", "kinect_only"))
+    hysteresis_m: float = param(0.05, "m", "paper Sec. 2.1: 5 cm EtoH -> EinH", 0.0, 0.5)
+    fusion: str = param(
+        "closest2", "-", "paper Sec. 2.2: the two closest Kinects that see it, all four if that fails",
+        choices=("closest2", "all", "inverse_variance"),
+    )
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration; `Config()` is the default workcell and experiment."""
 
@@ -111,6 +165,9 @@ class Config:
     arm: ArmConfig = field(default_factory=ArmConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     workspace: WorkspaceConfig = field(default_factory=WorkspaceConfig)
+    kinect: KinectConfig = field(default_factory=KinectConfig)
+    stereo: StereoConfig = field(default_factory=StereoConfig)
+    master: MasterConfig = field(default_factory=MasterConfig)
 
     def __post_init__(self):
         ws, arm = self.workspace, self.arm
@@ -122,6 +179,10 @@ class Config:
                 raise ConfigError(f"arm.joint_min_rad[{i}] must be below arm.joint_max_rad[{i}]")
             if not arm.joint_min_rad[i] <= arm.home_q_rad[i] <= arm.joint_max_rad[i]:
                 raise ConfigError(f"arm.home_q_rad[{i}] is outside the joint limits")
+        for name in ("kinect", "stereo"):
+            sensor = getattr(self, name)
+            if sensor.range_min_m >= sensor.range_max_m:
+                raise ConfigError(f"{name}.range_min_m must be below {name}.range_max_m")
         if self.sim.control_dt_s < self.sim.timestep_s:
             raise ConfigError("sim.control_dt_s must be at least sim.timestep_s")
 

@@ -172,7 +172,6 @@ def load(config: config_lib.Config | str | Path | None = None) -> Workcell:
     mj_model = spec.compile()
     ids = _resolve_ids(mj_model, cfg)
     assert ids.arm_qpos == tuple(range(6)), "the arm joints must be qpos[0:6] (interface contract)"
-    mj_model.qpos0[:6] = cfg.arm.home_q_rad
     return Workcell(config=cfg, mj_model=mj_model, mjx_model=mjx.put_model(mj_model), ids=ids)
 
 

@@ -25,7 +25,7 @@ ROT_TOL = 1e-5  # max |element| difference of rotation matrices (~rad for small 
 JAC_TOL = 1e-4  # max |element| difference of 6x6 Jacobians (m/rad and rad/rad)
 # Central differences of float32 FK (see test_jacobian_matches_finite_differences).
 FD_STEP_RAD = 1e-2
-FD_TOL = 1e-3
+FD_TOL = 2e-4
 N_CONFIGS = 64
 TIP_TOUCH_M = 0.208  # tip_touch along the flange z axis (workcell.xml)
 
@@ -136,11 +136,14 @@ def test_fk_and_jacobian_match_pytorch_kinematics(wc, qs, mjx_flange, mjx_jac):
 def test_jacobian_matches_finite_differences(fns, qs, mjx_jac):
     """Central differences of flange_pose, 8 configurations x 6 joints x +-h.
 
-    FK runs in float32: each evaluation carries a rounding error e ~ 1e-6 (a few ulps of
-    2-m coordinates and of unit rotation entries), so the central difference has an error
-    ~ e/h from rounding plus ~ h^2 |f'''|/6 from truncation (|f'''| up to ~1.5 m for the
-    1.2-m reach). h = 1e-2 rad balances the two at ~1e-4; FD_TOL = 1e-3 leaves margin,
-    yet a wrong sign, axis or column of the Jacobian (errors ~0.1-1) still fails.
+    FK runs in float32: each evaluation carries a rounding error e ~ 2e-7 (about an ulp of
+    2-m coordinates and of unit rotation entries), so the central difference is off by
+    ~ e/h from rounding plus ~ h^2 |f'''|/6 from truncation (|f'''|/6 ~ 0.2 m measured for
+    the linear part; the angular part has no truncation error: moving one joint turns the
+    flange about a fixed world axis, so R(q+h e_i) R(q-h e_i)^T is exactly a rotation by
+    2h about it). h = 1e-2 rad balances the two at ~2e-5 each (measured: max error 2e-5
+    linear, 1.7e-5 angular); FD_TOL = 2e-4 leaves a 5x margin, while a wrong sign, axis or
+    column of the Jacobian (errors ~0.1-1) still fails by orders of magnitude.
     """
     q = qs[:8].astype(np.float64)
     h = FD_STEP_RAD

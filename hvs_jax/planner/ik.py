@@ -100,6 +100,21 @@ def tip_and_axis(wc: Workcell, q: jax.Array, tool: str | None = None):
     return d.site_xpos[site], d.site_xmat[site].reshape(3, 3)[:, 2]
 
 
+def _pose_and_jacobian(wc: Workcell, q: jax.Array, site: int):
+    """y (3,), a (3,) and the world Jacobians (3, 6) of y and of the rotation, from kinematics only.
+
+    The arm is a chain of hinges, so column i is axis_i x (y - anchor_i) and axis_i (as
+    mj_jacSite); mjx.kinematics already gives the joint axes and anchors in the world,
+    which spares the com_pos pass of mjx.jac and compiles faster than jax.jacfwd.
+    """
+    d = kinematics.mjx_kinematics(wc, q)
+    jnt = np.asarray(wc.mj_model.dof_jntid[list(wc.ids.arm_dof)])
+    y = d.site_xpos[site]
+    axis = d.xaxis[jnt]
+    jacp = jnp.cross(axis, y - d.xanchor[jnt]).T
+    return y, d.site_xmat[site].reshape(3, 3)[:, 2], jacp, axis.T
+
+
 def solve_one(
     wc: Workcell,
     q_init: jax.Array,
@@ -126,26 +141,18 @@ def solve_one(
     sw1 = jnp.sqrt(jnp.maximum(weights.w1, 0.0))
     sw2 = jnp.where(a_ok, jnp.sqrt(jnp.maximum(weights.w2, 0.0)), 0.0)
     sc = jnp.sqrt(jnp.maximum(weights.c, 0.0))
+    site = _tip_site(wc, tool)
 
-    def residual(q):
-        y, a = tip_and_axis(wc, q, tool)
+    def evaluate(q):
+        """Residuals of Eq. 2 (12,), their Jacobian (12, 6) and the pose, in one kinematics pass."""
+        y, a, jacp, jacr = _pose_and_jacobian(wc, q, site)
         r = jnp.concatenate([sw1 * (y - y_goal), sw2 * (a - a_hat), sc * (q - q_ref)])
-        return r, (y, a)
-
-    def evaluate(q):  # one forward-mode pass gives r, its Jacobian and the pose
-        def f(x):
-            r, ya = residual(x)
-            return r, (r, ya)
-
-        J, (r, ya) = jax.jacfwd(f, has_aux=True)(q)
-        return r, J, ya
-
-    def cost(r):
-        c = jnp.sum(r * r)
-        return jnp.where(jnp.isfinite(c), c, jnp.inf)
+        # da/dq_i = w_i x a for the world angular velocity w_i of joint i.
+        J = jnp.concatenate([sw1[:, None] * jacp, sw2[:, None] * jnp.cross(jacr.T, a).T, jnp.diag(sc)])
+        return r, J, (y, a)
 
     def step(_, carry):
-        q, r, J, ya, lam = carry
+        q, f, r, J, ya, lam = carry
         H = J.T @ J
         g = J.T @ r
         dH = jnp.diagonal(H)
@@ -155,16 +162,20 @@ def solve_one(
         dq = dq * jnp.minimum(1.0, _MAX_STEP_RAD / (jnp.max(jnp.abs(dq)) + _EPS))
         q_new = jnp.clip(q + dq, lo, hi)
         r_new, J_new, ya_new = evaluate(q_new)
-        accept = cost(r_new) < cost(r)
+        f_new = jnp.sum(r_new * r_new)
+        accept = f_new < f  # False for a NaN f_new
         pick = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
-        q, r, J = pick(q_new, q), pick(r_new, r), pick(J_new, J)
+        q, f, r, J = pick(q_new, q), pick(f_new, f), pick(r_new, r), pick(J_new, J)
         ya = jax.tree.map(pick, ya_new, ya)
         lam = jnp.where(accept, jnp.maximum(lam * _LAM_DOWN, _LAM_MIN), jnp.minimum(lam * _LAM_UP, _LAM_MAX))
-        return q, r, J, ya, lam
+        return q, f, r, J, ya, lam
 
-    r0, J0, ya0 = evaluate(q_init)
-    carry = (q_init, r0, J0, ya0, jnp.float32(_LAM_INIT))
-    q, r, J, (y, a), lam = jax.lax.fori_loop(0, iterations, step, carry)
+    # Iteration 0 takes a zero step (J = 0) and accepts q_init (f = inf): the loop body holds
+    # the only kinematics pass in the graph, which halves the compile time.
+    zeros = jnp.zeros(3, jnp.float32)
+    carry = (q_init, jnp.float32(jnp.inf), jnp.zeros(12, jnp.float32), jnp.zeros((12, 6), jnp.float32),
+             (zeros, zeros), jnp.float32(_LAM_INIT / _LAM_DOWN))
+    q, f, r, J, (y, a), lam = jax.lax.fori_loop(0, iterations + 1, step, carry)
 
     pos_err = _safe_norm(y - y_goal)
     ang_err = jnp.where(a_ok, jnp.arctan2(_safe_norm(jnp.cross(a, a_hat)), jnp.dot(a, a_hat)), 0.0)

@@ -1,0 +1,1 @@
+"""Sensor models: Kinect v2 (EtoH) and EinH stereo from ray-cast geometry, fusion, the Master."""

@@ -1,0 +1,39 @@
+"""Segmentation and the centre of mass of the segmented 3D points (paper Sec. 2.2)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax.tree_util import register_dataclass
+from dataclasses import dataclass
+
+
+@register_dataclass
+@dataclass(frozen=True)
+class Detection:
+    """One sensor's target estimate. A failed detection is a value, never NaN."""
+
+    position_m: jax.Array  # (..., 3) world frame; the last good value's frame is the caller's
+    detected: jax.Array  # (...,) bool: enough segmented pixels
+    pixels: jax.Array  # (...,) estimated segmented pixel count
+    range_m: jax.Array  # (...,) camera to the estimate
+
+
+def on_target(dist_m, hit_geom, target_geoms) -> jax.Array:
+    """Rays whose first hit is one of the target's segmented geoms (static ids), (R,) bool."""
+    ids = jnp.asarray(target_geoms)
+    return (dist_m > 0) & jnp.any(hit_geom[:, None] == ids[None, :], axis=1)
+
+
+def masked_mean(points, mask) -> tuple[jax.Array, jax.Array]:
+    """Mean of points (R, 3) where mask (R,); (0, 0, 0) and count 0 when nothing is kept."""
+    w = mask.astype(points.dtype)
+    n = jnp.sum(w)
+    mean = jnp.sum(points * w[:, None], axis=0) / jnp.maximum(n, 1.0)
+    return mean, n
+
+
+def pixel_count(n_kept, n_rays, bundle_radius_m, bundle_range_m, pixel_sr) -> jax.Array:
+    """Segmented pixels: the kept fraction of the bundle's disk, in pixels of solid angle pixel_sr."""
+    disk_sr = jnp.pi * bundle_radius_m**2 / jnp.maximum(bundle_range_m, 1e-3) ** 2
+    return n_kept / n_rays * disk_sr / pixel_sr

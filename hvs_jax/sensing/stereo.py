@@ -1,0 +1,109 @@
+"""EinH stereo model (paper Sec. 2, 2.2, 3.1-3.2, 3.5; Honegger et al. 2017).
+
+The camera pose comes from the arm's joint angles (FK) with a hand-eye calibration error
+(~1 cm static, Sec. 2.1); a 45 deg frustum bounded at 0.20 and 0.40 m; depth snapped to
+30 planes (~7 mm, Conclusions 2); glossy targets read short with a probability (Sec. 3.2);
+the carried item occludes the palm circle through the ray geometry (Sec. 3.5).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.tree_util import register_dataclass
+
+from hvs_jax.config import Config
+from hvs_jax.sensing import camera, detection
+
+
+@register_dataclass
+@dataclass(frozen=True)
+class StereoParams:
+    """Traced stereo parameters."""
+
+    tan_half_h: jax.Array
+    tan_half_v: jax.Array
+    range_min_m: jax.Array
+    range_max_m: jax.Array
+    depth_planes: jax.Array
+    pixel_sr: jax.Array
+    min_pixels: jax.Array
+    point_noise_m: jax.Array
+    hand_eye_trans_m: jax.Array
+    hand_eye_rot_rad: jax.Array
+    glossy_probability: jax.Array
+    glossy_depth_bias_m: jax.Array
+
+    @classmethod
+    def from_config(cls, cfg: Config) -> "StereoParams":
+        s = cfg.stereo
+        th = np.tan(np.radians(s.fov_h_deg) / 2)
+        tv = th * s.height_px / s.width_px  # square pixels
+        f = lambda x: jnp.asarray(x, jnp.float32)
+        return cls(
+            tan_half_h=f(th), tan_half_v=f(tv), range_min_m=f(s.range_min_m), range_max_m=f(s.range_max_m),
+            depth_planes=f(s.depth_planes),
+            pixel_sr=f((2 * th / s.width_px) * (2 * tv / s.height_px)),
+            min_pixels=f(s.min_pixels), point_noise_m=f(s.point_noise_m),
+            hand_eye_trans_m=f(s.hand_eye_trans_m), hand_eye_rot_rad=f(np.radians(s.hand_eye_rot_deg)),
+            glossy_probability=f(s.glossy_probability), glossy_depth_bias_m=f(s.glossy_depth_bias_m),
+        )
+
+
+@register_dataclass
+@dataclass(frozen=True)
+class HandEye:
+    """The hand-eye error: the camera is believed at T_true * [R | t] (camera frame)."""
+
+    R: jax.Array  # (3, 3)
+    t_m: jax.Array  # (3,)
+
+
+def hand_eye_noise(key):
+    k1, k2 = jax.random.split(key)
+    return jax.random.normal(k1, (3,)), jax.random.normal(k2, (3,))
+
+
+def hand_eye(p: StereoParams, eps_rot, eps_trans) -> HandEye:
+    return HandEye(R=camera.small_rotation(p.hand_eye_rot_rad * eps_rot), t_m=p.hand_eye_trans_m * eps_trans)
+
+
+def quantize_depth(p: StereoParams, depth_m):
+    """Snap depth to the nearest of `depth_planes` planes evenly spaced over [near, far] (Sec. 2)."""
+    step = (p.range_max_m - p.range_min_m) / (p.depth_planes - 1.0)
+    k = jnp.clip(jnp.round((depth_m - p.range_min_m) / step), 0.0, p.depth_planes - 1.0)
+    return p.range_min_m + k * step
+
+
+def frustum_margin_m(p: StereoParams, cam_pos, R_world_cam, point_world):
+    """How far inside the EinH frustum a world point is [m] (> 0 inside); for the Master."""
+    p_cam = camera.to_camera(point_world, cam_pos, R_world_cam)
+    return camera.frustum_margin_m(p_cam, p.tan_half_h, p.tan_half_v, p.range_min_m, p.range_max_m)
+
+
+def detect(p: StereoParams, cam_pos, R_world_cam, dirs, dist_m, hit_geom, target_geoms,
+           bundle_radius_m, bundle_range_m, glossy, he: HandEye, key) -> detection.Detection:
+    """The stereo's detection from its ray bundle, in the world frame via the believed pose."""
+    k_noise, k_gloss = jax.random.split(key)
+    hit = detection.on_target(dist_m, hit_geom, target_geoms)
+    points = cam_pos + dist_m[:, None] * dirs
+    p_cam = camera.to_camera(points, cam_pos, R_world_cam)
+    inside = camera.frustum_margin_m(p_cam, p.tan_half_h, p.tan_half_v, p.range_min_m, p.range_max_m) > 0
+    keep = hit & inside
+    depth = -p_cam[:, 2]
+    glossy_now = glossy & jax.random.bernoulli(k_gloss, p.glossy_probability)
+    measured = quantize_depth(p, depth - jnp.where(glossy_now, p.glossy_depth_bias_m, 0.0))
+    scale = measured / jnp.maximum(depth, 1e-6)
+    p_cam = p_cam * scale[:, None] + p.point_noise_m * jax.random.normal(k_noise, p_cam.shape)
+    centroid_cam, n = detection.masked_mean(p_cam, keep)
+    believed_cam = he.R @ centroid_cam + he.t_m
+    reported = cam_pos + R_world_cam @ believed_cam
+    pixels = detection.pixel_count(n, dirs.shape[0], bundle_radius_m, bundle_range_m, p.pixel_sr)
+    detected = (pixels >= p.min_pixels) & (n > 0)
+    return detection.Detection(
+        position_m=jnp.where(detected, reported, 0.0), detected=detected, pixels=pixels,
+        range_m=jnp.where(detected, jnp.linalg.norm(reported - cam_pos), 1e3),
+    )

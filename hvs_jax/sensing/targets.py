@@ -1,0 +1,61 @@
+"""What each sensor segments for each target (paper Sec. 2.2, Fig. 6): static, host-side."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from hvs_jax.workcell import Workcell
+
+# target -> (mocap body, geoms the EtoH colour segmentation keeps, geoms the EinH keeps)
+SEGMENTED = {
+    "ball": ("target_ball", ("ball",), ("ball",)),
+    "bullseye": ("target_bullseye", ("bullseye", "bullseye_centre_mark"), ("bullseye", "bullseye_centre_mark")),
+    "face": ("target_face", ("mouth",), ("mouth",)),
+    # Pink glove for the Kinects, the blue palm circle for the stereo (paper Sec. 3.5).
+    "hand": ("target_hand", ("palm", "fingers", "thumb", "palm_circle"), ("palm_circle",)),
+}
+GLOSSY = {"ball": True, "bullseye": False, "face": False, "hand": False}  # paper Sec. 3.2
+
+
+@dataclass(frozen=True, eq=False)
+class TargetSpec:
+    """A target's segmented regions as geom ids, and the sphere that bounds them (body frame)."""
+
+    name: str
+    body: int
+    mocap: int
+    aim_site: int
+    etoh_geoms: np.ndarray
+    einh_geoms: np.ndarray
+    etoh_centre_body_m: np.ndarray  # (3,) centre of the bounding sphere, body frame
+    etoh_radius_m: float
+    einh_centre_body_m: np.ndarray
+    einh_radius_m: float
+    glossy: bool
+
+
+def _bounding_sphere(m, geoms) -> tuple[np.ndarray, float]:
+    pos = m.geom_pos[geoms]
+    centre = pos.mean(axis=0)
+    radius = max(float(np.linalg.norm(p - centre) + r) for p, r in zip(pos, m.geom_rbound[geoms]))
+    return centre, radius
+
+
+def target_spec(wc: Workcell, name: str) -> TargetSpec:
+    """The TargetSpec of 'ball', 'bullseye', 'face' or 'hand'."""
+    if name not in SEGMENTED:
+        raise ValueError(f"unknown target {name!r} (known: {', '.join(SEGMENTED)})")
+    m = wc.mj_model
+    body_name, etoh, einh = SEGMENTED[name]
+    body = m.body(body_name).id
+    e_ids = np.array([m.geom(g).id for g in etoh], np.int32)
+    i_ids = np.array([m.geom(g).id for g in einh], np.int32)
+    ec, er = _bounding_sphere(m, e_ids)
+    ic, ir = _bounding_sphere(m, i_ids)
+    return TargetSpec(
+        name=name, body=body, mocap=int(m.body_mocapid[body]), aim_site=wc.ids.target_sites[body_name],
+        etoh_geoms=e_ids, einh_geoms=i_ids, etoh_centre_body_m=ec, etoh_radius_m=er,
+        einh_centre_body_m=ic, einh_radius_m=ir, glossy=GLOSSY[name],
+    )

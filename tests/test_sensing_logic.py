@@ -1,0 +1,129 @@
+"""Frustum geometry, EtoH fusion and the Master's switching rule, against hand checks."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hvs_jax.sensing import camera, fusion, master
+from hvs_jax.sensing.detection import Detection
+
+TAN_45_2 = np.tan(np.radians(22.5))  # EinH half-width: 45 deg frustum
+
+
+def test_frustum_margin_hand_check():
+    # A point on the axis at 0.30 m depth in a [0.20, 0.40] m frustum: 0.10 m from near and far;
+    # the side planes are 0.30 tan(22.5 deg) cos(22.5 deg) = 0.30 sin(22.5 deg) = 0.1148 m away.
+    p = jnp.array([0.0, 0.0, -0.30])
+    m = camera.frustum_margin_m(p, TAN_45_2, 10.0, 0.20, 0.40)
+    assert float(m) == pytest.approx(0.10, abs=1e-6)
+    # 0.10 m to the right at 0.30 m depth: side distance (0.30 tan 22.5 - 0.10) cos 22.5 = 0.0224 m.
+    m = camera.frustum_margin_m(jnp.array([0.10, 0.0, -0.30]), TAN_45_2, 10.0, 0.20, 0.40)
+    assert float(m) == pytest.approx((0.30 * TAN_45_2 - 0.10) * np.cos(np.radians(22.5)), abs=1e-6)
+    # Behind the camera, beyond far, or outside the side: negative.
+    for q in ([0, 0, 0.3], [0, 0, -0.5], [0.2, 0, -0.3]):
+        assert float(camera.frustum_margin_m(jnp.array(q, float), TAN_45_2, 10.0, 0.2, 0.4)) < 0
+
+
+def test_bundle_dirs_hit_the_disk():
+    pattern = jnp.asarray(camera.sunflower(16))
+    cam, aim = jnp.array([1.0, 1.0, 2.0]), jnp.array([0.0, 0.2, 0.5])
+    dirs = camera.bundle_dirs(cam, aim, 0.05, pattern, 0.3)
+    np.testing.assert_allclose(np.linalg.norm(dirs, axis=1), 1.0, atol=1e-6)
+    view = (aim - cam) / jnp.linalg.norm(aim - cam)
+    # Every ray passes within the 5 cm disk around the aim point.
+    t = (aim - cam) @ view / (dirs @ view)
+    miss = jnp.linalg.norm(cam + t[:, None] * dirs - aim, axis=1)
+    assert float(miss.max()) <= 0.05 + 1e-5
+
+
+def test_small_rotation_is_a_rotation_and_nan_free():
+    R = camera.small_rotation(jnp.array([0.01, -0.02, 0.03]))
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-6)
+    g = jax.grad(lambda w: camera.small_rotation(w).sum())(jnp.zeros(3))
+    assert np.all(np.isfinite(g))
+
+
+def _dets(ranges, detected):
+    ranges = jnp.asarray(ranges, jnp.float32)
+    pos = jnp.stack([jnp.full(3, float(i)) for i in range(4)])
+    return Detection(position_m=pos, detected=jnp.asarray(detected), pixels=jnp.full(4, 100.0), range_m=ranges)
+
+
+def test_fusion_closest_two():
+    d = _dets([2.0, 1.0, 3.0, 1.5], [True, True, True, True])
+    np.testing.assert_allclose(fusion.fusion_weights(d), [0, 0.5, 0, 0.5])
+    pos, ok = fusion.fuse(d)
+    np.testing.assert_allclose(pos, np.full(3, 2.0))
+    assert bool(ok)
+
+
+def test_fusion_skips_cameras_that_do_not_see_it():
+    d = _dets([2.0, 1.0, 3.0, 1.5], [True, False, True, False])
+    np.testing.assert_allclose(fusion.fusion_weights(d), [0.5, 0, 0.5, 0])
+
+
+def test_fusion_falls_back_to_all_that_see_it():
+    d = _dets([2.0, 1.0, 3.0, 1.5], [False, False, True, False])
+    np.testing.assert_allclose(fusion.fusion_weights(d), [0, 0, 1, 0])
+
+
+def test_fusion_with_no_detection_is_a_value_not_nan():
+    d = _dets([1e3] * 4, [False] * 4)
+    pos, ok = fusion.fuse(d)
+    assert not bool(ok) and np.all(np.isfinite(pos))
+    for method in fusion.METHODS:
+        w = fusion.fusion_weights(d, method, sigma_m=jnp.ones(4))
+        assert np.all(np.isfinite(w)) and float(w.sum()) == 0.0
+
+
+def test_fusion_all_and_inverse_variance():
+    d = _dets([2.0, 1.0, 3.0, 1.5], [True, True, True, False])
+    np.testing.assert_allclose(fusion.fusion_weights(d, "all"), [1 / 3, 1 / 3, 1 / 3, 0], rtol=1e-6)
+    w = fusion.fusion_weights(d, "inverse_variance", sigma_m=jnp.array([0.01, 0.02, 0.02, 0.01]))
+    np.testing.assert_allclose(w, [4 / 6, 1 / 6, 1 / 6, 0], rtol=1e-5)
+
+
+def _run_master(etoh_margins, einh_detected, einh_margins, hysteresis=0.05, mode=master.ETOH, kinect_only=False):
+    modes = []
+    for a, b, c in zip(etoh_margins, einh_detected, einh_margins):
+        mode = master.switch(mode, a, b, c, hysteresis, kinect_only)
+        modes.append(int(mode))
+    return modes
+
+
+def test_master_no_chatter_at_the_boundary():
+    """A target held near the frustum boundary, its estimate noisy by 1 cm: never enters EinH."""
+    rng = np.random.default_rng(0)
+    margins = 0.0 + 0.01 * rng.standard_normal(500)
+    modes = _run_master(margins, [True] * 500, margins)
+    assert modes == [master.ETOH] * 500
+    # Held 5 cm inside with 1 cm noise: once it enters, it stays while the stereo sees it inside.
+    margins = 0.06 + 0.01 * rng.standard_normal(500)
+    modes = _run_master(margins, [True] * 500, np.abs(margins))
+    switches = np.count_nonzero(np.diff(modes))
+    assert switches <= 1 and modes[-1] == master.EINH
+
+
+def test_master_no_hysteresis_on_the_way_back():
+    assert _run_master([0.1], [True], [-1e-4], mode=master.EINH) == [master.ETOH]
+    assert _run_master([0.1], [False], [0.1], mode=master.EINH) == [master.ETOH]  # lost
+    assert _run_master([0.049], [True], [0.049], mode=master.ETOH) == [master.ETOH]
+    assert _run_master([0.05], [True], [0.05], mode=master.ETOH) == [master.EINH]
+
+
+def test_kinect_only_never_switches():
+    assert _run_master([0.2] * 5, [True] * 5, [0.2] * 5, kinect_only=True) == [master.ETOH] * 5
+
+
+@pytest.mark.parametrize("p_einh", [0.0, 1.0])
+def test_soft_switch_tends_to_the_hard_rule(p_einh):
+    rng = np.random.default_rng(1)
+    a, c = rng.uniform(-0.1, 0.15, 200), rng.uniform(-0.1, 0.15, 200)
+    b = rng.uniform(size=200) < 0.7
+    hard = np.array([int(master.switch(int(p_einh), x, y, z, 0.05)) for x, y, z in zip(a, b, c)])
+    errs = []
+    for t in (1e-2, 1e-3, 1e-5):
+        soft = np.asarray(master.switch_soft(p_einh, a, b.astype(float), c, 0.05, t))
+        errs.append(np.abs(soft - hard).mean())
+    assert errs[0] > errs[1] > errs[2] and errs[2] < 1e-3
