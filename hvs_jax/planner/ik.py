@@ -41,6 +41,8 @@ _MAX_STEP_RAD = 0.6  # per joint and iteration: no leaps across a singular pose
 # A non-converged solution whose weighted gradient has turned this orthogonal to the
 # residual is at a stationary point (cosine of the angle between r and the range of J).
 _STATIONARY_COS = 1e-3
+# ... or whose cost fell by less than this fraction over the last _STALL_WINDOW iterations.
+_STALL_WINDOW, _STALL_PROGRESS = 5, 1e-3
 _EPS = 1e-12
 
 
@@ -129,18 +131,23 @@ def solve_one(
 ) -> IKResult:
     """q* minimising Eq. 2 (Sec. 2.3) for one goal, warm-started at q_init (6,)."""
     lo, hi = (jnp.asarray(x) for x in wc.joint_limits)
-    q_init = jnp.clip(jnp.asarray(q_init, jnp.float32), lo, hi)
+    q_init = jnp.asarray(q_init, jnp.float32)
     q_ref = q_init if q_ref is None else jnp.asarray(q_ref, jnp.float32)
     y_goal = jnp.asarray(y_goal, jnp.float32)
     a_goal = jnp.asarray(a_goal, jnp.float32)
+    # Non-finite inputs are answered with status 2, computed on zeros so no NaN leaks out.
+    inputs = (q_init, q_ref, y_goal, a_goal, weights.w1, weights.w2, weights.c)
+    inputs_ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in inputs]))
+    q_init, q_ref, y_goal, a_goal, w1, w2, c = (jnp.where(inputs_ok, x, 0.0) for x in inputs)
+    q_init = jnp.clip(q_init, lo, hi)
 
     # a* is a direction: normalise it; a zero (degenerate) a* drops the orientation term.
     a_norm = _safe_norm(a_goal)
     a_ok = a_norm > 1e-6
     a_hat = jnp.where(a_ok, a_goal / jnp.where(a_ok, a_norm, 1.0), 0.0)
-    sw1 = jnp.sqrt(jnp.maximum(weights.w1, 0.0))
-    sw2 = jnp.where(a_ok, jnp.sqrt(jnp.maximum(weights.w2, 0.0)), 0.0)
-    sc = jnp.sqrt(jnp.maximum(weights.c, 0.0))
+    sw1 = jnp.sqrt(jnp.maximum(w1, 0.0))
+    sw2 = jnp.where(a_ok, jnp.sqrt(jnp.maximum(w2, 0.0)), 0.0)
+    sc = jnp.sqrt(jnp.maximum(c, 0.0))
     site = _tip_site(wc, tool)
 
     def evaluate(q):
@@ -151,8 +158,8 @@ def solve_one(
         J = jnp.concatenate([sw1[:, None] * jacp, sw2[:, None] * jnp.cross(jacr.T, a).T, jnp.diag(sc)])
         return r, J, (y, a)
 
-    def step(_, carry):
-        q, f, r, J, ya, lam = carry
+    def step(i, carry):
+        q, f, r, J, ya, lam, f_window = carry
         H = J.T @ J
         g = J.T @ r
         dH = jnp.diagonal(H)
@@ -168,31 +175,36 @@ def solve_one(
         q, f, r, J = pick(q_new, q), pick(f_new, f), pick(r_new, r), pick(J_new, J)
         ya = jax.tree.map(pick, ya_new, ya)
         lam = jnp.where(accept, jnp.maximum(lam * _LAM_DOWN, _LAM_MIN), jnp.minimum(lam * _LAM_UP, _LAM_MAX))
-        return q, f, r, J, ya, lam
+        f_window = jnp.where(i == window_start, f, f_window)
+        return q, f, r, J, ya, lam, f_window
 
     # Iteration 0 takes a zero step (J = 0) and accepts q_init (f = inf): the loop body holds
     # the only kinematics pass in the graph, which halves the compile time.
     zeros = jnp.zeros(3, jnp.float32)
-    carry = (q_init, jnp.float32(jnp.inf), jnp.zeros(12, jnp.float32), jnp.zeros((12, 6), jnp.float32),
-             (zeros, zeros), jnp.float32(_LAM_INIT / _LAM_DOWN))
-    q, f, r, J, (y, a), lam = jax.lax.fori_loop(0, iterations + 1, step, carry)
+    window_start = max(iterations - _STALL_WINDOW, 0)  # f is kept after this iteration
+    inf = jnp.float32(jnp.inf)
+    carry = (q_init, inf, jnp.zeros(12, jnp.float32), jnp.zeros((12, 6), jnp.float32),
+             (zeros, zeros), jnp.float32(_LAM_INIT / _LAM_DOWN), inf)
+    q, f, r, J, (y, a), lam, f_window = jax.lax.fori_loop(0, iterations + 1, step, carry)
 
     pos_err = _safe_norm(y - y_goal)
     ang_err = jnp.where(a_ok, jnp.arctan2(_safe_norm(jnp.cross(a, a_hat)), jnp.dot(a, a_hat)), 0.0)
-    pos_ok = (pos_err <= pos_tol_m) | jnp.all(weights.w1 <= 0.0)
+    pos_ok = (pos_err <= pos_tol_m) | jnp.all(sw1 <= 0.0)
     ang_ok = (ang_err <= ang_tol_rad) | jnp.all(sw2 <= 0.0)
-    converged = pos_ok & ang_ok
-    g = J.T @ r
-    cos_gr = _safe_norm(g) / (_safe_norm(r) * jnp.sqrt(jnp.sum(J * J)) + _EPS)
-    stalled = (cos_gr < _STATIONARY_COS) | (lam >= 0.5 * _LAM_MAX)
+    ok = inputs_ok & jnp.isfinite(f) & jnp.all(jnp.isfinite(q))
+    converged = pos_ok & ang_ok & ok
+    # Stalled: the last _STALL_WINDOW iterations gained (almost) nothing, the gradient is
+    # orthogonal to the residual (a stationary point), or every step was rejected.
+    progress = (f_window - f) / jnp.maximum(f_window, _EPS)
+    cos_gr = _safe_norm(J.T @ r) / (_safe_norm(r) * jnp.sqrt(jnp.sum(J * J)) + _EPS)
+    stalled = (progress < _STALL_PROGRESS) | (cos_gr < _STATIONARY_COS) | (lam >= 0.5 * _LAM_MAX) | ~ok
     status = jnp.where(converged, STATUS_CONVERGED, jnp.where(stalled, STATUS_STALLED, STATUS_NOT_CONVERGED))
-    finite = jnp.all(jnp.isfinite(q))
     return IKResult(
-        q=jnp.where(finite, q, q_init),
-        pos_err_m=jnp.where(jnp.isfinite(pos_err), pos_err, jnp.inf),
-        ang_err_rad=jnp.where(jnp.isfinite(ang_err), ang_err, jnp.pi),
-        converged=converged & finite,
-        status=jnp.where(finite, status, STATUS_STALLED).astype(jnp.int32),
+        q=jnp.where(ok, q, q_init),
+        pos_err_m=jnp.where(ok, pos_err, jnp.inf),
+        ang_err_rad=jnp.where(ok, ang_err, jnp.pi),
+        converged=converged,
+        status=status.astype(jnp.int32),
     )
 
 

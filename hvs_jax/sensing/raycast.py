@@ -29,8 +29,8 @@ import numpy as np
 
 MINVAL = mujoco.mjMINVAL  # 1e-15, mjx.ray's threshold on discriminants and directions
 GeomT = mujoco.mjtGeom
-SUPPORTED = (GeomT.mjGEOM_PLANE, GeomT.mjGEOM_SPHERE, GeomT.mjGEOM_CAPSULE,
-             GeomT.mjGEOM_ELLIPSOID, GeomT.mjGEOM_BOX)  # mjx.ray's order of types
+SUPPORTED = tuple(int(t) for t in (GeomT.mjGEOM_PLANE, GeomT.mjGEOM_SPHERE, GeomT.mjGEOM_CAPSULE,
+                                    GeomT.mjGEOM_ELLIPSOID, GeomT.mjGEOM_BOX))  # mjx.ray's order
 # Groups a camera sees by default (workcell.xml): 0 cell and arm, 1 touch tool, 4 targets,
 # 5 operator.
 DEFAULT_GROUPS = (0, 1, 4, 5)
@@ -122,7 +122,7 @@ def ray_scene(wc, groups: Iterable[int] = DEFAULT_GROUPS, exclude_geoms: Iterabl
                      m.geom_rgba[:, 3])
     keep &= alpha != 0
 
-    unsupported = [i for i in np.flatnonzero(keep) if m.geom_type[i] not in SUPPORTED]
+    unsupported = [i for i in np.flatnonzero(keep) if int(m.geom_type[i]) not in SUPPORTED]
     if unsupported:
         desc = ", ".join(
             f"{mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, i) or f'geom {i}'} "
