@@ -78,6 +78,15 @@ class Workcell:
         return np.asarray(self.config.arm.home_q_rad, dtype=np.float32)
 
     @property
+    def mocap_pos0(self) -> np.ndarray:
+        """(nmocap, 3) mocap positions of the model as written (unused targets parked)."""
+        m = self.mj_model
+        bodies = np.flatnonzero(m.body_mocapid >= 0)
+        out = np.zeros((m.nmocap, 3), np.float32)
+        out[m.body_mocapid[bodies]] = m.body_pos[bodies]
+        return out
+
+    @property
     def joint_limits(self) -> tuple[np.ndarray, np.ndarray]:
         a = self.config.arm
         return np.asarray(a.joint_min_rad, np.float32), np.asarray(a.joint_max_rad, np.float32)

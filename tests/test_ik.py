@@ -137,9 +137,9 @@ def test_reported_errors_are_the_true_ones(wc, problems, result):
 
 
 def test_unreachable_goal_is_a_status_not_an_error(wc, result):
-    """A point 3 m away: status != 0, not converged, q finite and inside the limits."""
+    """A point 3 m away: status 2 (stalled), not converged, q finite."""
     s = slice(N_REACHABLE, N_REACHABLE + N_UNREACHABLE)
-    assert (result.status[s] != ik.STATUS_CONVERGED).all(), result.status[s]
+    assert (result.status[s] == ik.STATUS_STALLED).all(), result.status[s]
     assert not result.converged[s].any()
     assert np.isfinite(result.q[s]).all()
     # The tip reaches at most 1.69 m from the shoulder (see the corner test), so it stays
@@ -198,6 +198,17 @@ def test_single_problem_is_pure_and_vmappable(wc, problems, result):
     one = jax.jit(jax.vmap(lambda q0, yg, ag: ik.solve_one(wc, q0, yg, ag, w)))
     out = one(q_init[:2], y[:2], a[:2])
     np.testing.assert_allclose(np.asarray(out.q), result.q[:2], atol=1e-5)
+
+
+def test_non_finite_goal_is_a_status(solve_fn, problems):
+    """A NaN goal comes back as status 2 with a finite q (same shapes: no recompile)."""
+    q_init, y, a, _ = problems
+    y = y.copy()
+    y[0] = np.nan
+    out = jax.tree.map(np.asarray, solve_fn(q_init, y, a, ik.default_weights()))
+    assert out.status[0] == ik.STATUS_STALLED and not out.converged[0]
+    assert np.isfinite(out.q).all()
+    assert out.converged[1:N_REACHABLE].all()  # the other problems are untouched
 
 
 def test_weights_are_a_pytree():

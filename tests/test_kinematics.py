@@ -27,7 +27,10 @@ JAC_TOL = 1e-4  # max |element| difference of 6x6 Jacobians (m/rad and rad/rad)
 FD_STEP_RAD = 1e-2
 FD_TOL = 2e-4
 N_CONFIGS = 64
-TIP_TOUCH_M = 0.208  # tip_touch along the flange z axis (workcell.xml)
+TIP_TOUCH_M = 0.30  # tip_touch along the flange z axis (workcell.xml)
+# The EinH camera is tilted about the flange x axis to look at the tool axis 0.30 m ahead of
+# it: from (0, -0.1, 0.066) towards (0, 0, 0.366), i.e. along (0, 0.1, 0.3) / |.|.
+EINH_VIEW_FLANGE = np.array([0.0, 0.1, 0.3]) / np.linalg.norm([0.0, 0.1, 0.3])
 
 
 # ------------------------------------------------------------------------ fixtures
@@ -169,15 +172,15 @@ def test_tip_and_camera_poses(wc, fns, qs):
     (f_pos, f_rot), (c_pos, c_rot), tips = (jax.tree.map(lambda x: np.asarray(x, np.float64), o)
                                             for o in fns["tools"](q))
     z = f_rot[..., :, 2]  # flange z axis in the world
-    # A MuJoCo camera looks along its -z: the EinH camera looks out of the flange.
-    assert max_err(-c_rot[..., :, 2], z) < ROT_TOL
+    # A MuJoCo camera looks along its -z: the EinH camera looks out of the flange, towards the tool axis.
+    assert max_err(-c_rot[..., :, 2], np.einsum("nij,j->ni", f_rot, EINH_VIEW_FLANGE)) < ROT_TOL
     # ... mounted 0.1 m off the tool axis (flange -y), 0.066 m out (workcell.xml).
     c_local = np.einsum("nji,nj->ni", f_rot, c_pos - f_pos)
     assert max_err(c_local, np.broadcast_to([0.0, -0.1, 0.066], c_local.shape)) < POS_TOL_M
     t_pos, t_rot = tips["touch"]
     assert max_err(t_pos, f_pos + TIP_TOUCH_M * z) < POS_TOL_M
     assert max_err(t_rot, f_rot) < ROT_TOL
-    for tool, length in (("straw", 0.224), ("gripper", 0.18)):
+    for tool, length in (("straw", 0.30), ("gripper", 0.18)):
         assert max_err(tips[tool][0], f_pos + length * z) < POS_TOL_M, tool
     # the configured tool (default config: touch) is what tip_pose gives without a tool
     assert wc.config.workcell.tool in tips

@@ -123,21 +123,24 @@
                       <site name="flange" pos="0 0 0" size="0.01" rgba="1 0 0 1"/>
                       <!-- Bracket with the EinH stereo sensor (Honegger et al. 2017) above the tool
                            axis (paper Fig. 1, lower square). 720x480 px, 45 deg wide frustum, so the
-                           vertical FOV is 2 atan(tan(22.5 deg) 480/720) = 30.8 deg. The camera looks
-                           along the flange z axis (a MuJoCo camera looks along its -z). -->
+                           vertical FOV is 2 atan(tan(22.5 deg) 480/720) = 30.8 deg. The camera is tilted
+                           18.4 deg towards the tool axis, to look at the point on it 0.30 m ahead of
+                           the camera, so that a target at the tool tip sits inside the 0.20-0.40 m
+                           frustum (a MuJoCo camera looks along its -z). -->
                       <inertial pos="0 -0.05 0.05" mass="0.6" diaginertia="0.002 0.002 0.002"/>
                       <geom name="bracket" type="box" pos="0 -0.075 0.02" size="0.05 0.03 0.02" material="black" group="0"/>
                       <geom name="stereo_body" type="box" pos="0 -0.1 0.05" size="0.07 0.02 0.015" material="black" group="0"/>
-                      <camera name="einh_stereo" pos="0 -0.1 0.066" quat="0 1 0 0" fovy="30.8" resolution="720 480"/>
+                      <camera name="einh_stereo" pos="0 -0.1 0.066" xyaxes="1 0 0 0 -0.948683 0.316228" fovy="30.8" resolution="720 480"/>
 
                       <!-- Tools, one geom group each, so that a task's rays see only its tool. -->
                       <!-- group 1: touch tip (ball touching, bulls-eye; paper Sec. 3.2-3.3). -->
-                      <geom name="touch_tip" type="capsule" fromto="0 0 0.01 0 0 0.20" size="0.008" material="white" group="1"/>
-                      <site name="tip_touch" pos="0 0 0.208" size="0.005"/>
+                      <!-- A 0.30 m pointer (assumed), long enough for the stereo to see what it touches. -->
+                      <geom name="touch_tip" type="capsule" fromto="0 0 0.01 0 0 0.292" size="0.008" material="white" group="1"/>
+                      <site name="tip_touch" pos="0 0 0.30" size="0.005"/>
                       <!-- group 2: cup and straw (Sec. 3.4). -->
                       <geom name="cup" type="capsule" fromto="0 0.04 0.03 0 0.04 0.12" size="0.035" material="white" group="2"/>
-                      <geom name="straw" type="capsule" fromto="0 0 0.02 0 0 0.22" size="0.004" material="yellow" group="2"/>
-                      <site name="tip_straw" pos="0 0 0.224" size="0.005"/>
+                      <geom name="straw" type="capsule" fromto="0 0 0.02 0 0 0.296" size="0.004" material="yellow" group="2"/>
+                      <site name="tip_straw" pos="0 0 0.30" size="0.005"/>
                       <!-- group 3: Robotiq 2F gripper and the carried green cube (Sec. 3.5, Fig. 7). -->
                       <geom name="gripper_body" type="box" pos="0 0 0.06" size="0.04 0.045 0.05" material="black" group="3"/>
                       <geom name="finger_l" type="box" pos="0 0.035 0.14" size="0.012 0.008 0.03" material="black" group="3"/>

@@ -7,7 +7,8 @@ flange z axis in the world; the tip sites carry the flange's rotation), q_ref th
 vector the plan should stay close to (the previous plan's end, by default the warm start).
 The paper minimises f with MoveIt!; here it is a fixed number of Levenberg-Marquardt
 iterations (adaptive damping, accept/reject, steps projected onto the joint limits) on the
-12 weighted residuals, with their Jacobian by forward-mode autodiff through mjx.kinematics.
+12 weighted residuals, with their Jacobian built from the joint axes and anchors that one
+mjx.kinematics pass gives (the geometric Jacobian of a hinge chain, as mj_jacSite).
 
 `solve_one` is one problem, pure and vmap-able; `solve` maps it over leading batch dims.
 Neither raises or returns NaN inside jit: failure is the `status` of the `IKResult`.
@@ -28,7 +29,10 @@ from hvs_jax.workcell import Workcell
 
 STATUS_CONVERGED = 0  # within pos_tol_m and ang_tol_rad of the goal
 STATUS_NOT_CONVERGED = 1  # still descending when the iterations ran out
-STATUS_STALLED = 2  # at a stationary point away from the goal: out of reach or a local minimum
+# No useful progress at the end: out of reach, a local minimum, a long plateau, or
+# non-finite inputs. From random far starts, about half of those flagged at 30 iterations
+# still converged given 300 (measured); from a warm start it means out of reach.
+STATUS_STALLED = 2
 
 POS_TOL_M = 1e-3  # 1 mm
 ANG_TOL_RAD = math.radians(0.5)
@@ -41,8 +45,9 @@ _MAX_STEP_RAD = 0.6  # per joint and iteration: no leaps across a singular pose
 # A non-converged solution whose weighted gradient has turned this orthogonal to the
 # residual is at a stationary point (cosine of the angle between r and the range of J).
 _STATIONARY_COS = 1e-3
-# ... or whose cost fell by less than this fraction over the last _STALL_WINDOW iterations.
-_STALL_WINDOW, _STALL_PROGRESS = 5, 1e-3
+# ... or whose task cost fell so little over the last _STALL_WINDOW iterations that, at
+# that rate, reaching the tolerances would take more than _STALL_WINDOWS such windows.
+_STALL_WINDOW, _STALL_WINDOWS = 5, 20
 _EPS = 1e-12
 
 
@@ -122,14 +127,19 @@ def solve_one(
     q_init: jax.Array,
     y_goal: jax.Array,
     a_goal: jax.Array,
-    weights: IKWeights,
+    weights: IKWeights | None = None,
     q_ref: jax.Array | None = None,
     iterations: int = DEFAULT_ITERATIONS,
     tool: str | None = None,
     pos_tol_m: float = POS_TOL_M,
     ang_tol_rad: float = ANG_TOL_RAD,
 ) -> IKResult:
-    """q* minimising Eq. 2 (Sec. 2.3) for one goal, warm-started at q_init (6,)."""
+    """q* minimising Eq. 2 (Sec. 2.3) for one goal, warm-started at q_init (6,).
+
+    y_goal (3,) m, a_goal (3,) (normalised here; zero drops the W2 term), q_ref (6,)
+    (default q_init). `iterations` and `tool` are static.
+    """
+    weights = default_weights() if weights is None else weights
     lo, hi = (jnp.asarray(x) for x in wc.joint_limits)
     q_init = jnp.asarray(q_init, jnp.float32)
     q_ref = q_init if q_ref is None else jnp.asarray(q_ref, jnp.float32)
@@ -159,7 +169,7 @@ def solve_one(
         return r, J, (y, a)
 
     def step(i, carry):
-        q, f, r, J, ya, lam, f_window = carry
+        q, f, r, J, ya, lam, task_window = carry
         H = J.T @ J
         g = J.T @ r
         dH = jnp.diagonal(H)
@@ -175,8 +185,8 @@ def solve_one(
         q, f, r, J = pick(q_new, q), pick(f_new, f), pick(r_new, r), pick(J_new, J)
         ya = jax.tree.map(pick, ya_new, ya)
         lam = jnp.where(accept, jnp.maximum(lam * _LAM_DOWN, _LAM_MIN), jnp.minimum(lam * _LAM_UP, _LAM_MAX))
-        f_window = jnp.where(i == window_start, f, f_window)
-        return q, f, r, J, ya, lam, f_window
+        task_window = jnp.where(i == window_start, jnp.sum(r[:6] ** 2), task_window)
+        return q, f, r, J, ya, lam, task_window
 
     # Iteration 0 takes a zero step (J = 0) and accepts q_init (f = inf): the loop body holds
     # the only kinematics pass in the graph, which halves the compile time.
@@ -185,7 +195,7 @@ def solve_one(
     inf = jnp.float32(jnp.inf)
     carry = (q_init, inf, jnp.zeros(12, jnp.float32), jnp.zeros((12, 6), jnp.float32),
              (zeros, zeros), jnp.float32(_LAM_INIT / _LAM_DOWN), inf)
-    q, f, r, J, (y, a), lam, f_window = jax.lax.fori_loop(0, iterations + 1, step, carry)
+    q, f, r, J, (y, a), lam, task_window = jax.lax.fori_loop(0, iterations + 1, step, carry)
 
     pos_err = _safe_norm(y - y_goal)
     ang_err = jnp.where(a_ok, jnp.arctan2(_safe_norm(jnp.cross(a, a_hat)), jnp.dot(a, a_hat)), 0.0)
@@ -193,11 +203,17 @@ def solve_one(
     ang_ok = (ang_err <= ang_tol_rad) | jnp.all(sw2 <= 0.0)
     ok = inputs_ok & jnp.isfinite(f) & jnp.all(jnp.isfinite(q))
     converged = pos_ok & ang_ok & ok
-    # Stalled: the last _STALL_WINDOW iterations gained (almost) nothing, the gradient is
-    # orthogonal to the residual (a stationary point), or every step was rejected.
-    progress = (f_window - f) / jnp.maximum(f_window, _EPS)
+    # Stalled: at the rate of the last window the tolerances are far off (a crawl towards an
+    # out-of-reach or singular optimum), the gradient is orthogonal to the residual (a
+    # stationary point), or every step was rejected.
+    task = jnp.sum(r[:6] ** 2)
+    task_tol = jnp.mean(sw1**2) * pos_tol_m**2 + jnp.mean(sw2**2) * ang_tol_rad**2 + _EPS
+    progress = jnp.clip((task_window - task) / jnp.maximum(task_window, _EPS), 0.0, 1.0 - 1e-7)
+    need, rate = jnp.log(jnp.maximum(task, task_tol) / task_tol), -jnp.log1p(-progress)
+    windows_needed = jnp.where(need > 0, need / jnp.maximum(rate, 1e-30), 0.0)
     cos_gr = _safe_norm(J.T @ r) / (_safe_norm(r) * jnp.sqrt(jnp.sum(J * J)) + _EPS)
-    stalled = (progress < _STALL_PROGRESS) | (cos_gr < _STATIONARY_COS) | (lam >= 0.5 * _LAM_MAX) | ~ok
+    stalled = ((windows_needed > _STALL_WINDOWS) | (cos_gr < _STATIONARY_COS) | (lam >= 0.5 * _LAM_MAX)
+               | ~ok)
     status = jnp.where(converged, STATUS_CONVERGED, jnp.where(stalled, STATUS_STALLED, STATUS_NOT_CONVERGED))
     return IKResult(
         q=jnp.where(ok, q, q_init),
