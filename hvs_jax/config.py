@@ -77,8 +77,8 @@ class ArmConfig:
         _vec(1.4, 1.4, 1.4, 1.4, 1.4, 1.4), "rad/s^2", "URScript movej default (not published)", 0.01, 50.0, length=6,
     )
     home_q_rad: tuple = param(
-        _vec(PI / 2, -2.0, 1.6, -1.17, -PI / 2, 0.0), "rad",
-        "assumed: tool above the table pointing at the operator (+y)", -2 * PI, 2 * PI, length=6,
+        _vec(2.002, -2.9149, 1.7769, -2.0034, -2.002, 0.0), "rad",
+        "assumed: touch tip at (0, 0, 0.7) m pointing at the operator (+y), by IK", -2 * PI, 2 * PI, length=6,
     )
 
 
@@ -120,8 +120,8 @@ class KinectConfig:
     # "Kinect v2 for Mobile Robot Navigation: Evaluation and Modeling", ICAR 2015 (Fig. 7 fit).
     depth_noise_mm: tuple = param(_vec(1.5, -0.5, 0.3), "mm, mm/m, mm/m^2", "Fankhauser et al. 2015", -10.0, 10.0, length=3)
     edge_smear_m: float = param(0.02, "m", "assumed: over-smoothing pulls silhouette pixels back (paper Sec. 3.3)", 0.0, 0.2)
-    registration_trans_m: float = param(0.012, "m", "fitted to paper Sec. 3.1 (see configs/default.toml)", 0.0, 0.2)
-    registration_rot_deg: float = param(0.8, "deg", "fitted to paper Sec. 3.1 (see configs/default.toml)", 0.0, 10.0)
+    registration_trans_m: float = param(0.012, "m", "provisional: not yet fitted to paper Sec. 3.1 (issue 3)", 0.0, 0.2)
+    registration_rot_deg: float = param(0.8, "deg", "provisional: not yet fitted to paper Sec. 3.1 (issue 3)", 0.0, 10.0)
     calibration_centre_m: tuple = param(_vec(0.0, 0.0, 0.5), "m", "assumed: registration is best at the cell centre", -3.0, 3.0, length=3)
 
 
@@ -139,8 +139,8 @@ class StereoConfig:
     latency_s: float = param(0.1, "s", "assumed", 0.0, 2.0)
     min_pixels: float = param(40.0, "px", "assumed: segmentation threshold", 0.0, 1e6)
     point_noise_m: float = param(0.002, "m", "assumed: per-point stereo matching noise", 0.0, 0.1)
-    hand_eye_trans_m: float = param(0.006, "m", "fitted to paper Sec. 3.1 EinH median (see configs/default.toml)", 0.0, 0.1)
-    hand_eye_rot_deg: float = param(1.0, "deg", "fitted to paper Sec. 3.1 EinH median", 0.0, 10.0)
+    hand_eye_trans_m: float = param(0.006, "m", "provisional: not yet fitted to paper Sec. 3.1 (issue 3)", 0.0, 0.1)
+    hand_eye_rot_deg: float = param(1.0, "deg", "provisional: not yet fitted to paper Sec. 3.1 (issue 3)", 0.0, 10.0)
     glossy_probability: float = param(0.1, "-", "assumed: paper Sec. 3.2 failures from glossy-ball depth", 0.0, 1.0)
     glossy_depth_bias_m: float = param(0.015, "m", "assumed: depth read short on a glossy surface", 0.0, 0.2)
 

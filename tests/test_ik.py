@@ -18,11 +18,11 @@ import pytest
 
 from hvs_jax.planner import ik, reach
 
-TIP_RAD = math.radians(0.5)
 JAC_TOL = 1e-4  # float32 MJX against float64 MuJoCo C, m/rad and rad/rad
-# A natural pose in the UR controller's convention: touch tip at the box centre (0, 0, 0.7),
-# tool axis +y, elbow up and behind the tool, camera above it (found with this IK).
-NATURAL_Q_UR = np.array([2.1485, -2.8264, 1.8710, -2.1862, -2.1485, 3.1416])
+# A natural pose in the UR controller's convention (found with this IK, 0.30 m touch tip):
+# tip at the box centre (0, 0, 0.7), tool axis +y, elbow up and behind the tool, EinH
+# camera above it. Only a centre to sample around: the tests hold for any tool length.
+NATURAL_Q_UR = np.array([2.0020, -2.9150, 1.7771, -2.0037, -2.0020, 3.1416])
 N_REACHABLE, N_UNREACHABLE, N_DEGENERATE = 12, 2, 2
 
 
@@ -119,7 +119,7 @@ def test_converges_on_reachable_goals(wc, result):
     """From 0.25 rad away, every reachable goal within 1 mm and 0.5 deg, status 0, in the limits."""
     s = slice(0, N_REACHABLE)
     assert result.pos_err_m[s].max() <= ik.POS_TOL_M, result.pos_err_m[s]
-    assert result.ang_err_rad[s].max() <= TIP_RAD, np.degrees(result.ang_err_rad[s])
+    assert result.ang_err_rad[s].max() <= ik.ANG_TOL_RAD, np.degrees(result.ang_err_rad[s])
     assert result.converged[s].all()
     assert (result.status[s] == ik.STATUS_CONVERGED).all()
     lo, hi = wc.joint_limits
@@ -142,7 +142,7 @@ def test_unreachable_goal_is_a_status_not_an_error(wc, result):
     assert (result.status[s] == ik.STATUS_STALLED).all(), result.status[s]
     assert not result.converged[s].any()
     assert np.isfinite(result.q[s]).all()
-    # The tip reaches at most 1.69 m from the shoulder (see the corner test), so it stays
+    # The tip reaches at most 1.78 m from the shoulder (see the corner test), so it stays
     # over a metre short of a point 3 m away.
     assert (result.pos_err_m[s] > 1.0).all(), result.pos_err_m[s]
 
@@ -224,16 +224,21 @@ def test_weights_are_a_pytree():
 # UR10 numbers (DESIGN.md DH and URDF offsets) for the closed-form reachability condition.
 D4 = 0.163941  # joints 2-4 axes' offset from the base axis, along those axes
 D5 = 0.1157  # wrist_2 -> wrist_3 along the wrist_2 axis
-TOOL_M = 0.0922 + 0.208  # wrist_3 axis point -> touch tip along the tool axis (d6 + tip)
+D6 = 0.0922  # wrist_3 axis point -> flange along the tool axis
 WRIST1_TO_2 = 0.1149
 SHOULDER_H, SHOULDER_Z = 0.220941, 1.6 - 0.1273  # shoulder_lift anchor: along h, height
 A2, A3 = 0.612, 0.5723
 
 
-def analytic_reachable(points, approach):
+def tool_m(wc):
+    """wrist_3 axis point -> tool tip along the tool axis: d6 plus the tip site's offset (assumed tool)."""
+    return D6 + float(wc.mj_model.site_pos[wc.ids.tip_site][2])
+
+
+def analytic_reachable(points, approach, tool_len):
     """Closed-form: can the touch tip be at each point with the tool axis along `approach`?
 
-    With z6 the tool axis, the wrist_3 point is p3 = tip - TOOL_M z6. The axes of joints 2-4
+    With z6 the tool axis, the wrist_3 point is p3 = tip - tool_len z6. The axes of joints 2-4
     share a horizontal direction h (set by shoulder_pan), and every point from the shoulder
     to the wrist_2 anchor sits D4 along h from the base axis; the wrist_2 axis z5 is normal
     to h (wrist_1 turns about h) and to z6 (wrist_2 turns z6 about z5). So h . p3 = D4 (two
@@ -246,7 +251,7 @@ def analytic_reachable(points, approach):
     z6 = np.asarray(approach, float) / np.linalg.norm(approach)
     reachable, margin = [], []
     for tip in np.asarray(points, float):
-        p3 = tip - TOOL_M * z6
+        p3 = tip - tool_len * z6
         r_xy = math.hypot(p3[0], p3[1])
         best = r_xy - D4
         if r_xy >= D4:
@@ -266,28 +271,39 @@ def analytic_reachable(points, approach):
     return np.array(reachable), np.array(margin)
 
 
-def test_reachability_matches_closed_form(reach_default):
-    """The IK's reachable mask is the closed-form one, but for points within 2 mm of its edge."""
+def test_reachability_matches_closed_form(wc, reach_default):
+    """The IK's reachable mask is the closed-form one, up to the tolerances' band at its edge.
+
+    The IK accepts 1 mm and 0.5 deg, and 0.5 deg of tool axis moves the wrist point by up to
+    (tool_len + D5) * 0.5 deg (4.4 mm with the 0.30 m tip): points that close to the edge of
+    the exact set may go either way (measured: 4 of 294 just outside it count as reachable,
+    at -0.1 and -3.2 mm, the arm stretched straight).
+    """
     out = reach_default
-    expect, margin = analytic_reachable(out["points"], out["approach"])
-    differ = out["reachable"] != expect
-    assert not (differ & (np.abs(margin) > 2e-3)).any(), out["points"][differ]
+    tool_len = tool_m(wc)
+    expect, margin = analytic_reachable(out["points"], out["approach"], tool_len)
+    band = ik.POS_TOL_M + (tool_len + D5) * ik.ANG_TOL_RAD + 1e-3
+    missed = expect & ~out["reachable"] & (margin > band)
+    extra = ~expect & out["reachable"] & (margin < -band)
+    assert not missed.any(), out["points"][missed]
+    assert not extra.any(), out["points"][extra]
     assert (out["reachable"] <= out["reachable_position"]).all()  # the axis only constrains
 
 
 def test_reachable_fractions(reach_default):
-    """The fractions of the (7, 7, 6) grid, measured with 8-64 restarts and 60-150 iterations.
+    """The fractions of the (7, 7, 6) grid, measured with 8-32 restarts and 60-100 iterations.
 
-    Measured (every setting alike): 162/294 = 0.551 with the tool axis along +y, 250/294 =
-    0.850 for the position alone; the closed form above gives the same 162 points. The axis
-    along +y loses the -y half at low z (the wrist would have to reach 0.3 m further back)
-    and the column x = 0, y = 0.3 (the wrist_3 point would sit on the base axis, inside the
-    D4 cylinder no UR wrist can enter); the position loses the bottom corners and edges.
+    Measured with the 0.30 m touch tip: 159-160/294 = 0.54 with the tool axis along +y (the
+    closed form: 156, the rest within the tolerance band), 278/294 = 0.946 for the position
+    alone (with the old 0.208 m tip: 162 and 250). The axis along +y loses the -y half at
+    low z (the wrist would have to be 0.39 m further back) and the column x = 0, y = 0.3 to
+    0.5 (the wrist_3 point would lie within D4 of the base axis, where no UR wrist can be);
+    the position alone loses only the bottom corners, out of reach.
     """
     out = reach_default
     assert out["points"].shape == (7 * 7 * 6, 3)
-    assert 0.50 <= out["fraction"] <= 0.60, out["fraction"]
-    assert 0.80 <= out["fraction_position"] <= 0.90, out["fraction_position"]
+    assert 0.48 <= out["fraction"] <= 0.60, out["fraction"]
+    assert 0.88 <= out["fraction_position"] <= 0.98, out["fraction_position"]
     assert out["seconds"] < 60.0, out["seconds"]
 
 
@@ -296,8 +312,8 @@ def test_centre_reachable_far_bottom_corner_not(wc, reach_default):
 
     The corner is sqrt(0.9^2 + 0.9^2 + 1.27^2) = 1.80 m from the shoulder (0, 0, 1.47). The
     tip is the shoulder plus a vector normal to h of length <= A2 + A3, plus D4 h + D5 z5
-    (orthogonal, so hypot(D4, D5) long), plus TOOL_M z6: at most 1.18 + 0.20 + 0.30 = 1.69 m
-    from it (the grid's farthest reachable point is 1.44 m). Unreachable even for the position.
+    (orthogonal, so hypot(D4, D5) long), plus tool_len z6: at most 1.18 + 0.20 + 0.39 = 1.78 m
+    from it with the 0.30 m tip (the grid's farthest position-reachable point is 1.59 m).
     """
     out = reach.reachability(wc, points_per_axis=(3, 3, 3), restarts=8)
     pts = out["points"]
@@ -306,5 +322,7 @@ def test_centre_reachable_far_bottom_corner_not(wc, reach_default):
     assert out["reachable"][centre].all() and out["reachable_position"][centre].all()
     assert not out["reachable"][corner].any() and not out["reachable_position"][corner].any()
     far = np.linalg.norm(reach_default["points"] - (0.0, 0.0, SHOULDER_Z), axis=1)
-    bound = A2 + A3 + math.hypot(D4, D5) + TOOL_M
+    bound = A2 + A3 + math.hypot(D4, D5) + tool_m(wc)
     assert not reach_default["reachable_position"][far > bound].any()
+    # The bound alone puts the corner out of reach (a tool over 0.32 m long would not).
+    assert np.linalg.norm(np.subtract((0.9, 0.9, 0.2), (0.0, 0.0, SHOULDER_Z))) > bound

@@ -55,7 +55,7 @@ class RayScene:
     capsule_radius_m: np.ndarray  # (Nc,)
     capsule_half_length_m: np.ndarray  # (Nc,) half length of the cylinder part, along local z
     ellipsoid_ids: np.ndarray  # (Ne,)
-    ellipsoid_inv_sq: np.ndarray  # (Ne, 3) 1 / semi-axes^2, 1/m^2
+    ellipsoid_inv_size: np.ndarray  # (Ne, 3) 1 / semi-axes, 1/m
     box_ids: np.ndarray  # (Nb,)
     box_half_m: np.ndarray  # (Nb, 3) half extents
 
@@ -143,118 +143,189 @@ def ray_scene(wc, groups: Iterable[int] = DEFAULT_GROUPS, exclude_geoms: Iterabl
         plane_ids=P, plane_half_m=f32(size[P, :2]).reshape(-1, 2),
         sphere_ids=S, sphere_radius_m=f32(size[S, 0]),
         capsule_ids=C, capsule_radius_m=f32(size[C, 0]), capsule_half_length_m=f32(size[C, 1]),
-        ellipsoid_ids=E, ellipsoid_inv_sq=f32(1.0 / np.square(size[E, :3])).reshape(-1, 3),
+        ellipsoid_ids=E, ellipsoid_inv_size=f32(1.0 / size[E, :3]).reshape(-1, 3),
         box_ids=B, box_half_m=f32(size[B, :3]).reshape(-1, 3),
     )
 
 
 # ----------------------------------------------------------------------------- the core
-# Shapes: R rays, G geoms of one type. d*: (R, 1) world direction components; v*: (R, G)
-# directions in the geom frames; p*: (G,) the origin in the geom frames. Intermediate roots
-# are kept finite (a safe sqrt, a safe reciprocal) and turned into inf only by `where`, so
-# neither values nor gradients pick up NaN.
+# Shapes: R rays, G geoms of one type, laid out (G, R) so that the rays are the minor axis
+# that the CPU vectorises over. d: three (1, R) world direction components; v: three (G, R)
+# directions in the geom frames; p: three (G, 1) coordinates of the origin in the geom frames.
+#
+# Every test returns the hit parameter as ONE division num / den (den > 0) at its very end,
+# and decides everything before it (which root, which face, inside or out) by signs and
+# cross-multiplied comparisons. XLA:CPU never fuses a division or sqrt into two different
+# consumers; with one division per test at the root, each test stays one fused loop and
+# its result is materialised once, instead of being split at every division (measured 2x).
+# Misses are the finite BIG (not inf), so neither values nor gradients pick up NaN.
 
 
-def _recip(x):
-    """1 / x, with mjx's safe_div convention for x == 0 (divide by mjMINVAL instead)."""
-    return 1.0 / (x + MINVAL * (x == 0))
+def _big(dtype):
+    return jnp.asarray(jnp.finfo(dtype).max, dtype)
 
 
-def _roots(a_inv, b, c, a):
-    """Roots x0 <= x1 of a x^2 + 2 b x + c = 0 (a >= 0) and whether each is a hit (real, >= 0)."""
-    det = b * b - a * c
+def _hit(valid, num, den):
+    """num / den where valid (den > 0 there), else BIG."""
+    return jnp.where(valid, num, _big(num.dtype)) / jnp.where(valid, den, 1.0)
+
+
+def _safe_den(a):
+    """mjx's safe_div denominator: a, or mjMINVAL where a == 0."""
+    return a + MINVAL * (a == 0)
+
+
+def _root(b, c, det, far):
+    """Numerator (x = num / a) and validity of a root of a x^2 + 2 b x + c = 0, a >= 0.
+
+    `det` = b^2 - a c, passed in because each caller has a better-conditioned form of it.
+    The far root x1 where `far`, else the near root x0; valid: real (det >= mjMINVAL, as mjx)
+    and x >= 0, decided by signs (a > 0: x0 >= 0 iff b <= 0 and c >= 0; x1 >= 0 iff b <= 0
+    or c <= 0), so the sqrt is needed only for the value.
+    """
     real = det >= MINVAL
     sq = jnp.sqrt(jnp.where(real, det, 1.0))
-    x0, x1 = (-b - sq) * a_inv, (-b + sq) * a_inv
-    return x0, x1, real & (x0 >= 0), real & (x1 >= 0)
+    num = jnp.where(far, sq, -sq) - b
+    nonneg = jnp.where(far, (b <= 0) | (c <= 0), (b <= 0) & (c >= 0))
+    return num, real & nonneg
 
 
-def _first(x0, x1, ok0, ok1):
-    """The first root that is a hit, else inf (mjx's choice for spheres and ellipsoids)."""
-    return jnp.where(ok0, x0, jnp.where(ok1, x1, jnp.inf))
+def _first_root(b, c, det):
+    """mjx's choice for spheres and ellipsoids: x0 if x0 >= 0, else x1 (origin inside)."""
+    return _root(b, c, det, far=~((b <= 0) & (c >= 0)))
 
 
-def _local(R_world_geom, p_world, d):
-    """(p (3, G), v (3, R, G)): the origin and the ray directions in each geom frame."""
-    p = jnp.einsum("gij,gi->jg", R_world_geom, p_world)
-    v = [d[0] * R_world_geom[:, 0, j] + d[1] * R_world_geom[:, 1, j] + d[2] * R_world_geom[:, 2, j]
+def _cross_sq(v, p):
+    """|v x p|^2 for three (G, R) direction and three (G, 1) origin components."""
+    return (jnp.square(v[1] * p[2] - v[2] * p[1]) + jnp.square(v[2] * p[0] - v[0] * p[2])
+            + jnp.square(v[0] * p[1] - v[1] * p[0]))
+
+
+def _frame(scene_ids, xpos, xmat, origin, d):
+    """(p, v): the origin (3 x (G, 1)) and the directions (3 x (G, R)) in each geom frame."""
+    M = xmat[scene_ids]  # (G, 3, 3), columns = geom axes in the world
+    w = origin - xpos[scene_ids]  # (G, 3)
+    p = [(M[:, 0, j] * w[:, 0] + M[:, 1, j] * w[:, 1] + M[:, 2, j] * w[:, 2])[:, None]
+         for j in range(3)]
+    v = [M[:, 0, j, None] * d[0] + M[:, 1, j, None] * d[1] + M[:, 2, j, None] * d[2]
          for j in range(3)]
     return p, v
 
 
+def _col(x, dtype, k=None):
+    """A static per-geom constant as a (G, 1) column."""
+    x = np.asarray(x)
+    return jnp.asarray(x if k is None else x[:, k], dtype)[:, None]
+
+
 def _planes(scene, xpos, xmat, origin, d, dd):
-    ids = scene.plane_ids
-    M = xmat[ids]
-    p, (vx, vy, vz) = _local(M, origin - xpos[ids], d)
-    half = jnp.asarray(scene.plane_half_m, d[0].dtype)
-    x = -p[2] * _recip(vz)
-    ok = (vz <= -MINVAL) & (x >= 0)
-    for k, vk in ((0, vx), (1, vy)):
-        ok &= (half[:, k] <= 0) | (jnp.abs(p[k] + x * vk) <= half[:, k])
-    return jnp.where(ok, x, jnp.inf)
+    # Front side only (local vz < 0), origin above it (pz >= 0, i.e. x = -pz / vz >= 0), and
+    # inside the rectangle: |p_k + x v_k| <= half_k  <=>  |p_k vz - pz v_k| <= half_k |vz|.
+    p, v = _frame(scene.plane_ids, xpos, xmat, origin, d)
+    valid = (v[2] <= -MINVAL) & (p[2] >= 0)
+    for k in range(2):
+        half = _col(scene.plane_half_m, dd.dtype, k)
+        valid &= (half <= 0) | (jnp.abs(p[k] * v[2] - p[2] * v[k]) <= -half * v[2])
+    return _hit(valid, jnp.broadcast_to(p[2], v[2].shape), -v[2])
 
 
 def _spheres(scene, xpos, xmat, origin, d, dd):
-    # Rotation invariant: tested in the world frame, no transform at all.
-    ids = scene.sphere_ids
-    w = origin - xpos[ids]  # (G, 3)
-    r = jnp.asarray(scene.sphere_radius_m, dd.dtype)
-    b = d[0] * w[:, 0] + d[1] * w[:, 1] + d[2] * w[:, 2]
-    c = jnp.sum(w * w, axis=-1) - r * r
-    return _first(*_roots(_recip(dd), b, c, dd))
-
-
-def _capsules(scene, xpos, xmat, origin, d, dd):
-    ids = scene.capsule_ids
-    M = xmat[ids]
-    p, (vx, vy, vz) = _local(M, origin - xpos[ids], d)
-    r = jnp.asarray(scene.capsule_radius_m, dd.dtype)
-    h = jnp.asarray(scene.capsule_half_length_m, dd.dtype)
-    # Round side of the cylinder; mjx keeps its first root only if it lies between the caps.
-    a = vx * vx + vy * vy
-    b = vx * p[0] + vy * p[1]
-    c = p[0] * p[0] + p[1] * p[1] - r * r
-    x0, x1, ok0, ok1 = _roots(_recip(a), b, c, a)
-    xs = jnp.where(ok0, x0, x1)
-    x = jnp.where((ok0 | ok1) & (jnp.abs(p[2] + xs * vz) <= h), xs, jnp.inf)
-    # Hemispherical caps at z = +-h: both roots, each only on its own half.
-    b_full = b + vz * p[2]
-    pp = c + p[2] * p[2] + h * h  # |p|^2 - r^2 + h^2
-    dd_inv = _recip(dd)
-    for sign in (1.0, -1.0):
-        s0, s1, k0, k1 = _roots(dd_inv, b_full - sign * h * vz, pp - 2.0 * sign * h * p[2], dd)
-        for s, k in ((s0, k0), (s1, k1)):
-            on_half = sign * (p[2] + s * vz) >= h
-            x = jnp.where(k & on_half & (s < x), s, x)
-    return x
+    # Rotation invariant: tested in the world frame, no transform at all. The discriminant
+    # b^2 - a c = a r^2 - |d x w|^2 has none of the cancellation of the textbook form (a far
+    # camera and a grazing ray lose ~1e-4 m in float32 with it).
+    w = origin - xpos[scene.sphere_ids]  # (G, 3)
+    wc = [w[:, k, None] for k in range(3)]
+    r = _col(scene.sphere_radius_m, dd.dtype)
+    b = wc[0] * d[0] + wc[1] * d[1] + wc[2] * d[2]
+    c = jnp.sum(w * w, axis=-1)[:, None] - r * r
+    num, valid = _first_root(b, c, dd * r * r - _cross_sq(d, wc))
+    return _hit(valid, num, jnp.broadcast_to(_safe_den(dd), num.shape))
 
 
 def _ellipsoids(scene, xpos, xmat, origin, d, dd):
-    ids = scene.ellipsoid_ids
-    M = xmat[ids]
-    p, v = _local(M, origin - xpos[ids], d)
-    s = jnp.asarray(scene.ellipsoid_inv_sq, dd.dtype)
-    a = sum(s[:, k] * v[k] * v[k] for k in range(3))
-    b = sum(s[:, k] * v[k] * p[k] for k in range(3))
-    c = sum(s[:, k] * p[k] * p[k] for k in range(3)) - 1.0
-    return _first(*_roots(_recip(a), b, c, a))
+    # In coordinates scaled by the semi-axes the ellipsoid is the unit sphere (as mjx, whose
+    # weights 1 / size^2 are these scales squared); discriminant as for spheres.
+    p, v = _frame(scene.ellipsoid_ids, xpos, xmat, origin, d)
+    s = [_col(scene.ellipsoid_inv_size, dd.dtype, k) for k in range(3)]
+    p = [s[k] * p[k] for k in range(3)]
+    v = [s[k] * v[k] for k in range(3)]
+    a = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
+    b = p[0] * v[0] + p[1] * v[1] + p[2] * v[2]
+    c = p[0] * p[0] + p[1] * p[1] + p[2] * p[2] - 1.0
+    num, valid = _first_root(b, c, a - _cross_sq(v, p))
+    return _hit(valid, num, _safe_den(a))
+
+
+def _u_sqrt_ge(u, det, q):
+    """u * sqrt(det) >= q, without the sqrt (det >= 0)."""
+    cross = u * u * det
+    return jnp.where(u >= 0, (q <= 0) | (cross >= q * q), (q <= 0) & (cross <= q * q))
+
+
+def _capsules(scene, xpos, xmat, origin, d, dd):
+    # mjx tests the round side (between the caps) and each hemispherical cap and keeps the
+    # nearest t >= 0: the first crossing of the capsule's surface. A convex surface is
+    # crossed once from outside (the near root of one of the three quadrics) and once from
+    # inside (a far root; inside = within r of the axis segment), so exactly one quadric's
+    # root is the answer: each is vetted by signs alone, and only the chosen one is solved.
+    p, v = _frame(scene.capsule_ids, xpos, xmat, origin, d)
+    r = _col(scene.capsule_radius_m, dd.dtype)
+    h = _col(scene.capsule_half_length_m, dd.dtype)
+    rho2 = p[0] * p[0] + p[1] * p[1]
+    inside = rho2 + jnp.square(p[2] - jnp.clip(p[2], -h, h)) <= r * r  # (G, 1)
+    sigma = jnp.where(inside, 1.0, -1.0)  # root = (sigma sqrt(det) - b) / a
+
+    def quadric(b, c, det):
+        nonneg = jnp.where(inside, (b <= 0) | (c <= 0), (b <= 0) & (c >= 0))
+        return det, (det >= MINVAL) & nonneg
+
+    # Round side, x = num / a: between the caps, |pz a + num vz| <= h a.
+    a = v[0] * v[0] + v[1] * v[1]
+    b = p[0] * v[0] + p[1] * v[1]
+    det, ok = quadric(b, rho2 - r * r, a * r * r - jnp.square(p[0] * v[1] - p[1] * v[0]))
+    q0, u = p[2] * a - b * v[2], sigma * v[2]
+    ok &= _u_sqrt_ge(u, det, -h * a - q0) & _u_sqrt_ge(-u, det, q0 - h * a)
+    # Caps at z = +-h, x = num / dd: on its own half, sign (pz dd + num vz) >= h dd.
+    bz = b + p[2] * v[2]
+    pp = rho2 + p[2] * p[2] + h * h - r * r
+    caps = []
+    for sign in (1.0, -1.0):
+        b_q = bz - sign * h * v[2]
+        p_q = (p[0], p[1], p[2] - sign * h)  # the origin from the cap's centre
+        det_q, ok_q = quadric(b_q, pp - 2.0 * sign * h * p[2], dd * r * r - _cross_sq(v, p_q))
+        ok_q &= _u_sqrt_ge(sign * u, det_q, h * dd - sign * (p[2] * dd - b_q * v[2]))
+        caps.append((ok_q, b_q, det_q))
+    (ok_t, b_t, det_t), (ok_b, b_b, det_b) = caps
+    # mjx's precedence at (rounding-level) ties: side, then top, then bottom.
+    b = jnp.where(ok, b, jnp.where(ok_t, b_t, b_b))
+    det = jnp.where(ok, det, jnp.where(ok_t, det_t, det_b))
+    den = jnp.where(ok, _safe_den(a), _safe_den(dd))
+    ok = ok | ok_t | ok_b
+    num = sigma * jnp.sqrt(jnp.where(ok, det, 1.0)) - b
+    return _hit(ok, num, den)
 
 
 def _boxes(scene, xpos, xmat, origin, d, dd):
-    # Slab test: the nearest face hit with t >= 0, as mjx's six face tests give.
-    ids = scene.box_ids
-    M = xmat[ids]
-    p, v = _local(M, origin - xpos[ids], d)
-    half = jnp.asarray(scene.box_half_m, dd.dtype)
-    near, far = None, None
+    # Slab test, the nearest t >= 0 on a face as mjx's six face tests give. Per axis the
+    # entry and exit parameters are e / |v| and x / |v| (|v| -> mjMINVAL when v == 0, as
+    # mjx's safe_div); the largest entry and the smallest exit are found by comparing
+    # fractions cross-multiplied, so only the chosen one is divided.
+    p, v = _frame(scene.box_ids, xpos, xmat, origin, d)
     for k in range(3):
-        inv = _recip(v[k])
-        t_lo, t_hi = (-half[:, k] - p[k]) * inv, (half[:, k] - p[k]) * inv
-        lo, hi = jnp.minimum(t_lo, t_hi), jnp.maximum(t_lo, t_hi)
-        near = lo if near is None else jnp.maximum(near, lo)
-        far = hi if far is None else jnp.minimum(far, hi)
-    hit = (near <= far) & (far >= 0)
-    return jnp.where(hit, jnp.where(near >= 0, near, far), jnp.inf)
+        half = _col(scene.box_half_m, dd.dtype, k)
+        sp = jnp.where(v[k] < 0, -p[k], p[k])
+        den = _safe_den(jnp.abs(v[k]))
+        e, x = -half - sp, half - sp
+        if k == 0:
+            (ne, de), (nf, df) = (e, den), (x, den)
+            continue
+        later = e * de > ne * den
+        ne, de = jnp.where(later, e, ne), jnp.where(later, den, de)
+        sooner = x * df < nf * den
+        nf, df = jnp.where(sooner, x, nf), jnp.where(sooner, den, df)
+    valid = (ne * df <= nf * de) & (nf >= 0)
+    enter = ne >= 0
+    return _hit(valid, jnp.where(enter, ne, nf), jnp.where(enter, de, df))
 
 
 _TESTS = (("plane_ids", _planes), ("sphere_ids", _spheres), ("capsule_ids", _capsules),
@@ -263,22 +334,23 @@ _TESTS = (("plane_ids", _planes), ("sphere_ids", _spheres), ("capsule_ids", _cap
 
 def _cast_one(scene: RayScene, geom_xpos, geom_xmat, origin, dirs):
     """Unbatched core: origin (3,), dirs (R, 3) -> (dist (R,), geom_id (R,))."""
-    R = dirs.shape[0]
-    if scene.size == 0:
-        return jnp.full((R,), -1.0, dirs.dtype), jnp.full((R,), -1, jnp.int32)
-    d = [dirs[:, k:k + 1] for k in range(3)]  # (R, 1) each
+    R, dtype = dirs.shape[0], dirs.dtype
+    d = [dirs[None, :, k] for k in range(3)]  # (1, R) each
     dd = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
-    parts = [fn(scene, geom_xpos, geom_xmat, origin, d, dd)
-             for field, fn in _TESTS if getattr(scene, field).size]
-    x = jnp.concatenate([jnp.broadcast_to(t, (R, t.shape[-1])) for t in parts], axis=-1)
+    best = jnp.full((R,), _big(dtype), dtype)
+    geom = jnp.full((R,), -1, jnp.int32)
+    for field, fn in _TESTS:
+        ids = getattr(scene, field)
+        if not ids.size:
+            continue
+        t = fn(scene, geom_xpos, geom_xmat, origin, d, dd)  # (G, R)
+        for row, gid in enumerate(ids):  # mjx's order; strict < keeps the first of a tie
+            closer = t[row] < best
+            best = jnp.where(closer, t[row], best)
+            geom = jnp.where(closer, jnp.int32(gid), geom)
     # A zero-length direction hits nothing (mjx.ray would report a far box face).
-    x = jnp.where(dd > MINVAL, x, jnp.inf)
-    k = jnp.argmin(x, axis=-1)
-    best = jnp.take_along_axis(x, k[:, None], axis=-1)[:, 0]
-    hit = jnp.isfinite(best)
-    dist = jnp.where(hit, best, -1.0)
-    geom = jnp.where(hit, jnp.asarray(scene.ids)[k], -1)
-    return dist, geom
+    hit = (best < _big(dtype)) & (dd[0] > MINVAL)
+    return jnp.where(hit, best, -1.0), jnp.where(hit, geom, -1)
 
 
 def _prepare(scene, geom_xpos, geom_xmat, origin, dirs):

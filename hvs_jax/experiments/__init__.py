@@ -1,0 +1,1 @@
+"""The paper's experiments (Sec. 3), as batched pure functions over rollouts."""
