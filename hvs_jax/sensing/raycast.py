@@ -275,14 +275,15 @@ def _capsules(scene, xpos, xmat, origin, d, dd):
     inside = rho2 + jnp.square(p[2] - jnp.clip(p[2], -h, h)) <= r * r  # (G, 1)
     sigma = jnp.where(inside, 1.0, -1.0)  # root = (sigma sqrt(det) - b) / a
 
-    def quadric(b, c, det):
+    def quadric(b, c, det):  # det = b^2 - a c in a well-conditioned form
         nonneg = jnp.where(inside, (b <= 0) | (c <= 0), (b <= 0) & (c >= 0))
         return det, (det >= MINVAL) & nonneg
 
     # Round side, x = num / a: between the caps, |pz a + num vz| <= h a.
     a = v[0] * v[0] + v[1] * v[1]
     b = p[0] * v[0] + p[1] * v[1]
-    det, ok = quadric(b, rho2 - r * r, a * r * r - jnp.square(p[0] * v[1] - p[1] * v[0]))
+    cross = [v[1] * p[2] - v[2] * p[1], v[2] * p[0] - v[0] * p[2], v[0] * p[1] - v[1] * p[0]]
+    det, ok = quadric(b, rho2 - r * r, a * r * r - cross[2] * cross[2])
     q0, u = p[2] * a - b * v[2], sigma * v[2]
     ok &= _u_sqrt_ge(u, det, -h * a - q0) & _u_sqrt_ge(-u, det, q0 - h * a)
     # Caps at z = +-h, x = num / dd: on its own half, sign (pz dd + num vz) >= h dd.
@@ -291,8 +292,10 @@ def _capsules(scene, xpos, xmat, origin, d, dd):
     caps = []
     for sign in (1.0, -1.0):
         b_q = bz - sign * h * v[2]
-        p_q = (p[0], p[1], p[2] - sign * h)  # the origin from the cap's centre
-        det_q, ok_q = quadric(b_q, pp - 2.0 * sign * h * p[2], dd * r * r - _cross_sq(v, p_q))
+        # |v x (p - sign h z)|^2, the origin seen from the cap's centre
+        cross_q = (jnp.square(cross[0] - sign * h * v[1]) + jnp.square(cross[1] + sign * h * v[0])
+                   + cross[2] * cross[2])
+        det_q, ok_q = quadric(b_q, pp - 2.0 * sign * h * p[2], dd * r * r - cross_q)
         ok_q &= _u_sqrt_ge(sign * u, det_q, h * dd - sign * (p[2] * dd - b_q * v[2]))
         caps.append((ok_q, b_q, det_q))
     (ok_t, b_t, det_t), (ok_b, b_b, det_b) = caps
