@@ -77,8 +77,8 @@ class ArmConfig:
         _vec(1.4, 1.4, 1.4, 1.4, 1.4, 1.4), "rad/s^2", "URScript movej default (not published)", 0.01, 50.0, length=6,
     )
     home_q_rad: tuple = param(
-        _vec(2.002, -2.9149, 1.7769, -2.0034, -2.002, 0.0), "rad",
-        "assumed: touch tip at (0, 0, 0.7) m pointing at the operator (+y), by IK", -2 * PI, 2 * PI, length=6,
+        _vec(2.002, -2.915, 1.7771, -2.0037, -2.002, 3.1416), "rad",
+        "assumed: touch tip at (0, 0, 0.7) m pointing at the operator (+y), stereo above the tool, by IK", -2 * PI, 2 * PI, length=6,
     )
 
 

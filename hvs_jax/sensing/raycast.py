@@ -3,7 +3,8 @@
 `mjx.ray` maps every ray into every geom's frame and runs each primitive test as a vmapped
 scalar function; a camera casts R rays from one centre, so here the origin goes into each
 geom frame once and the directions once per (ray, geom), and each primitive type is tested
-as one (R, G_type) array expression. Semantics are mjx.ray's (mujoco-mjx 3.17,
+as one (G_type, R) array expression (~8x faster than mjx.ray on the default workcell's 34
+camera-visible geoms; `python -m hvs_jax.sensing.raycast_bench`). Semantics are mjx.ray's (mujoco-mjx 3.17,
 `mjx/_src/ray.py`): `dist` is the ray parameter t of the nearest hit, origin + t * dir (the
 distance in m when `dir` is a unit vector), t >= 0; a ray starting inside a sphere, capsule,
 ellipsoid or box reports where it leaves it; a plane is seen from its front side only and
@@ -12,9 +13,17 @@ go to the first geom in mjx's order (type PLANE, SPHERE, CAPSULE, ELLIPSOID, BOX
 
 Which geoms take part is fixed on the host by `ray_scene` (geom groups, excluded geoms and
 bodies, transparency), as mjx.ray's `geomgroup`/`flg_static`/`bodyexclude` are static too.
-Differences from mjx.ray: a zero-length direction misses (mjx.ray reports a far box hit),
-transparency is read from the host model (mjx.ray reads the traced rgba), and cylinders,
-meshes and height fields are refused rather than skipped or triangle-tested.
+
+Differences from mjx.ray:
+- numerics: quadric discriminants are computed as a r^2 - |v x p|^2 rather than b^2 - a c,
+  which cancels catastrophically in float32 for a camera metres away from a small or thin
+  geom. Against MuJoCo C's float64 `mj_ray` this caster agrees to ~2e-6 m, where mjx.ray
+  is off by up to ~4e-4 m on grazing hits (thin ellipsoids) and can miss a grazed ball;
+- a zero-length direction misses (mjx.ray reports a far box hit), and so does any ray
+  with a NaN in its inputs;
+- transparency is read from the host model (mjx.ray reads the traced rgba);
+- cylinders, meshes, height fields and SDFs are refused rather than skipped (cylinders,
+  height fields) or triangle-tested (meshes).
 """
 
 from __future__ import annotations
@@ -81,6 +90,8 @@ def group_mask(groups: Iterable[int]) -> tuple:
 
 
 def _resolve(m: mujoco.MjModel, kind, items, what: str) -> set:
+    if isinstance(items, (str, int, np.integer)):
+        items = (items,)
     out = set()
     for it in items:
         if isinstance(it, str):
@@ -155,9 +166,10 @@ def ray_scene(wc, groups: Iterable[int] = DEFAULT_GROUPS, exclude_geoms: Iterabl
 #
 # Every test returns the hit parameter as ONE division num / den (den > 0) at its very end,
 # and decides everything before it (which root, which face, inside or out) by signs and
-# cross-multiplied comparisons. XLA:CPU never fuses a division or sqrt into two different
-# consumers; with one division per test at the root, each test stays one fused loop and
-# its result is materialised once, instead of being split at every division (measured 2x).
+# cross-multiplied comparisons, so that each sqrt and division has a single user. XLA:CPU
+# does not fuse a division or sqrt that has several users, and splits the loop there
+# instead; written this way each primitive type is one fused, vectorised loop whose (G, R)
+# result is materialised once (measured ~4x faster than the textbook form on the workcell).
 # Misses are the finite BIG (not inf), so neither values nor gradients pick up NaN.
 
 
