@@ -4,12 +4,14 @@
 scalar function; a camera casts R rays from one centre, so here the origin goes into each
 geom frame once and the directions once per (ray, geom), and each primitive type is tested
 as one (G_type, R) array expression (~8x faster than mjx.ray on the default workcell's 34
-camera-visible geoms; `python -m hvs_jax.sensing.raycast_bench`). Semantics are mjx.ray's (mujoco-mjx 3.17,
-`mjx/_src/ray.py`): `dist` is the ray parameter t of the nearest hit, origin + t * dir (the
-distance in m when `dir` is a unit vector), t >= 0; a ray starting inside a sphere, capsule,
-ellipsoid or box reports where it leaves it; a plane is seen from its front side only and
-within its size rectangle (size <= 0: unbounded); misses give dist -1 and geom id -1; ties
-go to the first geom in mjx's order (type PLANE, SPHERE, CAPSULE, ELLIPSOID, BOX, then id).
+camera-visible geoms; `python -m hvs_jax.sensing.raycast_bench`).
+
+Semantics are mjx.ray's (mujoco-mjx 3.17, `mjx/_src/ray.py`): `dist` is the ray parameter
+t >= 0 of the nearest hit, at origin + t * dir (the distance in m when `dir` is a unit
+vector); a ray starting inside a sphere, capsule, ellipsoid or box reports where it leaves
+it; a plane is seen from its front side only and within its size rectangle (size <= 0:
+unbounded); misses give dist -1 and geom id -1; exact ties go to the first geom in mjx's
+order (type PLANE, SPHERE, CAPSULE, ELLIPSOID, BOX, then id).
 
 Which geoms take part is fixed on the host by `ray_scene` (geom groups, excluded geoms and
 bodies, transparency), as mjx.ray's `geomgroup`/`flg_static`/`bodyexclude` are static too.
@@ -123,7 +125,7 @@ def ray_scene(wc, groups: Iterable[int] = DEFAULT_GROUPS, exclude_geoms: Iterabl
     bad_geoms = _resolve(m, mujoco.mjtObj.mjOBJ_GEOM, exclude_geoms, "geom")
     bad_bodies = _resolve(m, mujoco.mjtObj.mjOBJ_BODY, exclude_bodies, "body")
 
-    keep = np.isin(np.clip(m.geom_group, 0, mujoco.mjNGROUP - 1), groups)
+    keep = np.isin(m.geom_group, groups)
     if not include_static:
         keep &= m.body_weldid[m.geom_bodyid] != 0
     keep &= ~np.isin(m.geom_bodyid, list(bad_bodies))
@@ -146,16 +148,15 @@ def ray_scene(wc, groups: Iterable[int] = DEFAULT_GROUPS, exclude_geoms: Iterabl
     def of(t):
         return np.flatnonzero(keep & (m.geom_type == t)).astype(np.int32)
 
-    size = np.asarray(m.geom_size, np.float64)
+    size = np.asarray(m.geom_size, np.float64)  # cast to the rays' dtype where used
     P, S, C, E, B = (of(t) for t in SUPPORTED)
-    f32 = lambda x: np.asarray(x, np.float32)
     return RayScene(
         ngeom=int(m.ngeom), groups=groups,
-        plane_ids=P, plane_half_m=f32(size[P, :2]).reshape(-1, 2),
-        sphere_ids=S, sphere_radius_m=f32(size[S, 0]),
-        capsule_ids=C, capsule_radius_m=f32(size[C, 0]), capsule_half_length_m=f32(size[C, 1]),
-        ellipsoid_ids=E, ellipsoid_inv_size=f32(1.0 / size[E, :3]).reshape(-1, 3),
-        box_ids=B, box_half_m=f32(size[B, :3]).reshape(-1, 3),
+        plane_ids=P, plane_half_m=size[P, :2].reshape(-1, 2),
+        sphere_ids=S, sphere_radius_m=size[S, 0],
+        capsule_ids=C, capsule_radius_m=size[C, 0], capsule_half_length_m=size[C, 1],
+        ellipsoid_ids=E, ellipsoid_inv_size=(1.0 / size[E, :3]).reshape(-1, 3),
+        box_ids=B, box_half_m=size[B, :3].reshape(-1, 3),
     )
 
 
@@ -363,8 +364,9 @@ def _cast_one(scene: RayScene, geom_xpos, geom_xmat, origin, dirs):
             closer = t[row] < best
             best = jnp.where(closer, t[row], best)
             geom = jnp.where(closer, jnp.int32(gid), geom)
-    # A zero-length direction hits nothing (mjx.ray would report a far box face).
-    hit = (best < _big(dtype)) & (dd[0] > MINVAL)
+    # A zero-length direction hits nothing (mjx.ray would report a far box face), nor does
+    # one that is not finite.
+    hit = (best < _big(dtype)) & (dd[0] > MINVAL) & jnp.isfinite(dd[0])
     return jnp.where(hit, best, -1.0), jnp.where(hit, geom, -1)
 
 

@@ -1,11 +1,12 @@
 """Timing of `raycast.cast` against `mujoco.mjx.ray`, side by side in one run.
 
-    python -m hvs_jax.sensing.raycast_bench [--batch 1024] [--rays 16] [--repeats 5]
+    python -m hvs_jax.sensing.raycast_bench [--batch 1024] [--rays 8 16 32] [--repeats 20]
 
 Both cast the same R-ray bundle per rollout from a camera centre towards the target, over
 a batch of rollouts (random arm poses, targets and operator), sharded over every device
-(hvs_jax.parallel), and report microseconds per ray per rollout: best wall time over
-batch * R. Agreement of the two on the same rays is printed too.
+(hvs_jax.parallel), interleaved, and report microseconds per ray per rollout: the best wall
+time over batch * R, and the best process CPU time over batch * R * devices (steadier
+when other jobs share the cores). Agreement of the two on the same rays is printed too.
 """
 
 from __future__ import annotations
@@ -82,18 +83,28 @@ def mjx_cast(wc, scene):
     return one
 
 
-def _best(fn, args, repeats):
-    jax.block_until_ready(fn(*args))  # compile
-    times = []
+def _timed(fns: dict, args, repeats: int) -> dict:
+    """Best wall time and best process CPU time of each fn(*args), the fns interleaved."""
+    for f in fns.values():
+        jax.block_until_ready(f(*args))  # compile
+    wall = {k: [] for k in fns}
+    cpu = {k: [] for k in fns}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return min(times)
+        for k, f in fns.items():
+            c0, t0 = time.process_time(), time.perf_counter()
+            jax.block_until_ready(f(*args))
+            wall[k].append(time.perf_counter() - t0)
+            cpu[k].append(time.process_time() - c0)
+    return {k: (min(wall[k]), min(cpu[k])) for k in fns}
 
 
-def run(batch: int = 1024, n_rays: int = 16, repeats: int = 5, groups=raycast.DEFAULT_GROUPS,
+def run(batch: int = 1024, n_rays: int = 16, repeats: int = 20, groups=raycast.DEFAULT_GROUPS,
         camera: int = 0, seed: int = 0) -> dict:
+    """Time both casters on the same sharded batch; us per ray = time / (batch * n_rays).
+
+    `*_us_per_ray` is the best wall time; `*_cpu_us_per_ray` the best process CPU time
+    divided by the device count, a steadier figure on a shared machine.
+    """
     wc = workcell_lib.load()
     scene = raycast.ray_scene(wc, groups=groups)
     n = parallel.padded_size(batch)
@@ -102,35 +113,41 @@ def run(batch: int = 1024, n_rays: int = 16, repeats: int = 5, groups=raycast.DE
     origin = d.cam_xpos[:, camera]
     dirs = bundle(origin, d.site_xpos[:, ball], n_rays, jax.random.PRNGKey(seed))
     args = parallel.shard_batch((d.geom_xpos, d.geom_xmat, origin, dirs))
-
-    ours = jax.jit(jax.vmap(lambda *a: raycast.cast(scene, *a)))
-    ref = jax.jit(jax.vmap(mjx_cast(wc, scene)))
-    t_ours = _best(ours, args, repeats)
-    t_ref = _best(ref, args, repeats)
-    (d0, g0), (d1, g1) = (jax.device_get(f(*args)) for f in (ours, ref))
-    both = (g0 >= 0) & (g1 >= 0)
+    fns = {"raycast": jax.jit(jax.vmap(lambda *a: raycast.cast(scene, *a))),
+           "mjx_ray": jax.jit(jax.vmap(mjx_cast(wc, scene)))}
+    times = _timed(fns, args, repeats)
+    (d0, g0), (d1, g1) = (jax.device_get(f(*args)) for f in fns.values())
     per = 1e6 / (n * n_rays)
-    return {
-        "batch": n, "rays": n_rays, "groups": list(scene.groups), "geoms_tested": scene.size,
-        "devices": [str(x) for x in jax.devices()],
-        "raycast_us_per_ray": t_ours * per,
-        "mjx_ray_us_per_ray": t_ref * per,
-        "speedup": t_ref / t_ours,
-        "max_abs_dist_err_m": float(np.max(np.abs(d0 - d1), initial=0.0)),
-        "geom_id_mismatches": int(np.sum(g0 != g1)),
+    ndev = parallel.n_devices()
+    out = {"batch": n, "rays": n_rays, "camera": camera, "groups": list(scene.groups),
+           "geoms_tested": scene.size, "devices": [str(x) for x in jax.devices()]}
+    for k, (wall, cpu) in times.items():
+        out[f"{k}_us_per_ray"] = wall * per
+        out[f"{k}_cpu_us_per_ray"] = cpu * per / ndev
+    out["speedup"] = times["mjx_ray"][0] / times["raycast"][0]
+    out["speedup_cpu"] = times["mjx_ray"][1] / times["raycast"][1]
+    same = g0 == g1
+    out.update({
+        "max_abs_dist_diff_m_same_geom": float(np.max(np.abs(d0 - d1)[same], initial=0.0)),
+        "geom_id_mismatches": int(np.sum(~same)),
         "hit_fraction": float(np.mean(g1 >= 0)),
-        "rays_compared": int(g0.size), "hits_both": int(both.sum()),
-    }
+        "rays_compared": int(g0.size),
+    })
+    return out
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batch", type=int, default=1024)
-    ap.add_argument("--rays", type=int, default=16)
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--rays", type=int, nargs="+", default=[16])
+    ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--camera", type=int, default=0, help="camera id (0-3 Kinects, 4 EinH)")
     a = ap.parse_args(argv)
-    print(json.dumps(run(a.batch, a.rays, a.repeats, camera=a.camera), indent=2))
+    from hvs_jax import bench  # machine and versions, as `hvs bench` prints them
+
+    results = [run(a.batch, r, a.repeats, camera=a.camera) for r in a.rays]
+    print(json.dumps({"machine": bench.machine(), "versions": bench.versions(),
+                      "results": results}, indent=2))
 
 
 if __name__ == "__main__":
