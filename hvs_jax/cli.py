@@ -8,6 +8,8 @@ import sys
 from pathlib import Path
 
 import hvs_jax  # noqa: F401  (sets XLA flags before jax starts)
+import numpy as np
+
 from hvs_jax.config import ConfigError
 
 EXIT_USAGE = 2
@@ -95,6 +97,87 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def _load_workcell(config_path):
+    from hvs_jax import workcell
+
+    return workcell.load(config_path)
+
+
+def _write_json(path: Path, obj) -> None:
+    path.write_text(json.dumps(obj, indent=2) + "\n")
+
+
+def cmd_tracking(args) -> int:
+    import csv
+
+    import jax
+
+    from hvs_jax import config as config_lib
+    from hvs_jax.experiments import tracking
+
+    out = out_dir(args.out)
+    wc = _load_workcell(args.config)
+    print(f"Sec. 3.1 tracking: {args.rollouts} rollouts, seed {args.seed}", file=sys.stderr, flush=True)
+    r = tracking.run(wc, jax.random.PRNGKey(args.seed), n_rollouts=args.rollouts)
+    with open(out / "tracking_errors.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["sensor", "rollout", "sample", "error_mm", "detected"])
+        for sensor in ("etoh", "einh"):
+            err, ok = r[f"{sensor}_err_m"], r[f"{sensor}_ok"]
+            for (i, j), e in np.ndenumerate(err):
+                w.writerow([sensor, i, j, f"{e * 1e3:.4f}" if ok[i, j] else "", int(ok[i, j])])
+
+    def rel(ours, paper):
+        return None if ours is None else (ours - paper) / paper
+
+    summary = {
+        "experiment": "tracking (paper Sec. 3.1)",
+        "etoh_median_mm": r["etoh_median_mm"],
+        "einh_median_mm": r["einh_median_mm"],
+        "paper_etoh_median_mm": tracking.PAPER_ETOH_MEDIAN_MM,
+        "paper_einh_median_mm": tracking.PAPER_EINH_MEDIAN_MM,
+        "etoh_relative_diff": rel(r["etoh_median_mm"], tracking.PAPER_ETOH_MEDIAN_MM),
+        "einh_relative_diff": rel(r["einh_median_mm"], tracking.PAPER_EINH_MEDIAN_MM),
+        "etoh_detection_rate": float(r["etoh_ok"].mean()),
+        "einh_detection_rate": float(r["einh_ok"].mean()),
+        "etoh_samples": int(r["etoh_ok"].size),
+        "einh_samples": int(r["einh_ok"].size),
+        "rollouts": args.rollouts,
+        "seed": args.seed,
+        "config": config_lib.to_dict(wc.config),
+    }
+    _write_json(out / "summary.json", summary)
+    for s in ("etoh", "einh"):
+        print(f"{s}_median_mm {summary[f'{s}_median_mm']:.1f}   paper {summary[f'paper_{s}_median_mm']:.0f}")
+    print(f"wrote {out / 'summary.json'} and {out / 'tracking_errors.csv'}")
+    return 0
+
+
+def cmd_calibrate(args) -> int:
+    import jax
+
+    from hvs_jax.experiments import calibrate
+
+    out = out_dir(args.out)
+    wc = _load_workcell(args.config)
+
+    def progress(name, h):
+        if h["step"] % 10 == 0 or h["step"] == args.steps - 1:
+            print(f"{name} step {h['step']:3d}  scale {h['scale']:.3f}  median {h['median_mm']:.1f} mm",
+                  file=sys.stderr, flush=True)
+
+    res = calibrate.fit(wc, jax.random.PRNGKey(args.seed), n_rollouts=args.rollouts, steps=args.steps, progress=progress)
+    res["seed"] = args.seed
+    _write_json(out / "summary.json", res)
+    lines = [f"{k.split('.')[1]} = {v}  # {k.split('.')[0]}; fitted by `hvs calibrate --seed {args.seed}`"
+             for k, v in res["fitted"].items()]
+    (out / "fitted.toml").write_text("\n".join(lines) + "\n")
+    for k, v in res["fitted"].items():
+        print(f"{k} = {v}")
+    print(f"wrote {out / 'summary.json'} and {out / 'fitted.toml'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="hvs", description="Hybrid multi-camera visual servoing, simulated in batch (JAX + MJX).")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
@@ -111,6 +194,21 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--batch", type=positive_int, default=1024, help="physics rollouts (default 1024)")
     b.add_argument("--steps", type=positive_int, default=200, help="physics steps per rollout (default 200)")
     b.set_defaults(fn=cmd_bench)
+
+    t = sub.add_parser("tracking", help="paper Sec. 3.1 tracking accuracy (EtoH and EinH medians)")
+    t.add_argument("--out", required=True, help="output folder")
+    t.add_argument("--config", help="TOML config (default: the built-in defaults)")
+    t.add_argument("--seed", type=seed_int, default=0)
+    t.add_argument("--rollouts", type=positive_int, default=256, help="rollouts, each with its own calibration errors")
+    t.set_defaults(fn=cmd_tracking)
+
+    c = sub.add_parser("calibrate", help="fit the sensor error sizes to paper Sec. 3.1 by gradient (optax)")
+    c.add_argument("--out", required=True, help="output folder")
+    c.add_argument("--config", help="TOML config to start from")
+    c.add_argument("--seed", type=seed_int, default=2018, help="seed of the fitting draws (hold out others)")
+    c.add_argument("--rollouts", type=positive_int, default=256)
+    c.add_argument("--steps", type=positive_int, default=60, help="optax steps per sensor")
+    c.set_defaults(fn=cmd_calibrate)
     return p
 
 

@@ -120,8 +120,8 @@ class KinectConfig:
     # "Kinect v2 for Mobile Robot Navigation: Evaluation and Modeling", ICAR 2015 (Fig. 7 fit).
     depth_noise_mm: tuple = param(_vec(1.5, -0.5, 0.3), "mm, mm/m, mm/m^2", "Fankhauser et al. 2015", -10.0, 10.0, length=3)
     edge_smear_m: float = param(0.02, "m", "assumed: over-smoothing pulls silhouette pixels back (paper Sec. 3.3)", 0.0, 0.2)
-    registration_trans_m: float = param(0.012, "m", "provisional: not yet fitted to paper Sec. 3.1 (issue 3)", 0.0, 0.2)
-    registration_rot_deg: float = param(0.8, "deg", "provisional: not yet fitted to paper Sec. 3.1 (issue 3)", 0.0, 10.0)
+    registration_trans_m: float = param(0.02928, "m", "fitted to paper Sec. 3.1 by `hvs calibrate --seed 2018` (optax)", 0.0, 0.2)
+    registration_rot_deg: float = param(1.9523, "deg", "fitted to paper Sec. 3.1 by `hvs calibrate --seed 2018` (optax)", 0.0, 10.0)
     calibration_centre_m: tuple = param(_vec(0.0, 0.0, 0.5), "m", "assumed: registration is best at the cell centre", -3.0, 3.0, length=3)
 
 
@@ -139,8 +139,8 @@ class StereoConfig:
     latency_s: float = param(0.1, "s", "assumed", 0.0, 2.0)
     min_pixels: float = param(40.0, "px", "assumed: segmentation threshold", 0.0, 1e6)
     point_noise_m: float = param(0.002, "m", "assumed: per-point stereo matching noise", 0.0, 0.1)
-    hand_eye_trans_m: float = param(0.006, "m", "provisional: not yet fitted to paper Sec. 3.1 (issue 3)", 0.0, 0.1)
-    hand_eye_rot_deg: float = param(1.0, "deg", "provisional: not yet fitted to paper Sec. 3.1 (issue 3)", 0.0, 10.0)
+    hand_eye_trans_m: float = param(0.00814, "m", "fitted to paper Sec. 3.1 by `hvs calibrate --seed 2018` (optax)", 0.0, 0.1)
+    hand_eye_rot_deg: float = param(1.3561, "deg", "fitted to paper Sec. 3.1 by `hvs calibrate --seed 2018` (optax)", 0.0, 10.0)
     glossy_probability: float = param(0.1, "-", "assumed: paper Sec. 3.2 failures from glossy-ball depth", 0.0, 1.0)
     glossy_depth_bias_m: float = param(0.015, "m", "assumed: depth read short on a glossy surface", 0.0, 0.2)
 

@@ -34,6 +34,7 @@ TARGETS = {  # mocap body -> the site the task aims at
     "target_hand": "palm_centre",
 }
 OPERATOR_BODIES = ("operator_torso", "operator_upper_arm", "operator_forearm")
+KINECT_HOUSING_BEHIND_M = 0.06  # housing centre behind the depth camera's centre (assumed)
 PARK_Z_M = -3.0  # where unused targets wait, below the floor and out of every frustum
 
 
@@ -129,10 +130,17 @@ def _apply_config(spec: mujoco.MjSpec, cfg: config_lib.Config) -> None:
     wc, arm, sim = cfg.workcell, cfg.arm, cfg.sim
     spec.body("ur10_base").pos = [0.0, 0.0, wc.mount_height_m]
     for name, pos in zip(KINECTS, wc.kinect_positions_m):
+        quat = look_at_quat(pos, wc.kinect_look_at_m)
         cam = spec.camera(name)
         cam.pos = list(pos)
         cam.alt.type = mujoco.mjtOrientation.mjORIENTATION_QUAT
-        cam.quat = list(look_at_quat(pos, wc.kinect_look_at_m))
+        cam.quat = list(quat)
+        # The housing sits behind the camera centre, along its optical axis (+z: it looks along -z).
+        forward = np.asarray(wc.kinect_look_at_m, float) - np.asarray(pos, float)
+        housing = spec.geom(f"{name}_body")
+        housing.pos = list(np.asarray(pos, float) - KINECT_HOUSING_BEHIND_M * forward / np.linalg.norm(forward))
+        housing.alt.type = mujoco.mjtOrientation.mjORIENTATION_QUAT
+        housing.quat = list(quat)
     for i, name in enumerate(ARM_JOINTS):
         spec.joint(name).range = [arm.joint_min_rad[i], arm.joint_max_rad[i]]
         act = spec.actuator(name)

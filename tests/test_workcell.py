@@ -25,6 +25,8 @@ def test_shipped_xml_is_the_default_workcell(wc):
     m = wc.mj_model
     np.testing.assert_allclose(raw.body_pos, m.body_pos)
     np.testing.assert_allclose(raw.cam_pos, m.cam_pos)
+    np.testing.assert_allclose(raw.geom_pos, m.geom_pos, atol=1e-6)
+    np.testing.assert_allclose(np.abs(np.sum(raw.geom_quat * m.geom_quat, axis=1)), 1.0, atol=QUAT_TOL)
     np.testing.assert_allclose(np.abs(np.sum(raw.cam_quat * m.cam_quat, axis=1)), 1.0, atol=QUAT_TOL)
     np.testing.assert_allclose(raw.actuator_gainprm, m.actuator_gainprm)
     np.testing.assert_allclose(raw.actuator_biasprm, m.actuator_biasprm)
@@ -50,6 +52,16 @@ def test_kinects_look_at_the_workspace_centre(wc):
         to_centre = centre - d.cam_xpos[cam]
         np.testing.assert_allclose(forward, to_centre / np.linalg.norm(to_centre), atol=1e-6)
         assert m.cam_resolution[cam].tolist() == [512, 424]
+
+
+def test_kinect_housings_follow_the_cameras():
+    cfg = C.replace(C.Config(), {"workcell.kinect_positions_m": [[1.0, 1.3, 2.0], [-1.2, 1.2, 1.8],
+                                                                   [-1.2, -1.2, 1.8], [1.2, -1.2, 1.8]]})
+    m = workcell.load(cfg).mj_model
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    cam_z = d.cam_xmat[0].reshape(3, 3)[:, 2]  # points backwards, away from the scene
+    np.testing.assert_allclose(d.geom("kinect_0_body").xpos, d.cam_xpos[0] + workcell.KINECT_HOUSING_BEHIND_M * cam_z, atol=1e-6)
 
 
 def test_look_at_quat_is_a_rotation():

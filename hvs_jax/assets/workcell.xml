@@ -67,11 +67,12 @@
             xyaxes="0.707107 -0.707107 0 0.430002 0.430002 0.793849"/>
     <camera name="kinect_3" pos="1.2 -1.2 1.8" mode="fixed" fovy="60" resolution="512 424"
             xyaxes="0.707107 0.707107 0 -0.430002 0.430002 0.793849"/>
-    <!-- Kinect housings, so that each Kinect is visible to the others. -->
-    <geom name="kinect_0_body" type="box" pos="1.25 1.25 1.83" size="0.05 0.05 0.03" material="black" group="0"/>
-    <geom name="kinect_1_body" type="box" pos="-1.25 1.25 1.83" size="0.05 0.05 0.03" material="black" group="0"/>
-    <geom name="kinect_2_body" type="box" pos="-1.25 -1.25 1.83" size="0.05 0.05 0.03" material="black" group="0"/>
-    <geom name="kinect_3_body" type="box" pos="1.25 -1.25 1.83" size="0.05 0.05 0.03" material="black" group="0"/>
+    <!-- Kinect housings (25 x 6.6 x 8 cm), 6 cm behind each camera centre and turned with it, so that
+         each Kinect is visible to the others; hvs_jax.workcell.load() moves them with the cameras. -->
+    <geom name="kinect_0_body" type="box" pos="1.233680 1.233680 1.836487" quat="0.343149 0.169396 0.408959 0.828436" size="0.125 0.033 0.04" material="black" group="0"/>
+    <geom name="kinect_1_body" type="box" pos="-1.233680 1.233680 1.836487" quat="-0.343149 -0.169396 0.408959 0.828436" size="0.125 0.033 0.04" material="black" group="0"/>
+    <geom name="kinect_2_body" type="box" pos="-1.233680 -1.233680 1.836487" quat="0.828436 0.408959 -0.169396 -0.343149" size="0.125 0.033 0.04" material="black" group="0"/>
+    <geom name="kinect_3_body" type="box" pos="1.233680 -1.233680 1.836487" quat="0.828436 0.408959 0.169396 0.343149" size="0.125 0.033 0.04" material="black" group="0"/>
 
     <!-- Inverted UR10 (CB3). DH frame 0 at the mount, z pointing down (rotation pi about x).
          Mount height 1.6 m above the work surface (assumed; DESIGN.md). -->

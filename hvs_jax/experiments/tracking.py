@@ -133,3 +133,28 @@ def einh_errors_m(wc, ts: TrackingSetup, sp: stereo.StereoParams, key, n_rollout
         return err.reshape(-1), ok.reshape(-1)
 
     return jax.vmap(one_rollout)(jax.random.split(key, n_rollouts))
+
+
+def median_of_detected(err, ok):
+    """Median of err over the entries where ok (differentiable; 0 when none is detected)."""
+    e = jnp.sort(jnp.where(ok, err, jnp.inf).reshape(-1))
+    n = jnp.sum(ok)
+    lo = jnp.maximum((n - 1) // 2, 0)
+    hi = jnp.maximum(n // 2, 0)
+    med = 0.5 * (e[lo] + e[hi])
+    return jnp.where(n > 0, med, 0.0)
+
+
+def run(wc: Workcell, key, n_rollouts: int = 32) -> dict:
+    """The Sec. 3.1 experiment: error samples and medians of both sensors (host-side numpy)."""
+    ts = setup(wc)
+    kp = kinect.KinectParams.from_config(wc.config)
+    sp = stereo.StereoParams.from_config(wc.config)
+    k_etoh, k_einh = jax.random.split(key)
+    e_etoh, ok_etoh = jax.jit(lambda k: etoh_errors_m(wc, ts, kp, k, n_rollouts, wc.config.master.fusion))(k_etoh)
+    e_einh, ok_einh = jax.jit(lambda k: einh_errors_m(wc, ts, sp, k, n_rollouts))(k_einh)
+    out = {name: np.asarray(x) for name, x in
+           dict(etoh_err_m=e_etoh, etoh_ok=ok_etoh, einh_err_m=e_einh, einh_ok=ok_einh).items()}
+    out["etoh_median_mm"] = float(np.median(out["etoh_err_m"][out["etoh_ok"]]) * 1e3) if out["etoh_ok"].any() else None
+    out["einh_median_mm"] = float(np.median(out["einh_err_m"][out["einh_ok"]]) * 1e3) if out["einh_ok"].any() else None
+    return out
