@@ -130,6 +130,35 @@ def mjx_kinematics_per_s(wc, batch: int, seed: int, repeats: int = 5) -> float:
     return batch / best_time(lambda: jax.block_until_ready(f(q)), repeats)
 
 
+def sensing_per_rollout_s(wc, batch: int, seed: int, repeats: int = 5) -> float:
+    """Wall seconds per rollout to sense with all five cameras once (kinematics, rays, fusion)."""
+    from hvs_jax.sensing import fusion, kinect, sense, stereo
+
+    s = sense.sensing_setup(wc, "ball")
+    kp, sp = kinect.KinectParams.from_config(wc.config), stereo.StereoParams.from_config(wc.config)
+    rng = np.random.default_rng(seed)
+    q = wc.home_q + rng.normal(0.0, 0.05, (batch, 6)).astype(np.float32)
+    tip, rot = kinematics.tip_pose(wc, jnp.asarray(q))
+    ball = np.asarray(tip) + 0.08 * np.asarray(rot)[..., 2] + rng.normal(0.0, 0.02, (batch, 3))
+    mocap = np.broadcast_to(wc.mocap_pos0, (batch,) + wc.mocap_pos0.shape).copy()
+    mocap[:, s.target.mocap] = ball
+    keys = jax.random.split(jax.random.PRNGKey(seed), batch)
+
+    def one(q, mocap, key):
+        k1, k2, k3 = jax.random.split(key, 3)
+        reg = kinect.registration(kp, *kinect.registration_noise(k1))
+        he = stereo.hand_eye(sp, *stereo.hand_eye_noise(k1))
+        d = sense.scene_kinematics(wc, q, mocap)
+        fused, ok = fusion.fuse(sense.sense_kinects(s, kp, reg, d, k2), s.fusion)
+        st = sense.sense_stereo(s, sp, he, d, k3)
+        return fused, ok, st.position_m, st.detected
+
+    args = parallel.shard_batch((jnp.asarray(q), jnp.asarray(mocap, jnp.float32), keys))
+    f = jax.jit(jax.vmap(one))
+    jax.block_until_ready(f(*args))
+    return best_time(lambda: jax.block_until_ready(f(*args)), repeats) / batch
+
+
 def _compile_probe_main(batch: int, steps: int) -> None:
     """Run in a fresh process: time lowering + compiling the physics rollout (JSON on stdout)."""
     wc = workcell_lib.load()
@@ -164,6 +193,12 @@ def run(out_dir: Path, seed: int = 0, batch: int = 1024, steps: int = 200, progr
     native_sps, native_q = native_physics_steps_per_s(wc, batch, steps, seed)
     progress(f"  MJX {mjx_sps:,.0f} steps/s, native {native_sps:,.0f} steps/s")
 
+    tick_steps = round(wc.config.sim.tick_s / wc.config.sim.timestep_s)
+    progress(f"sensing: five cameras once vs {tick_steps} physics steps (one {wc.config.sim.tick_s} s tick)")
+    sense_s = sensing_per_rollout_s(wc, batch, seed)
+    physics_tick_s = tick_steps / mjx_sps
+    progress(f"  sensing {sense_s * 1e6:.1f} us, physics tick {physics_tick_s * 1e6:.1f} us per rollout")
+
     kin_batch = parallel.padded_size(4096)
     progress(f"kinematics + Jacobian: MJX vs pytorch-kinematics, batch {kin_batch}")
     mjx_kps = mjx_kinematics_per_s(wc, kin_batch, seed)
@@ -183,11 +218,15 @@ def run(out_dir: Path, seed: int = 0, batch: int = 1024, steps: int = 200, progr
     summary = {
         "mjx_vs_native_physics": mjx_sps / native_sps,
         "kinematics_vs_pytorch_kinematics": (mjx_kps / pk_kps) if pk_kps else None,
+        "sensing_vs_physics_tick": sense_s / physics_tick_s,
         "compile_cold_s": cold,
         "compile_warm_s": warm,
         "mjx_physics_steps_per_s": mjx_sps,
         "native_physics_steps_per_s": native_sps,
         "physics_final_qpos_max_diff_rad": float(np.max(np.abs(np.asarray(mjx_q) - native_q))),
+        "sensing_per_rollout_us": sense_s * 1e6,
+        "physics_tick_per_rollout_us": physics_tick_s * 1e6,
+        "tick_s": wc.config.sim.tick_s,
         "mjx_kinematics_jacobian_per_s": mjx_kps,
         "pytorch_kinematics_jacobian_per_s": pk_kps,
         "physics_batch": batch,

@@ -90,7 +90,8 @@ def cmd_bench(args) -> int:
     out = out_dir(args.out)
     s = bench.run(out, seed=args.seed, batch=args.batch, steps=args.steps,
                   progress=lambda msg: print(msg, file=sys.stderr, flush=True))
-    for key in ("mjx_vs_native_physics", "kinematics_vs_pytorch_kinematics", "compile_cold_s", "compile_warm_s"):
+    for key in ("mjx_vs_native_physics", "kinematics_vs_pytorch_kinematics", "sensing_vs_physics_tick",
+                "compile_cold_s", "compile_warm_s"):
         v = s[key]
         print(f"{key:36s} {v:.3f}" if v is not None else f"{key:36s} n/a")
     print(f"wrote {out / 'summary.json'}")

@@ -92,6 +92,10 @@ class SimConfig:
         choices=("euler", "implicitfast", "implicit", "rk4"),
     )
     control_dt_s: float = param(0.008, "s", "UR CB3 servo rate, 125 Hz", 1e-3, 0.1)
+    tick_s: float = param(
+        0.1, "s", "the loop's tick: one EinH frame (paper Sec. 3: ~10 Hz); sensors, Master and planner act per tick",
+        0.01, 1.0,
+    )
 
 
 @dataclass(frozen=True)
@@ -183,6 +187,8 @@ class Config:
             sensor = getattr(self, name)
             if sensor.range_min_m >= sensor.range_max_m:
                 raise ConfigError(f"{name}.range_min_m must be below {name}.range_max_m")
+        if self.sim.tick_s < self.sim.control_dt_s:
+            raise ConfigError("sim.tick_s must be at least sim.control_dt_s")
         if self.sim.control_dt_s < self.sim.timestep_s:
             raise ConfigError("sim.control_dt_s must be at least sim.timestep_s")
 

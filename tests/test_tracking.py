@@ -1,0 +1,86 @@
+"""Sec. 3.1 tracking experiment and the gradient calibration of the error sizes."""
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hvs_jax import cli
+from hvs_jax.experiments import tracking
+from hvs_jax.sensing import kinect
+
+N_ROLLOUTS = 2
+FD_REL_TOL = 0.05  # median is piecewise linear in log k; a small step stays on one piece
+
+
+@pytest.fixture(scope="module")
+def ts(wc):
+    return tracking.setup(wc)
+
+
+@pytest.fixture(scope="module")
+def result(wc):
+    return tracking.run(wc, jax.random.PRNGKey(0), n_rollouts=N_ROLLOUTS)
+
+
+def test_path_moves_at_the_papers_speed(wc, ts):
+    from hvs_jax import kinematics
+
+    tip, _ = kinematics.tip_pose(wc, jnp.asarray(ts.etoh_q), "touch")
+    speed = np.linalg.norm(np.diff(np.asarray(tip), axis=0), axis=1) / ts.etoh_dt_s
+    np.testing.assert_allclose(np.median(speed), tracking.BALL_SPEED_M_S, rtol=0.05)
+
+
+def test_errors_are_finite_and_mostly_detected(result):
+    for s in ("etoh", "einh"):
+        assert np.all(np.isfinite(result[f"{s}_err_m"]))
+        assert result[f"{s}_ok"].mean() > 0.9
+    # A few cm for the Kinects, about a cm or two for the stereo (paper: 38 and 18 mm medians).
+    assert 10 < result["etoh_median_mm"] < 80 and 5 < result["einh_median_mm"] < 40
+    assert result["einh_median_mm"] < result["etoh_median_mm"]
+
+
+def test_same_seed_same_numbers(wc, result):
+    again = tracking.run(wc, jax.random.PRNGKey(0), n_rollouts=N_ROLLOUTS)
+    for k in ("etoh_err_m", "einh_err_m", "etoh_ok", "einh_ok"):
+        np.testing.assert_array_equal(again[k], result[k])
+
+
+def test_median_of_detected_matches_numpy():
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 7, 10):
+        e = rng.uniform(size=12).astype(np.float32)
+        ok = np.zeros(12, bool)
+        ok[rng.choice(12, n, replace=False)] = True
+        assert float(tracking.median_of_detected(jnp.asarray(e), jnp.asarray(ok))) == pytest.approx(np.median(e[ok]))
+    assert float(tracking.median_of_detected(jnp.ones(3), jnp.zeros(3, bool))) == 0.0
+
+
+def test_calibration_gradient_matches_finite_differences(wc, ts):
+    kp0 = kinect.KinectParams.from_config(wc.config)
+    key = jax.random.PRNGKey(3)
+
+    def median(log_k):
+        kp = dataclasses.replace(kp0, registration_trans_m=kp0.registration_trans_m * jnp.exp(log_k),
+                                 registration_rot_rad=kp0.registration_rot_rad * jnp.exp(log_k))
+        err, ok = tracking.etoh_errors_m(wc, ts, kp, key, N_ROLLOUTS)
+        return tracking.median_of_detected(err, ok)
+
+    f = jax.jit(median)
+    g = float(jax.jit(jax.grad(median))(0.0))
+    h = 1e-3
+    fd = (float(f(h)) - float(f(-h))) / (2 * h)
+    assert g > 0  # larger registration errors, larger tracking error
+    assert g == pytest.approx(fd, rel=FD_REL_TOL)
+
+
+def test_hvs_tracking_writes_summary(tmp_path, capsys):
+    assert cli.main(["tracking", "--out", str(tmp_path), "--rollouts", str(N_ROLLOUTS)]) == 0
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["paper_etoh_median_mm"] == 38 and s["paper_einh_median_mm"] == 18
+    assert s["etoh_median_mm"] > 0 and s["einh_median_mm"] > 0
+    rows = (tmp_path / "tracking_errors.csv").read_text().splitlines()
+    assert rows[0] == "sensor,rollout,sample,error_mm,detected" and len(rows) > 100
