@@ -48,6 +48,7 @@ class LoopParams:
     a_max_rad_s2: jax.Array  # (6,)
     pause_s: jax.Array  # stop-and-go: wait before each new plan
     yaw_hold_m: jax.Array  # below this horizontal offset s - y, a* keeps its previous yaw
+    kinect_only: jax.Array  # bool: the paper's "Kinect only" mode (the Master never picks EinH)
 
     def replace(self, **kw) -> "LoopParams":
         return dataclasses.replace(self, **kw)
@@ -60,7 +61,6 @@ class Task:
     wc: Workcell
     sensing: sense.SensingSetup
     n_ticks: int
-    kinect_only: bool = False
     execution: str = "physics"  # physics | kinematic
     planning: str = "parallel"  # parallel | stop_and_go
     approach: str = "operator"  # operator: a* = [sin g, cos g, 0] (Sec. 2.3); down: a* = -z (Sec. 3.5)
@@ -105,6 +105,7 @@ def default_params(cfg, alpha: float = goal_lib.ALPHA) -> LoopParams:
         # yaw(s - y) is ill-conditioned once the tool is near the target (the offset's direction
         # is noise): hold the last a* there (assumed; the paper does not say what it did).
         yaw_hold_m=jnp.asarray(0.05, jnp.float32),
+        kinect_only=jnp.asarray(cfg.master.mode == "kinect_only"),
     )
 
 
@@ -271,7 +272,7 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
     etoh_margin = sense.einh_margin_m(p.stereo, d, s, etoh[:3])
     einh_margin = sense.einh_margin_m(p.stereo, d, s, einh[:3])
     mode = master.switch(st.mode, jnp.where(etoh_ok, etoh_margin, -1.0), einh_ok, einh_margin,
-                         p.hysteresis_m, task.kinect_only)
+                         p.hysteresis_m, p.kinect_only)
     use_einh = (mode == master.EINH) & einh_ok
     have = jnp.where(use_einh, True, etoh_ok)
     s_new = jnp.where(use_einh, einh[:3], jnp.where(etoh_ok, etoh[:3], st.s_m))

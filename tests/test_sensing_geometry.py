@@ -227,7 +227,8 @@ def test_kinect_quiet_centroid_and_pixels(tiny, kinect_quiet):
         np.testing.assert_allclose(np.asarray(det.position_m), expect,
                                    atol=AREA_TOL * R_M + KINECT_NOISE_FLOOR_M)
         assert float(det.pixels) == pytest.approx(pixels_hand, rel=0.02)
-        assert float(det.range_m) == pytest.approx(KINECT_D_M - expect[2], abs=AREA_TOL * R_M + KINECT_NOISE_FLOOR_M)
+        assert float(det.range_m) == pytest.approx(KINECT_D_M - expect[2],
+                                                   abs=AREA_TOL * R_M + KINECT_NOISE_FLOOR_M)
 
 
 # ------------------------------------------------------------------- 3. stereo detect
@@ -281,7 +282,8 @@ def test_flat_face_reads_its_depth_plane(tiny, stereo_quiet):
     cam = np.array([0.0, 0.0, cam_z])
     # Aim at the face 6 cm to -x, disk 4 cm: within the 45 x 30.8 deg frustum at 0.25 m
     # (half widths 0.104 m and 0.069 m).
-    det, _, geom, _ = _stereo(tiny, stereo_quiet, cam_z, (-0.06, 0.0, OCCLUDER_TOP_Z_M), 0.04, [tiny["occluder"]])
+    aim = (-0.06, 0.0, OCCLUDER_TOP_Z_M)
+    det, _, geom, _ = _stereo(tiny, stereo_quiet, cam_z, aim, 0.04, [tiny["occluder"]])
     assert bool(jnp.all(geom == tiny["occluder"])) and bool(det.detected)
     assert cam_z - float(det.position_m[2]) == pytest.approx(0.20 + 7 * STEP_M, abs=1e-5)
 

@@ -1,0 +1,214 @@
+"""The paper's servoing experiments (Sec. 3.2-3.5) and free motion, as batches of rollouts.
+
+Each experiment builds, on the host, a static `loop.Task` and a batch of `loop.Scenario`
+(start pose, target path, key); `run` executes Hybrid and Kinect-only in one jitted,
+vmapped call (the mode is a traced parameter) and returns per-rollout metrics.
+
+Protocol choices the paper leaves open are marked "assumed" below.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hvs_jax import config as config_lib
+from hvs_jax import kinematics, loop, parallel
+from hvs_jax import workcell as workcell_lib
+from hvs_jax.planner import ik
+from hvs_jax.sensing import sense
+
+MODES = ("hybrid", "kinect_only")
+TOWARD_OPERATOR = np.array([0.0, 1.0, 0.0], np.float32)
+DOWN = np.array([0.0, 0.0, -1.0], np.float32)
+MOVE_SPEED_M_S = 0.10  # the demonstrator moves targets at ~10 cm/s (paper Sec. 3.1; assumed elsewhere)
+IDENTITY_QUAT = np.array([1.0, 0.0, 0.0, 0.0], np.float32)
+
+# Paper Table 1 and Sec. 3.4-3.5 (None: not reported).
+PAPER = {
+    ("ball", "hybrid"): dict(success_rate=0.95, time_to_goal_s=9.0, iterations=11, accuracy_mm=None),
+    ("ball", "kinect_only"): dict(success_rate=0.68, time_to_goal_s=10.2, iterations=12, accuracy_mm=None),
+    ("bullseye", "hybrid"): dict(success_rate=None, time_to_goal_s=6.4, iterations=6, accuracy_mm=15.0),
+    ("bullseye", "kinect_only"): dict(success_rate=None, time_to_goal_s=5.8, iterations=8, accuracy_mm=25.0),
+    ("straw", "hybrid"): dict(success_rate=0.67, time_to_goal_s=8.7, iterations=6, accuracy_mm=None),
+    ("straw", "kinect_only"): dict(success_rate=None, time_to_goal_s=None, iterations=None, accuracy_mm=None),
+    ("hand", "hybrid"): dict(success_rate=0.75, time_to_goal_s=None, iterations=None, accuracy_mm=None),
+    ("hand", "kinect_only"): dict(success_rate=0.58, time_to_goal_s=None, iterations=None, accuracy_mm=None),
+    ("free", "hybrid"): dict(success_rate=None, time_to_goal_s=None, iterations=None, accuracy_mm=None),
+    ("free", "kinect_only"): dict(success_rate=None, time_to_goal_s=None, iterations=None, accuracy_mm=None),
+}
+EXPERIMENTS = ("ball", "bullseye", "straw", "hand", "free")
+
+
+def ball_waypoints(centre_m=(0.0, 0.0, 0.7), size_m=(1.0, 0.5, 0.5)) -> np.ndarray:
+    """The 22 waypoints of Sec. 3.2 on a 100 x 50 x 50 cm (w x h x d) virtual box.
+
+    The paper says "corners and face centres" and 22: 8 corners + 6 face centres = 14, so
+    we read the other 8 as the midpoints of the 8 edges of the top and bottom faces
+    (assumed). Box: x wide, y deep (towards the operator), z high; centred above the table
+    where the inverted arm reaches with the tool horizontal (assumed).
+    """
+    c = np.asarray(centre_m, np.float32)
+    hx, hy, hz = (s / 2 for s in (size_m[0], size_m[2], size_m[1]))
+    corners = [(sx * hx, sy * hy, sz * hz) for sz in (-1, 1) for sy in (-1, 1) for sx in (-1, 1)]
+    faces = [(hx, 0, 0), (-hx, 0, 0), (0, hy, 0), (0, -hy, 0), (0, 0, hz), (0, 0, -hz)]
+    edges = [(0, sy * hy, sz * hz) for sz in (-1, 1) for sy in (-1, 1)] + \
+            [(sx * hx, 0, sz * hz) for sz in (-1, 1) for sx in (-1, 1)]
+    pts = np.array(corners + faces + edges, np.float32) + c
+    assert len(pts) == 22
+    # Visit order: nearest neighbour from the first corner, as a demonstrator would walk them.
+    order, left = [0], list(range(1, 22))
+    while left:
+        nxt = min(left, key=lambda j: np.linalg.norm(pts[j] - pts[order[-1]]))
+        order.append(nxt)
+        left.remove(nxt)
+    return pts[order]
+
+
+def moving_path(start_m, end_m, n_ticks: int, tick_s: float, speed_m_s=MOVE_SPEED_M_S, hold_ticks: int = 0):
+    """(n_ticks, 3): hold at start for hold_ticks, move at speed_m_s to end, then pause there."""
+    start, end = np.asarray(start_m, np.float32), np.asarray(end_m, np.float32)
+    t = np.maximum(np.arange(n_ticks) - hold_ticks, 0) * tick_s
+    dist = np.linalg.norm(end - start)
+    f = np.clip(t * speed_m_s / max(dist, 1e-9), 0.0, 1.0)[:, None]
+    return (start + f * (end - start)).astype(np.float32)
+
+
+def _ik_starts(wc, tips_m, axes, q_seed):
+    """Joint vectors putting the tool tip at tips_m with the tool along axes (host side)."""
+    n = len(tips_m)
+    r = ik.solve(wc, jnp.broadcast_to(jnp.asarray(q_seed), (n, 6)), jnp.asarray(tips_m), jnp.asarray(axes),
+                 iterations=80)
+    q, err = np.asarray(r.q), np.asarray(r.pos_err_m)
+    if err.max() > 2e-3:
+        bad = int(np.argmax(err))
+        raise RuntimeError(f"start pose {tips_m[bad]} not reachable (IK error {err[bad] * 1e3:.1f} mm)")
+    return q
+
+
+@dataclass
+class Experiment:
+    """A built experiment: its static task and a batch of scenarios (leading axis = rollout)."""
+
+    name: str
+    task: loop.Task
+    scenarios: loop.Scenario
+    labels: list  # one string per rollout (waypoint / placement / start)
+
+
+def _cfg_with(cfg: config_lib.Config, tool: str) -> config_lib.Config:
+    return dataclasses.replace(cfg, workcell=dataclasses.replace(cfg.workcell, tool=tool))
+
+
+def _scenarios(q0, paths, quat, key) -> loop.Scenario:
+    n = len(q0)
+    return loop.Scenario(q0=jnp.asarray(q0, jnp.float32), target_pos_m=jnp.asarray(paths, jnp.float32),
+                         target_quat=jnp.broadcast_to(jnp.asarray(quat), (n, 4)), key=jax.random.split(key, n))
+
+
+def build(name: str, cfg: config_lib.Config | None = None, repeats: int = 1, seed: int = 0,
+          horizon_s: float | None = None, execution: str = "physics", planning: str = "parallel") -> Experiment:
+    """Build experiment `name` ('ball', 'bullseye', 'straw', 'hand', 'free')."""
+    if name not in EXPERIMENTS:
+        raise ValueError(f"unknown experiment {name!r} (known: {', '.join(EXPERIMENTS)})")
+    cfg = cfg or config_lib.Config()
+    rng = np.random.default_rng(seed)
+    key = jax.random.PRNGKey(seed)
+    tool = {"straw": "straw", "hand": "gripper"}.get(name, "touch")
+    wc = workcell_lib.load(_cfg_with(cfg, tool))
+    tick = cfg.sim.tick_s
+    home = wc.home_q
+
+    if name in ("ball", "free"):
+        horizon_s = horizon_s or 25.0
+        n = int(round(horizon_s / tick))
+        pts = ball_waypoints()
+        if name == "ball":
+            prev, cur = np.roll(pts, 1, axis=0), pts
+            labels = [f"waypoint {i}" for i in range(22)]
+            paths = [moving_path(a, b, n, tick, hold_ticks=5) for a, b in zip(prev, cur)]
+            starts = prev
+        else:  # free motion: the ball carried by hand through 4 random waypoints with pauses (assumed)
+            labels, paths, starts = [], [], []
+            for k in range(8):
+                wp = pts[rng.choice(22, 4, replace=False)]
+                seg = [moving_path(a, b, n // 4, tick, hold_ticks=10) for a, b in zip(wp[:-1], wp[1:])]
+                path = np.concatenate(seg + [np.repeat(seg[-1][-1:], n - 3 * (n // 4), axis=0)])
+                paths.append(path[:n])
+                starts.append(wp[0])
+                labels.append(f"free {k}")
+        # Start: touching the previous waypoint's ball (the previous action converged there).
+        q0 = _ik_starts(wc, np.asarray(starts), np.tile(TOWARD_OPERATOR, (len(starts), 1)), home)
+        quat = IDENTITY_QUAT
+        task = loop.Task(wc=wc, sensing=sense.sensing_setup(wc, "ball"), n_ticks=n, execution=execution,
+                         planning=planning, criterion="touch")
+    elif name == "bullseye":
+        horizon_s = horizon_s or 15.0
+        n = int(round(horizon_s / tick))
+        # 3 target locations x 4 start poses (assumed placements; Sec. 3.3).
+        targets = np.array([[-0.3, 0.45, 0.7], [0.0, 0.45, 0.6], [0.3, 0.45, 0.75]], np.float32)
+        offsets = np.array([[0.0, -0.3, 0.0], [-0.2, -0.25, 0.1], [0.2, -0.25, -0.1], [0.0, -0.25, 0.2]], np.float32)
+        tg = np.repeat(targets, 4, axis=0)
+        starts = tg + np.tile(offsets, (3, 1))
+        q0 = _ik_starts(wc, starts, np.tile(TOWARD_OPERATOR, (12, 1)), home)
+        paths = [np.repeat(t[None], n, axis=0) for t in tg]
+        labels = [f"target {i // 4} start {i % 4}" for i in range(12)]
+        quat = IDENTITY_QUAT  # the disc faces -y, towards the arm
+        task = loop.Task(wc=wc, sensing=sense.sensing_setup(wc, "bullseye"), n_ticks=n, execution=execution,
+                         planning=planning, criterion="aim", operator_holds=False)
+    elif name == "straw":
+        horizon_s = horizon_s or 15.0
+        n = int(round(horizon_s / tick))
+        # 24 start/target combinations: 4 face placements x 6 starts (assumed; Sec. 3.4).
+        faces = np.array([[-0.25, 0.55, 0.75], [0.0, 0.6, 0.7], [0.25, 0.55, 0.8], [0.1, 0.5, 0.65]], np.float32)
+        mouth = wc.mj_model.site("mouth").pos.astype(np.float32)
+        offsets = np.array([[0, -0.3, 0], [-0.15, -0.25, 0.1], [0.15, -0.25, -0.05], [0, -0.2, 0.15],
+                            [-0.1, -0.35, -0.1], [0.1, -0.3, 0.1]], np.float32)
+        fc = np.repeat(faces, 6, axis=0)
+        starts = fc + mouth + np.tile(offsets, (4, 1))
+        q0 = _ik_starts(wc, starts, np.tile(TOWARD_OPERATOR, (24, 1)), home)
+        paths = [np.repeat(f[None], n, axis=0) for f in fc]
+        labels = [f"face {i // 6} start {i % 6}" for i in range(24)]
+        quat = IDENTITY_QUAT
+        task = loop.Task(wc=wc, sensing=sense.sensing_setup(wc, "face"), n_ticks=n, execution=execution,
+                         planning=planning, criterion="mouth", operator_holds=False)
+    else:  # hand
+        horizon_s = horizon_s or 20.0
+        n = int(round(horizon_s / tick))
+        # 12 hand locations, the hand moving from one to the next (assumed; Sec. 3.5).
+        locs = np.array([[x, y, z] for z in (0.45, 0.6) for y in (-0.2, 0.15) for x in (-0.35, 0.0, 0.35)],
+                        np.float32)
+        prev = np.roll(locs, 1, axis=0)
+        paths = [moving_path(a, b, n, tick, hold_ticks=5) for a, b in zip(prev, locs)]
+        release_m = 0.08  # gripper tip above the palm when the item is released (assumed)
+        starts = prev + np.array([0.0, 0.0, release_m + 0.1], np.float32)
+        q0 = _ik_starts(wc, starts, np.tile(DOWN, (12, 1)), home)
+        labels = [f"hand location {i}" for i in range(12)]
+        quat = IDENTITY_QUAT
+        task = loop.Task(wc=wc, sensing=sense.sensing_setup(wc, "hand"), n_ticks=n, execution=execution,
+                         planning=planning, approach="down", standoff_m=release_m, criterion="deliver")
+
+    q0 = np.repeat(np.asarray(q0), repeats, axis=0)
+    paths = np.repeat(np.stack(paths), repeats, axis=0)
+    labels = [lab for lab in labels for _ in range(repeats)]
+    return Experiment(name=name, task=task, scenarios=_scenarios(q0, paths, quat, key), labels=labels)
+
+
+def run(exp: Experiment, params: loop.LoopParams | None = None, modes=MODES) -> dict:
+    """Run every scenario in every mode in one jitted call; metrics as numpy, (mode, rollout)."""
+    base = params or loop.default_params(exp.task.wc.config)
+    n = len(exp.labels)
+    ps = [base.replace(kinect_only=jnp.asarray(m == "kinect_only")) for m in modes]
+    p_batch = jax.tree.map(lambda *x: jnp.stack(x), *ps)  # (modes, ...)
+    p_flat = jax.tree.map(lambda x: jnp.repeat(x, n, axis=0), p_batch)
+    sc_flat = jax.tree.map(lambda x: jnp.concatenate([x] * len(modes)), exp.scenarios)
+    total = n * len(modes)
+    padded = parallel.padded_size(total)
+    args = parallel.shard_batch(parallel.pad_batch((p_flat, sc_flat), padded))
+    f = jax.jit(jax.vmap(lambda p, sc: loop.rollout(exp.task, p, sc)))
+    metrics = f(*args)
+    return {k: np.asarray(v)[:total].reshape(len(modes), n) for k, v in dataclasses.asdict(metrics).items()}
