@@ -179,6 +179,49 @@ def cmd_calibrate(args) -> int:
     return 0
 
 
+def cmd_table1(args) -> int:
+    import time
+
+    from hvs_jax import config as config_lib
+    from hvs_jax.experiments import table1
+
+    out = out_dir(args.out)
+    cfg = config_lib.load(args.config)
+    t0 = time.perf_counter()
+    rows = table1.run(cfg, seed=args.seed, rollouts=args.rollouts,
+                      progress=lambda m: print(f"{m}  ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True))
+    table1.write(rows, out)
+    _write_json(out / "summary.json", {
+        "experiment": "table1 (paper Table 1, Sec. 3.4-3.5)", "rows": rows, "seed": args.seed,
+        "rollouts": args.rollouts, "wall_s": time.perf_counter() - t0, "config": config_lib.to_dict(cfg),
+    })
+    print((out / "table1.md").read_text(), end="")
+    print(f"wrote {out / 'summary.json'}, table1.csv, table1.md")
+    return 0
+
+
+def cmd_run(args) -> int:
+    from hvs_jax import config as config_lib
+    from hvs_jax.experiments import servo, table1
+
+    out = out_dir(args.out)
+    cfg = config_lib.load(args.config)
+    e = cfg.experiment
+    exp = servo.build(e.name, cfg, repeats=int(e.repeats), seed=args.seed)
+    modes = servo.MODES if args.mode == "both" else (args.mode,)
+    print(f"{e.name}: {len(exp.labels)} rollouts x {len(modes)} modes", file=sys.stderr, flush=True)
+    metrics = servo.run(exp, modes=modes)
+    rows = table1.rows_for(e.name, metrics, modes)
+    table1.write(rows, out)
+    per = [{"mode": m, "label": lab, **{k: v[i][j].item() for k, v in metrics.items()}}
+           for i, m in enumerate(modes) for j, lab in enumerate(exp.labels)]
+    _write_json(out / "summary.json", {"experiment": e.name, "rows": rows, "rollouts": per, "seed": args.seed,
+                                       "config": config_lib.to_dict(cfg)})
+    print((out / "table1.md").read_text(), end="")
+    print(f"wrote {out / 'summary.json'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="hvs", description="Hybrid multi-camera visual servoing, simulated in batch (JAX + MJX).")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
@@ -210,6 +253,21 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--rollouts", type=positive_int, default=256)
     c.add_argument("--steps", type=positive_int, default=60, help="optax steps per sensor")
     c.set_defaults(fn=cmd_calibrate)
+
+    t1 = sub.add_parser("table1", help="paper Table 1 and Sec. 3.4-3.5, Hybrid and Kinect-only, beside the paper")
+    t1.add_argument("--out", required=True, help="output folder")
+    t1.add_argument("--config", help="TOML config (default: the built-in defaults)")
+    t1.add_argument("--seed", type=seed_int, default=0)
+    t1.add_argument("--rollouts", type=positive_int, default=None,
+                    help="rollouts per experiment and mode (default: the paper's protocol sizes)")
+    t1.set_defaults(fn=cmd_table1)
+
+    r = sub.add_parser("run", help="one experiment from a config (its [experiment] section)")
+    r.add_argument("config", help="TOML config, e.g. configs/ball.toml")
+    r.add_argument("--out", required=True, help="output folder")
+    r.add_argument("--seed", type=seed_int, default=0)
+    r.add_argument("--mode", choices=("both", "hybrid", "kinect_only"), default="both")
+    r.set_defaults(fn=cmd_run)
     return p
 
 

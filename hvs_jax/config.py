@@ -162,6 +162,43 @@ class MasterConfig:
 
 
 @dataclass(frozen=True)
+class GoalConfig:
+    """The goal update, Eq. 1 (paper Sec. 2.3)."""
+
+    alpha: float = param(0.8, "-", "paper Sec. 2.3: movement discount alpha", 0.01, 1.0)
+    near_m: float = param(0.02, "m", "paper Sec. 2.3: alpha = 1 when the target is closer than 2 cm", 0.0, 0.5)
+    yaw_hold_m: float = param(
+        0.05, "m", "assumed: below this horizontal offset yaw(s - y) is noise, so a* keeps its yaw", 0.0, 1.0
+    )
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Eq. 2 weights and the execution scheme (paper Sec. 2.3-2.4, Fig. 3)."""
+
+    w1_m: float = param(1e-3, "m", "assumed (paper: empirically set): W1 = 1 / w1_m^2 on the tip position", 1e-5, 1.0)
+    w2_rad: float = param(1e-2, "rad", "assumed: W2 = 1 / w2_rad^2 on the approach axis", 1e-4, 10.0)
+    c_rad: float = param(1.0, "rad", "assumed: C = 1 / c_rad^2 on the joint change", 1e-3, 1e3)
+    planning: str = param(
+        "stop_and_go", "-",
+        "paper Conclusions 3: the real arm stopped before each new plan (~1 Hz), which Table 1's times "
+        "reflect; 'parallel' is the design of Fig. 3", choices=("parallel", "stop_and_go"))
+    stop_and_go_pause_s: float = param(0.7, "s", "assumed: gives the ~1 Hz cycle of paper Conclusions 3", 0.0, 10.0)
+    execution: str = param("physics", "-", "MJX physics, or kinematic (the arm follows the reference exactly)",
+                           choices=("physics", "kinematic"))
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """Which experiment `hvs run` runs (paper Sec. 3.2-3.5)."""
+
+    name: str = param("ball", "-", "paper Sec. 3.2 ball, 3.3 bullseye, 3.4 straw, 3.5 hand; free motion",
+                      choices=("ball", "bullseye", "straw", "hand", "free"))
+    repeats: float = param(1.0, "-", "rollouts per protocol case (each with its own noise draws)", 1.0, 1e4)
+    horizon_s: float = param(0.0, "s", "simulated time per rollout; 0 = the experiment's default", 0.0, 600.0)
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration; `Config()` is the default workcell and experiment."""
 
@@ -172,6 +209,9 @@ class Config:
     kinect: KinectConfig = field(default_factory=KinectConfig)
     stereo: StereoConfig = field(default_factory=StereoConfig)
     master: MasterConfig = field(default_factory=MasterConfig)
+    goal: GoalConfig = field(default_factory=GoalConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
 
     def __post_init__(self):
         ws, arm = self.workspace, self.arm

@@ -32,6 +32,7 @@ from hvs_jax.workcell import PARK_Z_M, Workcell
 
 IK_ITERATIONS = 10  # warm-started from the previous plan: converges in <= 10 (tests/test_ik.py)
 SUCCESS_TOL_M = 0.005  # paper Sec. 3.2-3.3: within 5 mm of the target's surface
+DELIVER_RADIUS_M = 0.03  # assumed: the released item's centre within 3 cm of the palm centre
 
 
 @register_dataclass
@@ -90,21 +91,22 @@ class Task:
         return int(round(cfg.stereo.latency_s / cfg.sim.tick_s))
 
 
-def default_params(cfg, alpha: float = goal_lib.ALPHA) -> LoopParams:
+def default_params(cfg) -> LoopParams:
     """LoopParams from a Config (paper defaults where the paper gives them)."""
     v, a = trajectory.limits_from_config(cfg)
+    pl = cfg.planner
     return LoopParams(
-        goal=goal_lib.GoalParams.from_config(cfg, alpha=alpha),
-        weights=ik.default_weights(),
+        goal=goal_lib.GoalParams.from_config(cfg, alpha=cfg.goal.alpha, near_m=cfg.goal.near_m),
+        weights=ik.default_weights(pl.w1_m, pl.w2_rad, pl.c_rad),
         hysteresis_m=jnp.asarray(cfg.master.hysteresis_m, jnp.float32),
         kinect=kinect.KinectParams.from_config(cfg),
         stereo=stereo.StereoParams.from_config(cfg),
         v_max_rad_s=jnp.asarray(v, jnp.float32),
         a_max_rad_s2=jnp.asarray(a, jnp.float32),
-        pause_s=jnp.asarray(0.7, jnp.float32),  # paper Conclusions 3: ~1 Hz stop-and-go cycle
+        pause_s=jnp.asarray(pl.stop_and_go_pause_s, jnp.float32),
         # yaw(s - y) is ill-conditioned once the tool is near the target (the offset's direction
         # is noise): hold the last a* there (assumed; the paper does not say what it did).
-        yaw_hold_m=jnp.asarray(0.05, jnp.float32),
+        yaw_hold_m=jnp.asarray(cfg.goal.yaw_hold_m, jnp.float32),
         kinect_only=jnp.asarray(cfg.master.mode == "kinect_only"),
     )
 
@@ -118,6 +120,7 @@ class Scenario:
     target_pos_m: jax.Array  # (n_ticks, 3) target body position per tick
     target_quat: jax.Array  # (4,) target body orientation
     key: jax.Array
+    goal_tick: jax.Array  # () int: success counts from this tick on (the target has arrived and paused)
 
 
 @register_dataclass
@@ -211,9 +214,10 @@ def _criterion(task: Task, d, target_pos, target_rot):
         contact = (local[1] >= -task.success_tol_m) & (jnp.abs(local[0]) < 0.1) & (jnp.abs(local[2] + 0.0) < 0.14)
         inside = (local[0] / half[0]) ** 2 + (local[2] / half[2]) ** 2 <= 1.0
         return contact & inside, contact & ~inside, dist, dist
-    # deliver: the gripper over the palm (within its radius, 3-12 cm above it) (Sec. 3.5)
+    # deliver: the item released over the palm: the gripper within 3 cm of the palm centre
+    # horizontally (the 5 cm cube then lands on the ~9 x 11 cm palm) and 3-18 cm above it (Sec. 3.5).
     above = tip - aim
-    ok = (jnp.linalg.norm(above[:2]) < 0.045) & (above[2] > 0.03) & (above[2] < 0.12)
+    ok = (jnp.linalg.norm(above[:2]) < DELIVER_RADIUS_M) & (above[2] > 0.03) & (above[2] < 0.18)
     return ok, jnp.array(False), jnp.linalg.norm(above[:2]), jnp.linalg.norm(above[:2])
 
 
@@ -249,7 +253,7 @@ def init_state(task: Task, p: LoopParams, sc: Scenario) -> LoopState:
 def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye, st: LoopState, xs):
     """One tick of the loop: sense, switch, plan at a boundary, execute. Returns (state, trace)."""
     wc, s = task.wc, task.sensing
-    i, target_pos, target_quat, key = xs
+    i, target_pos, target_quat, key, goal_tick = xs
     t_s = i * wc.config.sim.tick_s
     mocap = jnp.asarray(wc.mocap_pos0)
     mocap = mocap.at[s.target.mocap].set(target_pos)
@@ -320,6 +324,8 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
     target_rot = d.xmat[s.target.body].reshape(3, 3)
     ok, bad, dist, acc = _criterion(task, d, target_pos, target_rot)
     m = st.metrics
+    counts = i >= goal_tick
+    ok, bad = ok & counts, bad & counts
     first = ok & ~m.success & ~m.failed
     metrics = Metrics(
         success=m.success | first,
@@ -352,6 +358,7 @@ def rollout(task: Task, p: LoopParams, sc: Scenario, trace: bool = False):
     ticks = jnp.arange(task.n_ticks)
     keys = jax.random.split(k_ticks, task.n_ticks)
     quats = jnp.broadcast_to(sc.target_quat, (task.n_ticks, 4))
+    goal_ticks = jnp.broadcast_to(sc.goal_tick, (task.n_ticks,))
     final, tr = jax.lax.scan(lambda c, x: tick(task, p, reg, he, c, x), init_state(task, p, sc),
-                             (ticks, sc.target_pos_m, quats, keys))
+                             (ticks, sc.target_pos_m, quats, keys, goal_ticks))
     return (final.metrics, tr) if trace else final.metrics

@@ -292,3 +292,188 @@ def pk_throughput(wc, batch: int = 4096, repeats: int = 10, seed: int = 0, end: 
     finally:
         torch.set_num_threads(old_threads)
     return batch / min(times)
+
+
+# ------------------------------------------------- IK: hvs_jax's Eq. 2 vs pytorch-kinematics
+
+IK_POS_TOL_M = 1e-3  # 1 mm of tip position
+IK_AXIS_TOL_RAD = np.radians(0.5)  # 0.5 deg of approach (tool z) axis
+IK_ITERATION_LADDER = (2, 3, 4, 5, 6, 8, 10, 15, 20, 30, 50)  # tried in order, smallest that works wins
+IK_MIN_CONVERGED = 0.99
+
+
+def ik_problems(wc, batch: int, seed: int = 0, tool: str = "touch"):
+    """`batch` reachable IK problems near the home pose, with their warm starts.
+
+    q_true = home_q + U(+-0.5 rad) per joint, q_init = q_true + U(+-0.25 rad), both clipped
+    to the joint limits (not binding near home). The goals are MuJoCo C (float64) FK of
+    q_true at the tool tip site: position (N, 3) and rotation (N, 3, 3), whose column 2 is
+    the approach axis. Returns float32 q_true, q_init and float64 pos, rot.
+    """
+    from hvs_jax.workcell import TOOL_TIPS
+
+    lo, hi = (np.asarray(x, np.float64) for x in wc.joint_limits)
+    rng = np.random.default_rng(seed)
+    home = np.asarray(wc.home_q, np.float64)
+    q_true = np.clip(home + rng.uniform(-0.5, 0.5, (batch, 6)), lo, hi).astype(np.float32)
+    q_init = np.clip(q_true + rng.uniform(-0.25, 0.25, (batch, 6)), lo, hi).astype(np.float32)
+    pos, rot = _mj_site_pose(wc, q_true, TOOL_TIPS[tool])
+    return q_true, q_init, pos, rot
+
+
+def _mj_site_pose(wc, qs, site_name: str):
+    m = wc.mj_model
+    site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, site_name)
+    if site < 0:
+        raise ValueError(f"workcell model has no site {site_name!r}")
+    d = mujoco.MjData(m)
+    qs = np.asarray(qs, np.float64).reshape(-1, 6)
+    pos, rot = np.empty((len(qs), 3)), np.empty((len(qs), 3, 3))
+    for i, q in enumerate(qs):
+        d.qpos[:6] = q
+        mujoco.mj_kinematics(m, d)
+        pos[i] = d.site_xpos[site]
+        rot[i] = d.site_xmat[site].reshape(3, 3)
+    return pos, rot
+
+
+def ik_solved(wc, q, pos_goal, rot_goal, tool: str = "touch") -> np.ndarray:
+    """bool (N,): tip within IK_POS_TOL_M and approach axis within IK_AXIS_TOL_RAD of the goal.
+
+    One referee for both solvers: MuJoCo C float64 FK of the returned joint vectors, the
+    5-DoF criterion of Eq. 2 (position + tool axis; the roll about the axis is free).
+    """
+    from hvs_jax.workcell import TOOL_TIPS
+
+    pos, rot = _mj_site_pose(wc, q, TOOL_TIPS[tool])
+    pos_err = np.linalg.norm(pos - pos_goal, axis=-1)
+    cos = np.clip(np.sum(rot[:, :, 2] * np.asarray(rot_goal)[:, :, 2], axis=-1), -1.0, 1.0)
+    ok = (pos_err <= IK_POS_TOL_M) & (np.arccos(cos) <= IK_AXIS_TOL_RAD)
+    return ok & np.all(np.isfinite(q), axis=-1)
+
+
+def _wall_s(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def ik_throughput(wc, batch: int = 1024, seed: int = 0, repeats: int = 3, tool: str = "touch",
+                  pk_compile: bool = False, min_converged: float = IK_MIN_CONVERGED) -> dict:
+    """IK solves per second: hvs_jax.planner.ik (Eq. 2, LM) against pk.PseudoInverseIK, CPU.
+
+    Same problems (`ik_problems`: `batch` goals from random configurations near home_q, at
+    the tool tip site), same warm starts (q_true + U(+-0.25 rad)), same referee
+    (`ik_solved`: MuJoCo C FK, tip <= 1 mm and approach axis <= 0.5 deg).
+
+    Not the same problem, stated plainly: pytorch-kinematics solves the full 6-DoF pose of
+    the tip (`pk_chain(wc, 'tip_<tool>')`, goal = position + whole rotation of the tip at
+    q_true, rot_tolerance 0.5 deg on the axis-angle of the whole rotation, so its own test is
+    stricter than the referee's); ours solves Eq. 2's 5-DoF goal (tip position + approach
+    axis, roll free, plus the small ||q - q_init||^2_C term). Both have 6 joints, so both
+    goals are reachable and exactly solvable; the 6-DoF one has one more residual.
+
+    Iterations: each solver gets the smallest count of IK_ITERATION_LADDER whose referee
+    converged fraction is >= `min_converged` (the last rung otherwise), found by untimed
+    runs (for ours each rung is a compile). Ours runs that fixed count of LM steps; pk runs
+    with max_iterations = that count, early_stopping_any_converged=True (its loop ends once
+    every problem has converged or stopped improving; *_iterations reports the iterations
+    pk actually ran), clamp_to_limits=True and enforce_joint_limits=False (projection onto
+    the limits at each step, as ours; its default post-pass of 10 more clamped iterations is
+    skipped, the limits do not bind near home), other settings at their defaults (lr 1,
+    lm_damping 0.1, float32). pk's `retry_configs` is per-problem only through its (N*M, DOF)
+    `initial_config` layout, so the solver is built with num_retries=1 and then handed the
+    (N, 6) warm starts. `pk_compile` sets its use_compile (torch.compile, ~30 s warm-up).
+
+    Timing: best of `repeats`, after the tuning runs (which warm both up), the two solvers
+    timed alternately so that background load hits both alike. Ours: jit of
+    `ik.solve` over the batch padded to parallel.padded_size and sharded over jax.devices()
+    with parallel.shard_batch, inputs on device, until block_until_ready; pk: `solve` on
+    torch tensors with torch.set_num_threads(all cores) (restored after). Rates count the
+    `batch` real problems. Raises ImportError if pytorch_kinematics (or torch) is missing.
+    """
+    pk, torch = _import_pk()
+    import jax
+    import jax.numpy as jnp
+
+    from hvs_jax import parallel
+    from hvs_jax.planner import ik
+
+    if batch < 1 or repeats < 1:
+        raise ValueError("batch and repeats must be at least 1")
+    q_true, q_init, pos, rot = ik_problems(wc, batch, seed, tool)
+
+    # ---- ours: jit + shard over every device
+    n = parallel.padded_size(batch)
+    args = parallel.pad_batch(tuple(jnp.asarray(x, jnp.float32) for x in (q_init, pos, rot[:, :, 2])), n)
+    args = parallel.shard_batch(args)
+
+    def jax_fn(iterations):
+        return jax.jit(lambda q0, y, a: ik.solve(wc, q0, y, a, iterations=iterations, tool=tool))
+
+    for jax_iters in IK_ITERATION_LADDER:
+        f = jax_fn(jax_iters)
+        res = jax.block_until_ready(f(*args))
+        jax_ok = ik_solved(wc, np.asarray(res.q)[:batch], pos, rot, tool)
+        if jax_ok.mean() >= min_converged:
+            break
+
+    # ---- pytorch-kinematics: same problems, 6-DoF goal pose of the tip
+    chain = pk_chain(wc, f"tip_{tool}", dtype=torch.float32)
+    goal = np.tile(np.eye(4), (batch, 1, 1))
+    goal[:, :3, :3], goal[:, :3, 3] = rot, pos
+    target = pk.Transform3d(matrix=torch.as_tensor(goal, dtype=torch.float32))
+    th_init = torch.as_tensor(q_init)
+
+    def pk_solver(max_iterations):
+        s = pk.PseudoInverseIK(
+            chain, pos_tolerance=IK_POS_TOL_M, rot_tolerance=float(IK_AXIS_TOL_RAD),
+            retry_configs=th_init[:1], max_iterations=max_iterations,
+            early_stopping_any_converged=True, enforce_joint_limits=False, clamp_to_limits=True,
+            use_compile=pk_compile)
+        s.initial_config = th_init  # (N * 1, 6): one warm start per problem
+        return s
+
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    old_threads = torch.get_num_threads()
+    torch.set_num_threads(cores)
+    try:
+        for pk_max in IK_ITERATION_LADDER:
+            solver = pk_solver(pk_max)
+            sol = solver.solve(target)
+            pk_ok = ik_solved(wc, sol.solutions[:, 0].numpy(), pos, rot, tool)
+            if pk_ok.mean() >= min_converged:
+                break
+        # Interleaved, so that a burst of background load hits both alike.
+        jax_times, pk_times = [], []
+        for _ in range(repeats):
+            jax_times.append(_wall_s(lambda: jax.block_until_ready(f(*args))))
+            pk_times.append(_wall_s(lambda: solver.solve(target)))
+        jax_dt, pk_dt = min(jax_times), min(pk_times)
+    finally:
+        torch.set_num_threads(old_threads)
+
+    jax_rate, pk_rate = batch / jax_dt, batch / pk_dt
+    return {
+        "jax_solves_per_s": jax_rate,
+        "pk_solves_per_s": pk_rate,
+        "ratio": jax_rate / pk_rate,
+        "jax_converged_fraction": float(jax_ok.mean()),
+        "pk_converged_fraction": float(pk_ok.mean()),
+        "pk_own_converged_fraction": float(sol.converged_any.float().mean()),
+        "jax_iterations": int(jax_iters),
+        "pk_iterations": int(sol.iterations),
+        "pk_max_iterations": int(pk_max),
+        "batch": int(batch),
+        "jax_devices": len(jax.devices()),
+        "torch_threads": int(cores),
+        "pk_compile": bool(pk_compile),
+        "note": (f"pk solves the 6-DoF tip pose (position + full rotation), ours the 5-DoF goal of "
+                 f"Eq. 2 (position + approach axis); same {batch} goals near home and warm starts "
+                 f"(+-0.25 rad); converged = MuJoCo FK tip <= 1 mm and axis <= 0.5 deg; each solver "
+                 f"at the fewest iterations giving >= {min_converged:.0%}; pk early-stops when all "
+                 f"converge, ours runs a fixed count; best of {repeats}, float32, CPU"),
+    }

@@ -174,7 +174,8 @@
     <body name="target_face" mocap="true" pos="0 0.7 -3.5">
       <!-- 20 cm smiley face printed on a box; the mouth is the target (Sec. 3.4). -->
       <geom name="face_box" type="box" size="0.1 0.1 0.1" material="yellow" group="4"/>
-      <geom name="mouth" type="ellipsoid" pos="0 -0.1 -0.04" size="0.04 0.003 0.012" material="red" group="4"/>
+      <!-- The mouth of a 20 cm smiley: 10 cm wide, 4 cm tall (assumed from Fig. 6c). -->
+      <geom name="mouth" type="ellipsoid" pos="0 -0.1 -0.04" size="0.05 0.003 0.02" material="red" group="4"/>
       <site name="mouth" pos="0 -0.103 -0.04" size="0.01"/>
     </body>
     <body name="target_hand" mocap="true" pos="0 0.6 -4.0">

@@ -44,13 +44,15 @@ PAPER = {
 EXPERIMENTS = ("ball", "bullseye", "straw", "hand", "free")
 
 
-def ball_waypoints(centre_m=(0.0, 0.0, 0.7), size_m=(1.0, 0.5, 0.5)) -> np.ndarray:
+def ball_waypoints(centre_m=(0.0, -0.15, 0.7), size_m=(1.0, 0.5, 0.5)) -> np.ndarray:
     """The 22 waypoints of Sec. 3.2 on a 100 x 50 x 50 cm (w x h x d) virtual box.
 
     The paper says "corners and face centres" and 22: 8 corners + 6 face centres = 14, so
     we read the other 8 as the midpoints of the 8 edges of the top and bottom faces
     (assumed). Box: x wide, y deep (towards the operator), z high; centred above the table
-    where the inverted arm reaches with the tool horizontal (assumed).
+    where the inverted arm reaches every waypoint with the tool horizontal towards +y: with
+    the tip at x = 0 and 0.15 < y < 0.6 the wrist would pass within d4 = 0.164 m of the base
+    axis, where no UR wrist can be (tests/test_ik.py), hence y in [-0.4, 0.1] (assumed).
     """
     c = np.asarray(centre_m, np.float32)
     hx, hy, hz = (s / 2 for s in (size_m[0], size_m[2], size_m[1]))
@@ -79,14 +81,32 @@ def moving_path(start_m, end_m, n_ticks: int, tick_s: float, speed_m_s=MOVE_SPEE
 
 
 def _ik_starts(wc, tips_m, axes, q_seed):
-    """Joint vectors putting the tool tip at tips_m with the tool along axes (host side)."""
+    """Joint vectors putting the tool tip at tips_m with the tool along axes (host side).
+
+    Where the axis cannot be met (the arm's reach), a horizontal axis is yawed by up to the
+    workspace's pi/4 towards the point's side, as the goal rule of Sec. 2.3 allows.
+    """
+    tips_m, axes = np.asarray(tips_m, np.float32), np.asarray(axes, np.float32)
     n = len(tips_m)
-    r = ik.solve(wc, jnp.broadcast_to(jnp.asarray(q_seed), (n, 6)), jnp.asarray(tips_m), jnp.asarray(axes),
-                 iterations=80)
-    q, err = np.asarray(r.q), np.asarray(r.pos_err_m)
+
+    def solve(ax):
+        r = ik.solve(wc, jnp.broadcast_to(jnp.asarray(q_seed), (n, 6)), jnp.asarray(tips_m), jnp.asarray(ax),
+                     iterations=80)
+        return np.asarray(r.q), np.asarray(r.pos_err_m)
+
+    q, err = solve(axes)
+    horizontal = np.abs(axes[:, 2]) < 1e-6
+    for gamma in (np.pi / 8, np.pi / 4):
+        bad = (err > 1e-3) & horizontal
+        if not bad.any():
+            break
+        g = np.sign(tips_m[:, 0]) * gamma
+        yawed = np.stack([np.sin(g), np.cos(g), np.zeros(n)], axis=1).astype(np.float32)
+        q2, err2 = solve(np.where(bad[:, None], yawed, axes))
+        q, err = np.where(bad[:, None], q2, q), np.where(bad, err2, err)
     if err.max() > 2e-3:
-        bad = int(np.argmax(err))
-        raise RuntimeError(f"start pose {tips_m[bad]} not reachable (IK error {err[bad] * 1e3:.1f} mm)")
+        i = int(np.argmax(err))
+        raise RuntimeError(f"start pose {tips_m[i]} not reachable (IK error {err[i] * 1e3:.1f} mm)")
     return q
 
 
@@ -104,18 +124,29 @@ def _cfg_with(cfg: config_lib.Config, tool: str) -> config_lib.Config:
     return dataclasses.replace(cfg, workcell=dataclasses.replace(cfg.workcell, tool=tool))
 
 
-def _scenarios(q0, paths, quat, key) -> loop.Scenario:
+def arrival_tick(path_m) -> int:
+    """First tick from which the target stays where it ends (it has arrived and pauses)."""
+    moving = np.linalg.norm(path_m - path_m[-1], axis=-1) > 1e-6
+    return int(np.flatnonzero(moving)[-1] + 1) if moving.any() else 0
+
+
+def _scenarios(q0, paths, quat, key, count_from_arrival: bool) -> loop.Scenario:
     n = len(q0)
+    goal = [arrival_tick(p) if count_from_arrival else 0 for p in paths]
     return loop.Scenario(q0=jnp.asarray(q0, jnp.float32), target_pos_m=jnp.asarray(paths, jnp.float32),
-                         target_quat=jnp.broadcast_to(jnp.asarray(quat), (n, 4)), key=jax.random.split(key, n))
+                         target_quat=jnp.broadcast_to(jnp.asarray(quat), (n, 4)), key=jax.random.split(key, n),
+                         goal_tick=jnp.asarray(goal, jnp.int32))
 
 
 def build(name: str, cfg: config_lib.Config | None = None, repeats: int = 1, seed: int = 0,
-          horizon_s: float | None = None, execution: str = "physics", planning: str = "parallel") -> Experiment:
-    """Build experiment `name` ('ball', 'bullseye', 'straw', 'hand', 'free')."""
+          horizon_s: float | None = None, execution: str | None = None, planning: str | None = None) -> Experiment:
+    """Build experiment `name` ('ball', 'bullseye', 'straw', 'hand', 'free'); None: from cfg."""
     if name not in EXPERIMENTS:
         raise ValueError(f"unknown experiment {name!r} (known: {', '.join(EXPERIMENTS)})")
     cfg = cfg or config_lib.Config()
+    execution = execution or cfg.planner.execution
+    planning = planning or cfg.planner.planning
+    horizon_s = horizon_s or (cfg.experiment.horizon_s or None)
     rng = np.random.default_rng(seed)
     key = jax.random.PRNGKey(seed)
     tool = {"straw": "straw", "hand": "gripper"}.get(name, "touch")
@@ -164,10 +195,11 @@ def build(name: str, cfg: config_lib.Config | None = None, repeats: int = 1, see
         horizon_s = horizon_s or 15.0
         n = int(round(horizon_s / tick))
         # 24 start/target combinations: 4 face placements x 6 starts (assumed; Sec. 3.4).
-        faces = np.array([[-0.25, 0.55, 0.75], [0.0, 0.6, 0.7], [0.25, 0.55, 0.8], [0.1, 0.5, 0.65]], np.float32)
+        # Off the x = 0 column, which the tool cannot reach pointing at +y (see ball_waypoints).
+        faces = np.array([[-0.3, 0.45, 0.75], [0.3, 0.45, 0.7], [-0.35, 0.4, 0.65], [0.35, 0.4, 0.8]], np.float32)
         mouth = wc.mj_model.site("mouth").pos.astype(np.float32)
-        offsets = np.array([[0, -0.3, 0], [-0.15, -0.25, 0.1], [0.15, -0.25, -0.05], [0, -0.2, 0.15],
-                            [-0.1, -0.35, -0.1], [0.1, -0.3, 0.1]], np.float32)
+        offsets = np.array([[0, -0.3, 0], [-0.1, -0.25, 0.1], [0.1, -0.25, -0.05], [0, -0.2, 0.15],
+                            [-0.05, -0.35, -0.1], [0.05, -0.3, 0.1]], np.float32)
         fc = np.repeat(faces, 6, axis=0)
         starts = fc + mouth + np.tile(offsets, (4, 1))
         q0 = _ik_starts(wc, starts, np.tile(TOWARD_OPERATOR, (24, 1)), home)
@@ -184,7 +216,9 @@ def build(name: str, cfg: config_lib.Config | None = None, repeats: int = 1, see
                         np.float32)
         prev = np.roll(locs, 1, axis=0)
         paths = [moving_path(a, b, n, tick, hold_ticks=5) for a, b in zip(prev, locs)]
-        release_m = 0.08  # gripper tip above the palm when the item is released (assumed)
+        # Gripper tip above the palm at release (assumed): 13 cm puts the palm 5 cm inside the
+        # stereo's 20-40 cm frustum, so the Master can switch to EinH over the hand (Sec. 2.1).
+        release_m = 0.13
         starts = prev + np.array([0.0, 0.0, release_m + 0.1], np.float32)
         q0 = _ik_starts(wc, starts, np.tile(DOWN, (12, 1)), home)
         labels = [f"hand location {i}" for i in range(12)]
@@ -195,7 +229,9 @@ def build(name: str, cfg: config_lib.Config | None = None, repeats: int = 1, see
     q0 = np.repeat(np.asarray(q0), repeats, axis=0)
     paths = np.repeat(np.stack(paths), repeats, axis=0)
     labels = [lab for lab in labels for _ in range(repeats)]
-    return Experiment(name=name, task=task, scenarios=_scenarios(q0, paths, quat, key), labels=labels)
+    # Ball and hand: success counts once the demonstrator has stopped at the waypoint (Sec. 3.2).
+    sc = _scenarios(q0, paths, quat, key, count_from_arrival=name in ("ball", "hand", "free"))
+    return Experiment(name=name, task=task, scenarios=sc, labels=labels)
 
 
 def run(exp: Experiment, params: loop.LoopParams | None = None, modes=MODES) -> dict:

@@ -1,0 +1,109 @@
+"""Table 1 of the paper (and Sec. 3.4-3.5, free motion) side by side with the simulation.
+
+Medians over the successful rollouts for time to goal, iterations and accuracy, as the
+paper reports medians (Sec. 3.2); success rates with Wilson 95% intervals.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
+
+from hvs_jax import config as config_lib
+from hvs_jax.experiments import servo
+
+# Rollouts per protocol case by default: bulls-eye "repeated twice" (Sec. 3.3); the hand
+# "moving to 12 different locations repeatedly" (Sec. 3.5, assumed twice).
+DEFAULT_REPEATS = {"ball": 1, "bullseye": 2, "straw": 1, "hand": 2, "free": 1}
+METRICS = ("success_rate", "time_to_goal_s", "iterations", "accuracy_mm")
+FIELDS = ["scenario", "mode", "rollouts", "success_rate", "success_ci95_lo", "success_ci95_hi", "time_to_goal_s",
+          "iterations", "accuracy_mm"] + [f"paper_{m}" for m in METRICS] + [f"diff_{m}" for m in METRICS]
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a success rate k/n."""
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def _median(x) -> float | None:
+    x = np.asarray(x, float)
+    return float(np.median(x)) if x.size else None
+
+
+def rows_for(name: str, metrics: dict, modes=servo.MODES) -> list[dict]:
+    """One row per mode from servo.run's metrics ((mode, rollout) arrays)."""
+    rows = []
+    for i, mode in enumerate(modes):
+        ok = metrics["success"][i] & ~metrics["failed"][i]
+        n = int(ok.size)
+        lo, hi = wilson(int(ok.sum()), n)
+        row = {
+            "scenario": name, "mode": mode, "rollouts": n,
+            "success_rate": float(ok.mean()), "success_ci95_lo": lo, "success_ci95_hi": hi,
+            "time_to_goal_s": _median(metrics["time_to_goal_s"][i][ok]),
+            "iterations": _median(metrics["iterations"][i][ok]),
+            "accuracy_mm": _median(metrics["accuracy_m"][i][ok] * 1e3),
+        }
+        paper = servo.PAPER[(name, mode)]
+        for m in METRICS:
+            row[f"paper_{m}"] = paper[m]
+            row[f"diff_{m}"] = None if paper[m] is None or row[m] is None else row[m] - paper[m]
+        rows.append(row)
+    return rows
+
+
+def run(cfg: config_lib.Config, seed: int = 0, rollouts: int | None = None, experiments=servo.EXPERIMENTS,
+        progress=None) -> list[dict]:
+    """Every experiment in both modes; `rollouts` (per experiment and mode) scales the repeats."""
+    rows = []
+    for k, name in enumerate(experiments):
+        repeats = DEFAULT_REPEATS[name]
+        exp = servo.build(name, cfg, repeats=1, seed=seed)
+        if rollouts is not None:
+            repeats = max(1, round(rollouts / len(exp.labels)))
+        if repeats != 1:
+            exp = servo.build(name, cfg, repeats=repeats, seed=seed)
+        if progress:
+            progress(f"[{k + 1}/{len(experiments)}] {name}: {len(exp.labels)} rollouts x {len(servo.MODES)} modes")
+        rows += rows_for(name, servo.run(exp))
+    return rows
+
+
+def _fmt(v, digits=2) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.{digits}f}"
+    return str(v)
+
+
+def write(rows: list[dict], out: Path) -> None:
+    """table1.csv and table1.md in `out`."""
+    with open(out / "table1.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=FIELDS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: ("" if r[k] is None else r[k]) for k in FIELDS})
+    lines = [
+        "| scenario | mode | n | success (ours / paper) | time to goal s (ours / paper) | iterations (ours / paper) "
+        "| accuracy mm (ours / paper) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['scenario']} | {r['mode']} | {r['rollouts']} "
+            f"| {_fmt(r['success_rate'])} [{r['success_ci95_lo']:.2f}, {r['success_ci95_hi']:.2f}] / {_fmt(r['paper_success_rate'])} "
+            f"| {_fmt(r['time_to_goal_s'], 1)} / {_fmt(r['paper_time_to_goal_s'], 1)} "
+            f"| {_fmt(r['iterations'], 0)} / {_fmt(r['paper_iterations'], 0)} "
+            f"| {_fmt(r['accuracy_mm'], 1)} / {_fmt(r['paper_accuracy_mm'], 1)} |"
+        )
+    (out / "table1.md").write_text("\n".join(lines) + "\n")
