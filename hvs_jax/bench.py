@@ -159,6 +159,33 @@ def sensing_per_rollout_s(wc, batch: int, seed: int, repeats: int = 5) -> float:
     return best_time(lambda: jax.block_until_ready(f(*args)), repeats) / batch
 
 
+def loop_throughput(batch: int, horizon_s: float, seed: int, repeats: int = 2) -> dict:
+    """The full loop (ball touching, Hybrid) against a physics-only rollout of the same horizon."""
+    import dataclasses
+
+    from hvs_jax import loop
+    from hvs_jax.experiments import servo
+
+    exp = servo.build("ball", horizon_s=horizon_s, repeats=-(-batch // 22), seed=seed)
+    task = exp.task
+    sc = jax.tree.map(lambda x: x[:batch], exp.scenarios)
+    p = loop.default_params(task.wc.config)
+    f = jax.jit(jax.vmap(lambda sc: loop.rollout(task, p, sc)))
+    args = parallel.shard_batch(sc)
+    jax.block_until_ready(f(args))
+    loop_s = best_time(lambda: jax.block_until_ready(f(args)), repeats)
+    steps = task.n_ticks * task.steps_per_tick
+    q0 = parallel.shard_batch(sc.q0)
+    q_ref = parallel.shard_batch(jnp.broadcast_to(sc.q0, (steps,) + sc.q0.shape), axis=1)
+    g = sharded_rollout_fn(task.wc)
+    jax.block_until_ready(g(q0, q_ref))
+    physics_s = best_time(lambda: jax.block_until_ready(g(q0, q_ref)), repeats)
+    robot_s = batch * task.n_ticks * task.wc.config.sim.tick_s
+    return {"loop_robot_s_per_wall_s": robot_s / loop_s, "loop_vs_physics_only": loop_s / physics_s,
+            "loop_wall_s": loop_s, "loop_physics_only_wall_s": physics_s, "loop_batch": batch,
+            "loop_horizon_s": task.n_ticks * task.wc.config.sim.tick_s}
+
+
 def _compile_probe_main(batch: int, steps: int) -> None:
     """Run in a fresh process: time lowering + compiling the physics rollout (JSON on stdout)."""
     wc = workcell_lib.load()
@@ -211,6 +238,11 @@ def run(out_dir: Path, seed: int = 0, batch: int = 1024, steps: int = 200, progr
         pk_kps = None
     progress(f"  MJX {mjx_kps:,.0f} /s, pytorch-kinematics {pk_kps and f'{pk_kps:,.0f}'} /s")
 
+    progress("loop: ball touching, 1024 rollouts x 2 s, against physics only")
+    loop_stats = loop_throughput(parallel.padded_size(1024), 2.0, seed)
+    progress(f"  {loop_stats['loop_robot_s_per_wall_s']:.1f} robot-s per wall-s, "
+             f"{loop_stats['loop_vs_physics_only']:.2f} x physics only")
+
     progress("compile: cold and warm persistent cache, fresh processes")
     cold, warm = compile_times(batch, steps)
     progress(f"  cold {cold:.2f} s, warm {warm:.2f} s")
@@ -219,11 +251,14 @@ def run(out_dir: Path, seed: int = 0, batch: int = 1024, steps: int = 200, progr
         "mjx_vs_native_physics": mjx_sps / native_sps,
         "kinematics_vs_pytorch_kinematics": (mjx_kps / pk_kps) if pk_kps else None,
         "sensing_vs_physics_tick": sense_s / physics_tick_s,
+        "loop_robot_s_per_wall_s": loop_stats["loop_robot_s_per_wall_s"],
+        "loop_vs_physics_only": loop_stats["loop_vs_physics_only"],
         "compile_cold_s": cold,
         "compile_warm_s": warm,
         "mjx_physics_steps_per_s": mjx_sps,
         "native_physics_steps_per_s": native_sps,
         "physics_final_qpos_max_diff_rad": float(np.max(np.abs(np.asarray(mjx_q) - native_q))),
+        **{k: v for k, v in loop_stats.items() if k not in ("loop_robot_s_per_wall_s", "loop_vs_physics_only")},
         "sensing_per_rollout_us": sense_s * 1e6,
         "physics_tick_per_rollout_us": physics_tick_s * 1e6,
         "tick_s": wc.config.sim.tick_s,

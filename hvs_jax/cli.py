@@ -91,8 +91,9 @@ def cmd_bench(args) -> int:
     s = bench.run(out, seed=args.seed, batch=args.batch, steps=args.steps,
                   progress=lambda msg: print(msg, file=sys.stderr, flush=True))
     for key in ("mjx_vs_native_physics", "kinematics_vs_pytorch_kinematics", "sensing_vs_physics_tick",
+                "loop_robot_s_per_wall_s", "loop_vs_physics_only", "ik_vs_pytorch_kinematics",
                 "compile_cold_s", "compile_warm_s"):
-        v = s[key]
+        v = s.get(key)
         print(f"{key:36s} {v:.3f}" if v is not None else f"{key:36s} n/a")
     print(f"wrote {out / 'summary.json'}")
     return 0

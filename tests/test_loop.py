@@ -99,14 +99,14 @@ def single_inputs(setup):
 
 
 def law_checks(tr, i, home_tip):
-    """(|s - y*_{k-1}|, |s - y*_k|, y*_k - s) for every new segment k of rollout i.
+    """Per new segment k of rollout i: (|s - y*_{k-1}|, |s - y*_k|, y*_k - s, y*_k - y*_{k-1}, s - y*_{k-1}).
 
     Per Fig. 3 the goal of segment k is planned while segment k-1 runs, from y*_{k-1}
     (its expected end, y_k(t0) in Eq. 1) and the estimate s the loop holds then. The
-    loop plans on the first tick of segment k-1 (the tick after its boundary; the very
-    first plan on the tick the first estimate arrives, from the tip at q0), so s is
-    read from the trace at that tick: the law then holds to float precision, no
-    tolerance for s's ToF jitter is needed.
+    loop plans on the tick after segment k-1's boundary tick (the very first plan on the
+    tick the first estimate arrives, from the tip at q0), so s is read from the trace at
+    that tick: the law then holds to float precision, and no tolerance for the ~1-2 mm
+    tick-to-tick jitter of s (ToF noise floor, rotating ray pattern) is needed.
     """
     b = np.flatnonzero(tr["boundary"][i])
     y, s = tr["y_goal_m"][i], tr["s_m"][i]
@@ -211,10 +211,13 @@ def test_new_parameter_values_do_not_recompile(kin, setup):
 
 # --- 4. physics execution tracks the kinematic one -----------------------------------------
 
-# Measured (perfect sensing, alpha 0.8, 33 cm approach): the MJX servos lag the reference
-# by up to ~X mm during the first, fast segment and settle within ~Y mm once converged.
-PHYS_MAX_DEV_M = 0.02
-PHYS_END_DEV_M = 0.003
+# Measured (perfect sensing, alpha 0.8, 33 cm approach, 2 CPU cores): the MJX servos lag
+# the kinematic reference by up to 19.1 mm during the first, fast segment (the tip peaks
+# at 0.38 m/s: a ~50 ms lag), 7 mm in the second, and stay within 1.5 mm over the last 2 s
+# (converged; s itself differs by <= 1.4 mm on a few ticks where the arm occludes a Kinect
+# differently). Tolerances: ~1.5x and ~2.5x those.
+PHYS_MAX_DEV_M = 0.03
+PHYS_END_DEV_M = 0.004
 
 
 def test_physics_tracks_kinematic(wc, setup, kin, single_inputs):
@@ -282,7 +285,7 @@ def test_stop_and_go_pauses_between_segments(wc, setup, kin, single_inputs):
     for bk in b_sg[1:]:
         still = tip[bk - n: bk + 1]
         assert np.abs(still - still[0]).max() < 1e-6, bk
-        assert np.abs(tip[bk - n - 2] - still[0]).max() > 1e-6, bk  # it did move before the pause
+        assert np.abs(tip[bk - n - 2] - still[0]).max() > 1e-6, bk  # ... and not longer than pause_s + 1 tick
     # Eq. 1 holds in stop-and-go too: there the plan is made on the boundary tick itself.
     y, s = tr["y_goal_m"][0], tr["s_m"][0]
     for bk, prev in zip(b_sg[1:], b_sg[:-1]):
