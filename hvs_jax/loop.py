@@ -290,7 +290,9 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
     at_rest = st.seg_t_s >= st.segment.duration_s
     tick_dt = wc.config.sim.tick_s
     wait_s = jnp.where(at_rest, st.wait_s - tick_dt, st.wait_s)
-    may_plan = jnp.asarray(True) if task.planning == "parallel" else at_rest & (wait_s <= 0.0)
+    # Test the pause left before this tick's decrement, so the arm rests at least pause_s
+    # (half a tick of margin against float error in sums of tick_s).
+    may_plan = jnp.asarray(True) if task.planning == "parallel" else at_rest & (st.wait_s <= 0.5 * tick_dt)
     plan_now = s_ok & ~st.have_next & may_plan
     y_plan, a_plan, q_plan, conv = plan(task, p, st.y_goal_m, st.segment.q_goal, st.a_goal, s_new)
     q_next = jnp.where(plan_now, q_plan, st.q_next)

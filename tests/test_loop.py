@@ -135,7 +135,7 @@ def test_goal_follows_eq1_with_the_discount(kin, setup, i, alpha):
         # |s - y*_k| = (1 - alpha) |s - y*_{k-1}| and the step is along s - y*_{k-1}.
         assert d_new == pytest.approx((1 - alpha) * d_prev, rel=1e-3, abs=2e-5)
         np.testing.assert_allclose(step, alpha * to_s, atol=2e-5)
-    for d_prev, d_new, off, _, _ in near:
+    for _, _, off, _, _ in near:
         assert np.abs(off).max() < 2e-5  # alpha = 1: y*_k = s
     # The goal jumps straight to s once inside 2 cm (not just "a bit closer").
     assert rows[len(far)][0] < NEAR_M and np.linalg.norm(rows[len(far)][2]) < 2e-5
@@ -264,7 +264,7 @@ def test_parked_target_gives_finite_metrics_and_no_motion(kin, setup, wc):
 
 
 def test_stop_and_go_pauses_between_segments(wc, setup, kin, single_inputs):
-    task, f = compiled(wc, setup["sensing"], "kinematic", "stop_and_go")
+    _, f = compiled(wc, setup["sensing"], "kinematic", "stop_and_go")
     m, tr = to_np(f(*single_inputs))
     tick_s = wc.config.sim.tick_s
     pause_ticks = float(setup["perfect"].pause_s) / tick_s
@@ -277,11 +277,10 @@ def test_stop_and_go_pauses_between_segments(wc, setup, kin, single_inputs):
     # The arm stands still before each new segment starts (kinematic execution: the tip is
     # exactly constant), i.e. the pause is a pause, not a slow segment. tip_m is sampled at
     # tick starts and the arm arrives inside a tick, so n still intervals between samples
-    # mean a rest in [n, n + 1) ticks. The loop counts the arrival tick into the pause
-    # (it decrements wait_s before testing it), so the rest is in [pause_s - tick_s, pause_s):
-    # n >= pause_ticks - 1 here (n = pause_ticks if the wait is tested before the decrement).
+    # mean a rest in [n, n + 1) ticks. The loop tests the pause left before decrementing it,
+    # so the arm rests at least pause_s: n >= pause_ticks still intervals.
     tip = tr["tip_m"][0]
-    n = int(round(pause_ticks)) - 1
+    n = int(round(pause_ticks))
     for bk in b_sg[1:]:
         still = tip[bk - n: bk + 1]
         assert np.abs(still - still[0]).max() < 1e-6, bk
