@@ -1,0 +1,78 @@
+"""Experiment configs, the protocol builders, Table 1 rows, and `hvs run` end to end."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hvs_jax import cli
+from hvs_jax import config as C
+from hvs_jax.experiments import servo, table1
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_22_waypoints_on_the_box():
+    pts = servo.ball_waypoints(centre_m=(0.0, 0.0, 0.0), size_m=(1.0, 0.5, 0.5))
+    assert pts.shape == (22, 3) and len({tuple(p) for p in np.round(pts, 6)}) == 22
+    # all on the surface of the 100 x 50 (deep, y) x 50 (high, z) cm box
+    on_face = np.isclose(np.abs(pts), [0.5, 0.25, 0.25]).any(axis=1)
+    assert on_face.all()
+    corners = np.isclose(np.abs(pts), [0.5, 0.25, 0.25]).all(axis=1)
+    assert corners.sum() == 8
+
+
+def test_moving_path_speed_and_arrival():
+    p = servo.moving_path([0, 0, 0], [0.5, 0, 0], 100, 0.1, speed_m_s=0.1, hold_ticks=5)
+    assert np.allclose(p[:6], 0.0) and np.allclose(p[-1], [0.5, 0, 0])
+    assert servo.arrival_tick(p) == 5 + 50
+    assert np.diff(p[:, 0]).max() == pytest.approx(0.01, abs=1e-6)
+
+
+@pytest.mark.parametrize("name", servo.EXPERIMENTS)
+def test_every_experiment_config_builds(name):
+    cfg = C.load(ROOT / "configs" / f"{name}.toml")
+    assert cfg.experiment.name == name
+    exp = servo.build(name, cfg, repeats=int(cfg.experiment.repeats))
+    n = len(exp.labels)
+    assert exp.scenarios.q0.shape == (n, 6) and exp.scenarios.target_pos_m.shape == (n, exp.task.n_ticks, 3)
+    assert np.all(np.isfinite(np.asarray(exp.scenarios.q0)))
+    expected = {"ball": 22, "bullseye": 24, "straw": 24, "hand": 12, "free": 8}[name]
+    assert n == expected  # the paper's protocol sizes (bulls-eye: 3 x 4 x 2; straw: 24; hand: 12)
+
+
+def test_wilson_interval():
+    lo, hi = table1.wilson(19, 20)
+    assert lo < 0.95 < hi and 0.7 < lo < 0.8
+    assert table1.wilson(0, 10)[0] == 0.0 and table1.wilson(10, 10)[1] == 1.0
+
+
+def test_rows_put_the_paper_beside_ours():
+    m = {k: np.zeros((2, 4)) for k in ("time_to_goal_s", "iterations", "accuracy_m")}
+    m["success"] = np.array([[True, True, True, False], [True, False, False, False]])
+    m["failed"] = np.zeros((2, 4), bool)
+    m["time_to_goal_s"][:] = 5.0
+    rows = table1.rows_for("ball", m)
+    assert rows[0]["success_rate"] == 0.75 and rows[1]["success_rate"] == 0.25
+    assert rows[0]["paper_success_rate"] == 0.95 and rows[0]["diff_success_rate"] == pytest.approx(-0.2)
+    assert rows[0]["time_to_goal_s"] == 5.0 and rows[0]["diff_time_to_goal_s"] == pytest.approx(-4.0)
+
+
+def test_hvs_run_end_to_end(tmp_path, capsys):
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text('[experiment]\nname = "bullseye"\nhorizon_s = 1.0\n[planner]\nexecution = "kinematic"\n')
+    out = tmp_path / "out"
+    assert cli.main(["run", str(cfg), "--out", str(out), "--mode", "hybrid"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["experiment"] == "bullseye" and len(s["rollouts"]) == 12
+    for r in s["rollouts"]:
+        assert all(np.isfinite(v) for k, v in r.items() if isinstance(v, float))
+    assert (out / "table1.md").read_text().startswith("| scenario")
+
+
+def test_unknown_experiment_exits_2(tmp_path, capsys):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text('[experiment]\nname = "juggling"\n')
+    assert cli.main(["run", str(cfg), "--out", str(tmp_path / "o")]) == 2
+    assert "experiment.name" in capsys.readouterr().err
