@@ -238,6 +238,16 @@ def run(out_dir: Path, seed: int = 0, batch: int = 1024, steps: int = 200, progr
         pk_kps = None
     progress(f"  MJX {mjx_kps:,.0f} /s, pytorch-kinematics {pk_kps and f'{pk_kps:,.0f}'} /s")
 
+    progress("IK (Eq. 2) against pytorch-kinematics's batched IK, same problems and accuracy")
+    try:
+        from hvs_jax import oracles
+
+        ik_stats = oracles.ik_throughput(wc, batch=parallel.padded_size(1024), seed=seed)
+        progress(f"  ours {ik_stats['jax_solves_per_s']:,.0f} /s, pytorch-kinematics {ik_stats['pk_solves_per_s']:,.0f} /s")
+    except ImportError as e:
+        progress(f"  pytorch-kinematics unavailable ({e}); ratio not measured")
+        ik_stats = {}
+
     progress("loop: ball touching, 1024 rollouts x 2 s, against physics only")
     loop_stats = loop_throughput(parallel.padded_size(1024), 2.0, seed)
     progress(f"  {loop_stats['loop_robot_s_per_wall_s']:.1f} robot-s per wall-s, "
@@ -251,6 +261,7 @@ def run(out_dir: Path, seed: int = 0, batch: int = 1024, steps: int = 200, progr
         "mjx_vs_native_physics": mjx_sps / native_sps,
         "kinematics_vs_pytorch_kinematics": (mjx_kps / pk_kps) if pk_kps else None,
         "sensing_vs_physics_tick": sense_s / physics_tick_s,
+        "ik_vs_pytorch_kinematics": ik_stats.get("ratio"),
         "loop_robot_s_per_wall_s": loop_stats["loop_robot_s_per_wall_s"],
         "loop_vs_physics_only": loop_stats["loop_vs_physics_only"],
         "compile_cold_s": cold,
@@ -259,6 +270,7 @@ def run(out_dir: Path, seed: int = 0, batch: int = 1024, steps: int = 200, progr
         "native_physics_steps_per_s": native_sps,
         "physics_final_qpos_max_diff_rad": float(np.max(np.abs(np.asarray(mjx_q) - native_q))),
         **{k: v for k, v in loop_stats.items() if k not in ("loop_robot_s_per_wall_s", "loop_vs_physics_only")},
+        "ik": ik_stats,
         "sensing_per_rollout_us": sense_s * 1e6,
         "physics_tick_per_rollout_us": physics_tick_s * 1e6,
         "tick_s": wc.config.sim.tick_s,

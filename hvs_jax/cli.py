@@ -223,6 +223,20 @@ def cmd_run(args) -> int:
     return 0
 
 
+def cmd_sweep(args) -> int:
+    from hvs_jax import sweep
+
+    spec = sweep.load_spec(args.sweep)
+    out = out_dir(args.out)
+    summary = sweep.run(spec, out, progress=lambda m: print(m, file=sys.stderr, flush=True))
+    for name, e in summary["experiments"].items():
+        b = e["best"]
+        if b:
+            print(f"{name}: best {e['metric']} {b[e['metric']]:.3f} {b['ci95']} at {b['params']}")
+    print(f"wrote {out / 'summary.json'} and {out / 'results.csv'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="hvs", description="Hybrid multi-camera visual servoing, simulated in batch (JAX + MJX).")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
@@ -269,6 +283,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=seed_int, default=0)
     r.add_argument("--mode", choices=("both", "hybrid", "kinect_only"), default="both")
     r.set_defaults(fn=cmd_run)
+
+    sw = sub.add_parser("sweep", help="grid or random sweep of loop parameters; resumable")
+    sw.add_argument("sweep", help="sweep TOML, e.g. sweeps/alpha_hysteresis.toml")
+    sw.add_argument("--out", required=True, help="output folder (rerun to resume)")
+    sw.set_defaults(fn=cmd_sweep)
     return p
 
 

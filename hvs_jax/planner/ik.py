@@ -7,8 +7,11 @@ flange z axis in the world; the tip sites carry the flange's rotation), q_ref th
 vector the plan should stay close to (the previous plan's end, by default the warm start).
 The paper minimises f with MoveIt!; here it is a fixed number of Levenberg-Marquardt
 iterations (adaptive damping, accept/reject, steps projected onto the joint limits) on the
-12 weighted residuals, with their Jacobian built from the joint axes and anchors that one
-mjx.kinematics pass gives (the geometric Jacobian of a hinge chain, as mj_jacSite).
+12 weighted residuals, with their Jacobian built from the joint axes and anchors of one
+forward pass (the geometric Jacobian of a hinge chain, as mj_jacSite). That pass is
+`chain.fk_and_jacobian` on the arm's hinge chain, read once per workcell from the compiled
+MjModel (`chain.chain_from_workcell`): the same kinematics as mjx.kinematics, without the
+rest of the workcell's bodies.
 
 `solve_one` is one problem, pure and vmap-able; `solve` maps it over leading batch dims.
 Neither raises or returns NaN inside jit: failure is the `status` of the `IKResult`.
@@ -18,13 +21,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import weakref
 from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hvs_jax import kinematics
+from hvs_jax.planner import chain as chain_lib
 from hvs_jax.workcell import Workcell
 
 STATUS_CONVERGED = 0  # within pos_tol_m and ang_tol_rad of the goal
@@ -100,26 +104,31 @@ def _tip_site(wc: Workcell, tool: str | None) -> int:
     return wc.ids.tip_site if tool is None else wc.ids.tip_sites[tool]
 
 
+_CHAINS: "weakref.WeakKeyDictionary[Workcell, chain_lib.Chain]" = weakref.WeakKeyDictionary()
+
+
+def arm_chain(wc: Workcell) -> chain_lib.Chain:
+    """The arm's hinge chain of `wc` (flange and tool tip sites), extracted once per workcell."""
+    ch = _CHAINS.get(wc)
+    if ch is None:
+        ch = _CHAINS[wc] = chain_lib.chain_from_workcell(wc)
+    return ch
+
+
 def tip_and_axis(wc: Workcell, q: jax.Array, tool: str | None = None):
     """y(q) (3,) and a(q) (3,) of Eq. 2 at one joint vector: tip position, flange z axis."""
-    site = _tip_site(wc, tool)
-    d = kinematics.mjx_kinematics(wc, q)
-    return d.site_xpos[site], d.site_xmat[site].reshape(3, 3)[:, 2]
+    y, rot = chain_lib.fk(arm_chain(wc), q, _tip_site(wc, tool))
+    return y, rot[:, 2]
 
 
 def _pose_and_jacobian(wc: Workcell, q: jax.Array, site: int):
     """y (3,), a (3,) and the world Jacobians (3, 6) of y and of the rotation, from kinematics only.
 
     The arm is a chain of hinges, so column i is axis_i x (y - anchor_i) and axis_i (as
-    mj_jacSite); mjx.kinematics already gives the joint axes and anchors in the world,
-    which spares the com_pos pass of mjx.jac and compiles faster than jax.jacfwd.
+    mj_jacSite), accumulated in the chain's one forward pass (no com_pos pass, no jacfwd).
     """
-    d = kinematics.mjx_kinematics(wc, q)
-    jnt = np.asarray(wc.mj_model.dof_jntid[list(wc.ids.arm_dof)])
-    y = d.site_xpos[site]
-    axis = d.xaxis[jnt]
-    jacp = jnp.cross(axis, y - d.xanchor[jnt]).T
-    return y, d.site_xmat[site].reshape(3, 3)[:, 2], jacp, axis.T
+    y, rot, jac = chain_lib.fk_and_jacobian(arm_chain(wc), q, site)
+    return y, rot[:, 2], jac[:3], jac[3:]
 
 
 def solve_one(

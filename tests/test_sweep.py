@@ -1,0 +1,94 @@
+"""Sweeps: a 2 x 2 grid equals four single runs; a killed sweep resumes with nothing lost or repeated."""
+
+import csv
+
+import numpy as np
+import pytest
+
+from hvs_jax import config as C
+from hvs_jax import loop
+from hvs_jax import sweep
+from hvs_jax.config import ConfigError
+from hvs_jax.experiments import servo
+
+SWEEP = """
+[sweep]
+experiments = ["bullseye"]
+modes = ["hybrid"]
+seeds = [0]
+chunk = 16
+config = "base.toml"
+[grid]
+"goal.alpha" = [0.6, 0.9]
+"master.hysteresis_m" = [0.02, 0.08]
+"""
+BASE = '[experiment]\nhorizon_s = 6.0\n[planner]\nexecution = "kinematic"\nplanning = "parallel"\n'
+
+
+@pytest.fixture(scope="module")
+def spec_path(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sweep")
+    (d / "base.toml").write_text(BASE)
+    (d / "s.toml").write_text(SWEEP)
+    return d / "s.toml"
+
+
+def _rows(path):
+    with open(path) as f:
+        return sorted((r["setting"], r["case"], r["success"], r["time_to_goal_s"], r["accuracy_mm"])
+                      for r in csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def one_shot(spec_path, tmp_path_factory):
+    out = tmp_path_factory.mktemp("one_shot")
+    summary = sweep.run(sweep.load_spec(spec_path), out)
+    return out, summary
+
+
+def test_killed_sweep_resumes(spec_path, one_shot, tmp_path):
+    spec = sweep.load_spec(spec_path)
+    sweep.run(spec, tmp_path, max_chunks=1)  # "killed" after its first chunk
+    with open(tmp_path / "results.csv") as f:
+        assert len(list(csv.DictReader(f))) == spec.chunk
+    summary = sweep.run(spec, tmp_path)
+    with open(tmp_path / "results.csv") as f:
+        chunks = [r["chunk"] for r in csv.DictReader(f)]
+    assert len(chunks) == 4 * 12  # 4 settings x 12 bulls-eye cases, each once
+    assert _rows(tmp_path / "results.csv") == _rows(one_shot[0] / "results.csv")
+    assert summary["complete"] and summary == one_shot[1]
+
+
+def test_grid_equals_single_runs(spec_path, one_shot):
+    spec = sweep.load_spec(spec_path)
+    rows = _rows(one_shot[0] / "results.csv")
+    exp = servo.build("bullseye", spec.base, seed=0)
+    for si, setting in enumerate(spec.settings):
+        p = loop.default_params(C.replace(spec.base, setting))
+        m = servo.run(exp, p, modes=("hybrid",))
+        mine = [r for r in rows if r[0] == str(si)]
+        mine.sort(key=lambda r: int(r[1]))
+        np.testing.assert_array_equal([int(r[2]) for r in mine], m["success"][0].astype(int))
+        np.testing.assert_allclose([float(r[3]) for r in mine], m["time_to_goal_s"][0], atol=1e-3)
+
+
+def test_summary_names_the_best(one_shot):
+    _, s = one_shot
+    e = s["experiments"]["bullseye"]
+    assert e["metric"] == "accuracy_mm" and len(e["settings"]) == 4
+    vals = [p["accuracy_mm"] for p in e["settings"] if p["accuracy_mm"] is not None]
+    assert e["best"]["accuracy_mm"] == min(vals)
+
+
+@pytest.mark.parametrize("text, fragment", [
+    ('[sweep]\nexperiments = ["juggle"]\n', "unknown experiment"),
+    ('[sweep]\nbogus = 1\n', "unknown sweep key"),
+    ('[grid]\n"goal.alpha" = [2.0]\n', "out of range"),
+    ('[grid]\n"goal.alfa" = [0.5]\n', "unknown config key"),
+    ('[grid]\n"goal.alpha" = [0.5]\n[random]\n"goal.alpha" = [0.5, 1.0]\n', "not both"),
+])
+def test_bad_sweep_files(tmp_path, text, fragment):
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigError, match=fragment):
+        sweep.load_spec(p)
