@@ -17,7 +17,7 @@ Jacobian columns are mj_jacSite's for a hinge: [axis x (p_site - anchor); axis].
 
 Everything in a `Chain` is static numpy; the functions are pure, float32, jit- and
 vmap-able, and specialise at trace time on the static structure (unit joint axes turn the
-joint rotation into a two-column update, zero and unit entries drop out).
+joint rotation into a two-column update; identity link transforms drop out).
 """
 
 from __future__ import annotations
@@ -165,109 +165,68 @@ def chain_from_workcell(wc: Workcell) -> Chain:
 
 
 # ------------------------------------------------------------------------ traced side
-# Unrolled to scalars: a vector is a tuple of 3 entries, a rotation a 3x3 tuple of rows,
-# each entry either a Python float (static, from the Chain) or a traced float32 scalar.
-# Static zeros and ones drop out at trace time, and under vmap every traced entry is one
-# contiguous (batch,) array, so XLA fuses the whole pass into a few elementwise loops
-# (matrix-shaped (batch, 3, 3) values with strided slices and stacks cost ~3x more on CPU).
+# A body's world pose is carried as T = [R | p] (3, 4). The fixed link transforms are
+# static (4, 4) matrices applied as one matmul each (T @ M): under vmap that is a single
+# (batch * 3, 4) x (4, 4) GEMM whose result XLA:CPU materialises. That matters: written as
+# one elementwise expression, XLA:CPU's loop fusion re-evaluates the whole shared chain for
+# every output element (pos, rot and 36 Jacobian entries: measured 4-8x slower than this).
+# The joint rotations in between are elementwise: a two-column update for a unit axis.
 
 
-def _static(x) -> bool:
-    return isinstance(x, float)
+def _homogeneous(rot: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    M = np.eye(4)
+    M[:3, :3], M[:3, 3] = rot, pos
+    return M
 
 
-def _mul(a, b):
-    if _static(a) and _static(b):
-        return a * b
-    if _static(b):
-        a, b = b, a
-    if _static(a):
-        if a == 0.0:
-            return 0.0
-        if a == 1.0:
-            return b
-        if a == -1.0:
-            return -b
-        return np.float32(a) * b
-    return a * b
+def _apply_static(T, M: np.ndarray):
+    """T @ M for a static homogeneous M (4, 4); T itself when M is the identity."""
+    if np.array_equal(M, np.eye(4)):
+        return T
+    return T @ jnp.asarray(M, jnp.float32)
 
 
-def _add(a, b):
-    if _static(a) and a == 0.0:
-        return b
-    if _static(b) and b == 0.0:
-        return a
-    if _static(a) and _static(b):
-        return a + b
-    if _static(a):
-        a = np.float32(a)
-    if _static(b):
-        b = np.float32(b)
-    return a + b
+def _hinge(T, axis: np.ndarray, jnt_pos: np.ndarray, c, s):
+    """T @ [[rot, jnt_pos - rot @ jnt_pos], [0, 1]], rot = rotation about `axis` (c, s = cos, sin).
 
-
-def _sub(a, b):
-    return _add(a, _mul(-1.0, b))
-
-
-def _dot(u, v):
-    out = 0.0
-    for a, b in zip(u, v):
-        out = _add(out, _mul(a, b))
-    return out
-
-
-def _matvec(R, v):
-    return tuple(_dot(row, v) for row in R)
-
-
-def _matmul(R, M):
-    cols = tuple(zip(*M))
-    return tuple(tuple(_dot(row, col) for col in cols) for row in R)
-
-
-def _vadd(u, v):
-    return tuple(_add(a, b) for a, b in zip(u, v))
-
-
-def _vsub(u, v):
-    return tuple(_sub(a, b) for a, b in zip(u, v))
-
-
-def _cross(u, v):
-    return (_sub(_mul(u[1], v[2]), _mul(u[2], v[1])),
-            _sub(_mul(u[2], v[0]), _mul(u[0], v[2])),
-            _sub(_mul(u[0], v[1]), _mul(u[1], v[0])))
-
-
-def _const_vec(v: np.ndarray):
-    return tuple(float(x) for x in v)
-
-
-def _const_mat(M: np.ndarray):
-    return tuple(tuple(float(x) for x in row) for row in M)
-
-
-def _hinge(R, axis: np.ndarray, c, s):
-    """R @ rot(axis, angle) given c, s = cos, sin(angle): a two-column update when axis is
-    +-e_k, Rodrigues otherwise."""
+    That is the body turned about its hinge through the anchor (MuJoCo: R <- R rot,
+    p <- anchor - R rot @ jnt_pos). A unit axis +-e_k mixes two columns of R only.
+    """
+    cols = [T[:, 0], T[:, 1], T[:, 2]]
     k = int(np.argmax(np.abs(axis)))
     if np.count_nonzero(axis) == 1 and abs(axis[k]) == 1.0:  # a snapped unit axis
         s = s if axis[k] > 0 else -s
         i, j = (k + 1) % 3, (k + 2) % 3  # (i, j, k) cyclic: rot_k maps e_i -> c e_i + s e_j
-        out = [list(row) for row in R]
-        for r in range(3):
-            out[r][i] = _add(_mul(c, R[r][i]), _mul(s, R[r][j]))
-            out[r][j] = _sub(_mul(c, R[r][j]), _mul(s, R[r][i]))
-        return tuple(tuple(row) for row in out)
-    # rot = c I + s [u]x + (1 - c) u u^T
-    u = _const_vec(axis)
-    skew = ((0.0, -u[2], u[1]), (u[2], 0.0, -u[0]), (-u[1], u[0], 0.0))
-    uut = tuple(tuple(a * b for b in u) for a in u)
-    omc = 1.0 - c
-    rot = tuple(tuple(_add(_add(c if r == col else 0.0, _mul(s, skew[r][col])), _mul(omc, uut[r][col]))
-                      for col in range(3)) for r in range(3))
-    return _matmul(R, rot)
+        new = list(cols)
+        new[i] = c * cols[i] + s * cols[j]
+        new[j] = c * cols[j] - s * cols[i]
+    else:  # Rodrigues: rot = c I + s [u]x + (1 - c) u u^T, column by column
+        u = np.asarray(axis, np.float64)
+        skew = np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
+        ru = sum(np.float32(u[m]) * cols[m] for m in range(3) if u[m] != 0.0)
+        new = []
+        for col in range(3):
+            v = c * cols[col]
+            for m in range(3):
+                if skew[m, col] != 0.0:
+                    v = v + (s * np.float32(skew[m, col])) * cols[m]
+            if u[col] != 0.0:
+                v = v + ((1.0 - c) * np.float32(u[col])) * ru
+            new.append(v)
+    p = T[:, 3]
+    if np.any(jnt_pos != 0.0):  # p <- anchor - R rot @ jnt_pos, anchor = p + R @ jnt_pos
+        for m in range(3):
+            if jnt_pos[m] != 0.0:
+                p = p + np.float32(jnt_pos[m]) * (cols[m] - new[m])
+    return jnp.stack(new + [p], axis=1)
+
+
+def _axis_world(T, axis: np.ndarray):
+    """R @ axis: a signed column of R for a unit axis."""
+    k = int(np.argmax(np.abs(axis)))
+    if np.count_nonzero(axis) == 1 and abs(axis[k]) == 1.0:
+        return T[:, k] if axis[k] > 0 else -T[:, k]
+    return sum(np.float32(axis[m]) * T[:, m] for m in range(3) if axis[m] != 0.0)
 
 
 def _check_site(chain: Chain, site: int) -> int:
@@ -277,42 +236,36 @@ def _check_site(chain: Chain, site: int) -> int:
     return site
 
 
-def _array(entries, shape):
-    flat = [jnp.asarray(np.float32(x)) if _static(x) else x for x in entries]
-    return jnp.stack(jnp.broadcast_arrays(*flat)).reshape(shape)
-
-
 def _forward(chain: Chain, q: jax.Array, site: int, with_jac: bool):
     q = jnp.asarray(q, jnp.float32)
-    if q.shape != (len(chain.q_index),):
-        raise ValueError(f"q must have shape ({len(chain.q_index)},), got {q.shape}")
+    n = len(chain.q_index)
+    if q.shape != (n,):
+        raise ValueError(f"q must have shape ({n},), got {q.shape}")
     site = _check_site(chain, site)
     last = chain.site_link[site]
-    pos, R = _const_vec(chain.root_pos), _const_mat(chain.root_rot)
     angles = q[np.asarray(chain.q_index)] - np.asarray(chain.qpos0, np.float32)
-    cos, sin = jax.lax.optimization_barrier((jnp.cos(angles), jnp.sin(angles)))
+    cos, sin = jnp.cos(angles), jnp.sin(angles)
+    T = jnp.asarray(_homogeneous(chain.root_rot, chain.root_pos)[:3], jnp.float32)
     axes, anchors = [], []
     for i in range(last + 1):
-        pos = _vadd(pos, _matvec(R, _const_vec(chain.link_pos[i])))
-        R = _matmul(R, _const_mat(chain.link_rot[i]))
-        jp = _const_vec(chain.jnt_pos[i])
-        anchor = _vadd(pos, _matvec(R, jp))
-        axes.append(_matvec(R, _const_vec(chain.jnt_axis[i])))
-        anchors.append(anchor)
-        R = _hinge(R, chain.jnt_axis[i], cos[i], sin[i])
-        if any(x != 0.0 for x in jp):
-            pos = _vsub(anchor, _matvec(R, jp))
-    p_site = _vadd(pos, _matvec(R, _const_vec(chain.site_pos[site])))
-    rot = _matmul(R, _const_mat(chain.site_rot[site]))
-    pos_out, rot_out = _array(p_site, (3,)), _array([x for row in rot for x in row], (3, 3))
+        T = _apply_static(T, _homogeneous(chain.link_rot[i], chain.link_pos[i]))
+        jp = chain.jnt_pos[i]
+        axes.append(_axis_world(T, chain.jnt_axis[i]))
+        anchors.append(T[:, 3] if not np.any(jp != 0.0) else T @ jnp.asarray(np.append(jp, 1.0), jnp.float32))
+        T = _hinge(T, chain.jnt_axis[i], jp, cos[i], sin[i])
+    T = _apply_static(T, _homogeneous(chain.site_rot[site], chain.site_pos[site]))
+    p_site, rot = T[:, 3], T[:, :3]
     if not with_jac:
-        return pos_out, rot_out
-    n = len(chain.q_index)
-    cols = [((0.0,) * 3, (0.0,) * 3)] * n
-    for i in range(last + 1):
-        cols[int(chain.q_index[i])] = (_cross(axes[i], _vsub(p_site, anchors[i])), axes[i])
-    jac = [cols[c][0][r] for r in range(3) for c in range(n)] + [cols[c][1][r] for r in range(3) for c in range(n)]
-    return pos_out, rot_out, _array(jac, (6, n))
+        return p_site, rot
+    axis = jnp.stack(axes)  # (last + 1, 3)
+    lin = jnp.cross(axis, p_site - jnp.stack(anchors))
+    jac = jnp.concatenate([lin.T, axis.T])  # (6, last + 1), columns in chain order
+    cols = [int(c) for c in chain.q_index[:last + 1]]
+    if cols != list(range(n)):  # to the order of q; joints beyond the site's body: zero
+        where = {c: i for i, c in enumerate(cols)}
+        zero = jnp.zeros(6, jnp.float32)
+        jac = jnp.stack([jac[:, where[c]] if c in where else zero for c in range(n)], axis=1)
+    return p_site, rot, jac
 
 
 def fk(chain: Chain, q: jax.Array, site: int):

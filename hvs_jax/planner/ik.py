@@ -100,6 +100,41 @@ def _safe_norm(x, axis=-1):
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
 
 
+def _solve_spd(A: jax.Array, b: jax.Array) -> jax.Array:
+    """A^-1 b for a symmetric positive definite A (n, n): Cholesky, unrolled to scalars.
+
+    For the 6x6 damped normal equations this is ~7x faster under vmap on XLA:CPU than
+    jnp.linalg.solve (a batched LAPACK LU call); an A that is not positive definite in
+    float32 gives a non-finite result, as a singular A does through LU.
+    """
+    n = A.shape[0]
+    L = [[None] * n for _ in range(n)]
+    inv = [None] * n  # 1 / L[j][j]
+    for j in range(n):
+        d = A[j, j]
+        for k in range(j):
+            d = d - L[j][k] * L[j][k]
+        inv[j] = jax.lax.rsqrt(d)
+        for i in range(j + 1, n):
+            v = A[i, j]
+            for k in range(j):
+                v = v - L[i][k] * L[j][k]
+            L[i][j] = v * inv[j]
+    y = [None] * n  # L y = b
+    for i in range(n):
+        v = b[i]
+        for k in range(i):
+            v = v - L[i][k] * y[k]
+        y[i] = v * inv[i]
+    x = [None] * n  # L^T x = y
+    for i in reversed(range(n)):
+        v = y[i]
+        for k in range(i + 1, n):
+            v = v - L[k][i] * x[k]
+        x[i] = v * inv[i]
+    return jnp.stack(x)
+
+
 def _tip_site(wc: Workcell, tool: str | None) -> int:
     return wc.ids.tip_site if tool is None else wc.ids.tip_sites[tool]
 
@@ -170,41 +205,47 @@ def solve_one(
     site = _tip_site(wc, tool)
 
     def evaluate(q):
-        """Residuals of Eq. 2 (12,), their Jacobian (12, 6) and the pose, in one kinematics pass."""
+        """Eq. 2 at q in one kinematics pass: f, the Gauss-Newton normal equations, the pose.
+
+        The 12 residuals are r = [r_task (6); sc * (q - q_ref)] with Jacobian [J_task; diag(sc)],
+        so H = J^T J = J_task^T J_task + diag(sc^2) and g = J^T r need only the 6 task rows;
+        they are carried instead of r and J (sum(J * J) = trace(H) and J^T r = g at the end).
+        """
         y, a, jacp, jacr = _pose_and_jacobian(wc, q, site)
-        r = jnp.concatenate([sw1 * (y - y_goal), sw2 * (a - a_hat), sc * (q - q_ref)])
+        r_task = jnp.concatenate([sw1 * (y - y_goal), sw2 * (a - a_hat)])
+        r_reg = sc * (q - q_ref)
         # da/dq_i = w_i x a for the world angular velocity w_i of joint i.
-        J = jnp.concatenate([sw1[:, None] * jacp, sw2[:, None] * jnp.cross(jacr.T, a).T, jnp.diag(sc)])
-        return r, J, (y, a)
+        J_task = jnp.concatenate([sw1[:, None] * jacp, sw2[:, None] * jnp.cross(jacr.T, a).T])
+        H = J_task.T @ J_task + jnp.diag(sc * sc)
+        g = J_task.T @ r_task + sc * r_reg
+        task = jnp.sum(r_task * r_task)
+        return task + jnp.sum(r_reg * r_reg), H, g, task, (y, a)
 
     def step(i, carry):
-        q, f, r, J, ya, lam, task_window = carry
-        H = J.T @ J
-        g = J.T @ r
+        q, f, H, g, task, ya, lam, task_window = carry
         dH = jnp.diagonal(H)
         dH = jnp.maximum(dH, 1e-6 * jnp.max(dH) + _EPS)
-        dq = -jnp.linalg.solve(H + lam * jnp.diag(dH), g)
+        dq = -_solve_spd(H + lam * jnp.diag(dH), g)
         dq = jnp.where(jnp.all(jnp.isfinite(dq)), dq, 0.0)
         dq = dq * jnp.minimum(1.0, _MAX_STEP_RAD / (jnp.max(jnp.abs(dq)) + _EPS))
         q_new = jnp.clip(q + dq, lo, hi)
-        r_new, J_new, ya_new = evaluate(q_new)
-        f_new = jnp.sum(r_new * r_new)
+        f_new, H_new, g_new, task_new, ya_new = evaluate(q_new)
         accept = f_new < f  # False for a NaN f_new
         pick = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
-        q, f, r, J = pick(q_new, q), pick(f_new, f), pick(r_new, r), pick(J_new, J)
+        q, f, H, g, task = pick(q_new, q), pick(f_new, f), pick(H_new, H), pick(g_new, g), pick(task_new, task)
         ya = jax.tree.map(pick, ya_new, ya)
         lam = jnp.where(accept, jnp.maximum(lam * _LAM_DOWN, _LAM_MIN), jnp.minimum(lam * _LAM_UP, _LAM_MAX))
-        task_window = jnp.where(i == window_start, jnp.sum(r[:6] ** 2), task_window)
-        return q, f, r, J, ya, lam, task_window
+        task_window = jnp.where(i == window_start, task, task_window)
+        return q, f, H, g, task, ya, lam, task_window
 
-    # Iteration 0 takes a zero step (J = 0) and accepts q_init (f = inf): the loop body holds
-    # the only kinematics pass in the graph, which halves the compile time.
+    # Iteration 0 takes a zero step (H = 0, g = 0) and accepts q_init (f = inf): the loop body
+    # holds the only kinematics pass in the graph, which halves the compile time.
     zeros = jnp.zeros(3, jnp.float32)
     window_start = max(iterations - _STALL_WINDOW, 0)  # f is kept after this iteration
     inf = jnp.float32(jnp.inf)
-    carry = (q_init, inf, jnp.zeros(12, jnp.float32), jnp.zeros((12, 6), jnp.float32),
+    carry = (q_init, inf, jnp.zeros((6, 6), jnp.float32), jnp.zeros(6, jnp.float32), jnp.float32(0.0),
              (zeros, zeros), jnp.float32(_LAM_INIT / _LAM_DOWN), inf)
-    q, f, r, J, (y, a), lam, task_window = jax.lax.fori_loop(0, iterations + 1, step, carry)
+    q, f, H, g, task, (y, a), lam, task_window = jax.lax.fori_loop(0, iterations + 1, step, carry)
 
     pos_err = _safe_norm(y - y_goal)
     ang_err = jnp.where(a_ok, jnp.arctan2(_safe_norm(jnp.cross(a, a_hat)), jnp.dot(a, a_hat)), 0.0)
@@ -215,12 +256,13 @@ def solve_one(
     # Stalled: at the rate of the last window the tolerances are far off (a crawl towards an
     # out-of-reach or singular optimum), the gradient is orthogonal to the residual (a
     # stationary point), or every step was rejected.
-    task = jnp.sum(r[:6] ** 2)
     task_tol = jnp.mean(sw1**2) * pos_tol_m**2 + jnp.mean(sw2**2) * ang_tol_rad**2 + _EPS
     progress = jnp.clip((task_window - task) / jnp.maximum(task_window, _EPS), 0.0, 1.0 - 1e-7)
     need, rate = jnp.log(jnp.maximum(task, task_tol) / task_tol), -jnp.log1p(-progress)
     windows_needed = jnp.where(need > 0, need / jnp.maximum(rate, 1e-30), 0.0)
-    cos_gr = _safe_norm(J.T @ r) / (_safe_norm(r) * jnp.sqrt(jnp.sum(J * J)) + _EPS)
+    # |J^T r| / (|r| |J|_F), from the carried g = J^T r, f = |r|^2 and trace(H) = |J|_F^2.
+    r_norm = jnp.where(jnp.isfinite(f) & (f > _EPS), jnp.sqrt(jnp.where(jnp.isfinite(f), f, 1.0)), 0.0)
+    cos_gr = _safe_norm(g) / (r_norm * jnp.sqrt(jnp.maximum(jnp.trace(H), 0.0)) + _EPS)
     stalled = ((windows_needed > _STALL_WINDOWS) | (cos_gr < _STATIONARY_COS) | (lam >= 0.5 * _LAM_MAX)
                | ~ok)
     status = jnp.where(converged, STATUS_CONVERGED, jnp.where(stalled, STATUS_STALLED, STATUS_NOT_CONVERGED))
