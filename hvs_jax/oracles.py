@@ -390,7 +390,10 @@ def ik_throughput(wc, batch: int = 1024, seed: int = 0, repeats: int = 3, tool: 
     `ik.solve` over the batch padded to parallel.padded_size and sharded over jax.devices()
     with parallel.shard_batch, inputs on device, until block_until_ready; pk: `solve` on
     torch tensors with torch.set_num_threads(all cores) (restored after). Rates count the
-    `batch` real problems. Raises ImportError if pytorch_kinematics (or torch) is missing.
+    `batch` real problems. `pk_solves_per_s_1_thread` is pk on one torch thread, for
+    reference only: torch's multi-threaded kernels meet at a barrier per op, so one busy core
+    (another process) can slow them 10-100x, which inflates `ratio`; on a quiet machine all
+    cores are faster. Raises ImportError if pytorch_kinematics (or torch) is missing.
     """
     pk, torch = _import_pk()
     import jax
@@ -448,11 +451,16 @@ def ik_throughput(wc, batch: int = 1024, seed: int = 0, repeats: int = 3, tool: 
             if pk_ok.mean() >= min_converged:
                 break
         # Interleaved, so that a burst of background load hits both alike.
-        jax_times, pk_times = [], []
+        jax_times, pk_times, pk1_times = [], [], []
         for _ in range(repeats):
             jax_times.append(_wall_s(lambda: jax.block_until_ready(f(*args))))
             pk_times.append(_wall_s(lambda: solver.solve(target)))
+            if cores > 1:  # for reference: one torch thread is immune to a busy core
+                torch.set_num_threads(1)
+                pk1_times.append(_wall_s(lambda: solver.solve(target)))
+                torch.set_num_threads(cores)
         jax_dt, pk_dt = min(jax_times), min(pk_times)
+        pk1_dt = min(pk1_times) if pk1_times else pk_dt
     finally:
         torch.set_num_threads(old_threads)
 
@@ -467,6 +475,7 @@ def ik_throughput(wc, batch: int = 1024, seed: int = 0, repeats: int = 3, tool: 
         "jax_iterations": int(jax_iters),
         "pk_iterations": int(sol.iterations),
         "pk_max_iterations": int(pk_max),
+        "pk_solves_per_s_1_thread": batch / pk1_dt,
         "batch": int(batch),
         "jax_devices": len(jax.devices()),
         "torch_threads": int(cores),
