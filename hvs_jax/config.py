@@ -299,18 +299,20 @@ def from_dict(table: Mapping[str, Any]) -> Config:
     return _build(Config, table, "")
 
 
-def load(path: str | Path | None = None) -> Config:
-    """Load a TOML config; None gives the defaults (identical to configs/default.toml)."""
-    if path is None:
-        return Config()
+def read_toml(path: str | Path, what: str = "config") -> dict:
+    """Parse a TOML file; a missing file or bad TOML is a ConfigError naming it."""
     path = Path(path)
     if not path.is_file():
-        raise ConfigError(f"config file not found: {path}")
+        raise ConfigError(f"{what} file not found: {path}")
     try:
-        table = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"config file {path} is not valid TOML: {e}") from None
-    return from_dict(table)
+        raise ConfigError(f"{what} file {path} is not valid TOML: {e}") from None
+
+
+def load(path: str | Path | None = None) -> Config:
+    """Load a TOML config; None gives the defaults (identical to configs/default.toml)."""
+    return Config() if path is None else from_dict(read_toml(path))
 
 
 def replace(cfg: Config, overrides: Mapping[str, Any]) -> Config:

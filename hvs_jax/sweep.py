@@ -17,7 +17,6 @@ import json
 import math
 import sys
 import time
-import tomllib
 from pathlib import Path
 
 import jax
@@ -56,12 +55,7 @@ def _is_static(key: str) -> bool:
 def load_spec(path: str | Path) -> SweepSpec:
     """Read and check a sweep file; ConfigError names what is wrong."""
     path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"sweep file not found: {path}")
-    try:
-        t = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"sweep file {path} is not valid TOML: {e}") from None
+    t = config_lib.read_toml(path, "sweep")
     known = {"sweep", "grid", "random"}
     for k in t:
         if k not in known:

@@ -7,6 +7,8 @@ import jax.numpy as jnp
 from jax.tree_util import register_dataclass
 from dataclasses import dataclass
 
+from hvs_jax.sensing import camera
+
 
 @register_dataclass
 @dataclass(frozen=True)
@@ -23,6 +25,19 @@ def on_target(dist_m, hit_geom, target_geoms) -> jax.Array:
     """Rays whose first hit is one of the target's segmented geoms (static ids), (R,) bool."""
     ids = jnp.asarray(target_geoms)
     return (dist_m > 0) & jnp.any(hit_geom[:, None] == ids[None, :], axis=1)
+
+
+def visible_points(dist_m, hit_geom, target_geoms, dirs, cam_pos, R_world_cam, tan_half_h, tan_half_v,
+                   near_m, far_m):
+    """First hits of a bundle as 3D points: (world (R, 3), camera frame (R, 3), kept (R,), depth (R,)).
+
+    Kept: the ray's first hit is on the target's segmented region and inside the frustum.
+    """
+    points = cam_pos + dist_m[:, None] * dirs
+    p_cam = camera.to_camera(points, cam_pos, R_world_cam)
+    inside = camera.frustum_margin_m(p_cam, tan_half_h, tan_half_v, near_m, far_m) > 0
+    keep = on_target(dist_m, hit_geom, target_geoms) & inside
+    return points, p_cam, keep, -p_cam[:, 2]
 
 
 def masked_mean(points, mask) -> tuple[jax.Array, jax.Array]:

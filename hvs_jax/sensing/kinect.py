@@ -94,12 +94,9 @@ def detect(p: KinectParams, cam_pos, R_world_cam, dirs, dist_m, hit_geom, target
            edge_mask, bundle_radius_m, bundle_range_m, reg_R, reg_t, key) -> detection.Detection:
     """One Kinect's detection from its ray bundle (dirs (R, 3), first hits dist/geom (R,))."""
     k_noise, k_smear = jax.random.split(key)
-    hit = detection.on_target(dist_m, hit_geom, target_geoms)
-    points = cam_pos + dist_m[:, None] * dirs
-    p_cam = camera.to_camera(points, cam_pos, R_world_cam)
-    inside = camera.frustum_margin_m(p_cam, p.tan_half_h, p.tan_half_v, p.range_min_m, p.range_max_m) > 0
-    keep = hit & inside
-    depth = -p_cam[:, 2]
+    points, p_cam, keep, depth = detection.visible_points(
+        dist_m, hit_geom, target_geoms, dirs, cam_pos, R_world_cam, p.tan_half_h, p.tan_half_v,
+        p.range_min_m, p.range_max_m)
     # Axial noise along each ray, and silhouette pixels smeared towards the background.
     along = depth_sigma_m(p, depth) * jax.random.normal(k_noise, depth.shape)
     along = along + edge_mask * p.edge_smear_m * jax.random.uniform(k_smear, depth.shape)

@@ -88,12 +88,9 @@ def detect(p: StereoParams, cam_pos, R_world_cam, dirs, dist_m, hit_geom, target
            bundle_radius_m, bundle_range_m, glossy, he: HandEye, key) -> detection.Detection:
     """The stereo's detection from its ray bundle, in the world frame via the believed pose."""
     k_noise, k_gloss = jax.random.split(key)
-    hit = detection.on_target(dist_m, hit_geom, target_geoms)
-    points = cam_pos + dist_m[:, None] * dirs
-    p_cam = camera.to_camera(points, cam_pos, R_world_cam)
-    inside = camera.frustum_margin_m(p_cam, p.tan_half_h, p.tan_half_v, p.range_min_m, p.range_max_m) > 0
-    keep = hit & inside
-    depth = -p_cam[:, 2]
+    points, p_cam, keep, depth = detection.visible_points(
+        dist_m, hit_geom, target_geoms, dirs, cam_pos, R_world_cam, p.tan_half_h, p.tan_half_v,
+        p.range_min_m, p.range_max_m)
     glossy_now = glossy & jax.random.bernoulli(k_gloss, p.glossy_probability)
     measured = quantize_depth(p, depth - jnp.where(glossy_now, p.glossy_depth_bias_m, 0.0))
     scale = measured / jnp.maximum(depth, 1e-6)
