@@ -19,15 +19,18 @@ DEVICE_COUNT_FLAG = "--xla_force_host_platform_device_count"
 EIGEN_FLAG = "--xla_cpu_multi_thread_eigen"
 
 
-def host_device_count() -> int:
-    """CPU devices to expose: one per core (HVS_JAX_HOST_DEVICES overrides)."""
-    n = os.environ.get("HVS_JAX_HOST_DEVICES")
-    if n is not None:
-        return max(1, int(n))
+def cpu_cores() -> int:
+    """CPU cores this process may run on."""
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # not Linux
         return max(1, os.cpu_count() or 1)
+
+
+def host_device_count() -> int:
+    """CPU devices to expose: one per core (HVS_JAX_HOST_DEVICES overrides)."""
+    n = os.environ.get("HVS_JAX_HOST_DEVICES")
+    return max(1, int(n)) if n is not None else cpu_cores()
 
 
 def default_flags() -> dict[str, str]:

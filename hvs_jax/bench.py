@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from hvs_jax import kinematics, parallel, physics
+from hvs_jax import _env, kinematics, parallel, physics
 from hvs_jax import workcell as workcell_lib
 
 PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "optax", "numpy", "rerun-sdk",
@@ -56,7 +56,7 @@ def machine() -> dict:
     return {
         "platform": platform.platform(),
         "cpu": cpu,
-        "cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "cores": _env.cpu_cores(),
         "memory_gib": mem_gib,
         "jax_backend": jax.default_backend(),
         "jax_devices": [str(d) for d in jax.devices()],

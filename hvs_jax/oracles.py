@@ -17,11 +17,12 @@ module imports without them (they are the `[test]` extra).
 
 from __future__ import annotations
 
-import os
 import time
 
 import mujoco
 import numpy as np
+
+from hvs_jax import _env
 
 # UR10 (CB3) standard DH, m and rad (Universal Robots' published table).
 UR10_DH_D = (0.1273, 0.0, 0.0, 0.163941, 0.1157, 0.0922)
@@ -35,6 +36,28 @@ _PK_MISSING = (
 
 
 # --------------------------------------------------------------------------- DH oracle
+
+
+def mujoco_site_pose_jacobian(m: mujoco.MjModel, qs, site: int, arm_qpos=tuple(range(6))):
+    """float64 MuJoCo C pose and mj_jacSite of `site` (arm columns), one row per joint vector.
+
+    qs (N, 6) go to qpos[arm_qpos]; the rest of qpos stays at qpos0. Returns positions
+    (N, 3), rotations (N, 3, 3) and Jacobians (N, 6, 6) with rows [v; w], world frame.
+    """
+    d = mujoco.MjData(m)
+    dof = [int(m.jnt_dofadr[np.flatnonzero(m.jnt_qposadr == a)[0]]) for a in arm_qpos]
+    pos, rot, jac = [], [], []
+    for q in np.asarray(qs, np.float64):
+        d.qpos[:] = m.qpos0
+        d.qpos[list(arm_qpos)] = q
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        mujoco.mj_jacSite(m, d, jp, jr, site)
+        pos.append(d.site_xpos[site].copy())
+        rot.append(d.site_xmat[site].reshape(3, 3).copy())
+        jac.append(np.vstack([jp, jr])[:, dof])
+    return np.array(pos), np.array(rot), np.array(jac)
 
 
 def ur10_dh_fk(q) -> np.ndarray:
@@ -275,10 +298,7 @@ def pk_throughput(wc, batch: int = 4096, repeats: int = 10, seed: int = 0, end: 
     lo, hi = wc.joint_limits
     q = np.random.default_rng(seed).uniform(lo, hi, size=(batch, 6)).astype(np.float32)
     th = torch.as_tensor(q)
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        cores = os.cpu_count() or 1
+    cores = _env.cpu_cores()
     old_threads = torch.get_num_threads()
     torch.set_num_threads(cores)
     try:
@@ -437,10 +457,7 @@ def ik_throughput(wc, batch: int = 1024, seed: int = 0, repeats: int = 3, tool: 
         s.initial_config = th_init  # (N * 1, 6): one warm start per problem
         return s
 
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        cores = os.cpu_count() or 1
+    cores = _env.cpu_cores()
     old_threads = torch.get_num_threads()
     torch.set_num_threads(cores)
     try:

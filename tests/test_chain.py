@@ -13,12 +13,12 @@ import copy
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 import pytest
 
 from hvs_jax import config as config_lib
 from hvs_jax import kinematics as kin
+from hvs_jax import oracles
 from hvs_jax import workcell
 from hvs_jax.planner import chain as chain_lib
 from hvs_jax.planner import ik
@@ -37,21 +37,7 @@ def _qs(seed=0):
     return np.random.default_rng(seed).uniform(-np.pi, np.pi, (N_CONFIGS, 6)).astype(np.float32)
 
 
-def _mujoco_c(m, qs, site, arm_qpos=tuple(range(6))):
-    """float64 MuJoCo C site pose and mj_jacSite (arm columns) at each joint vector."""
-    d = mujoco.MjData(m)
-    pos, rot, jac = [], [], []
-    dof = [int(m.jnt_dofadr[np.flatnonzero(m.jnt_qposadr == a)[0]]) for a in arm_qpos]
-    for q in np.asarray(qs, np.float64):
-        d.qpos[list(arm_qpos)] = q
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_comPos(m, d)
-        jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-        mujoco.mj_jacSite(m, d, jp, jr, site)
-        pos.append(d.site_xpos[site].copy())
-        rot.append(d.site_xmat[site].reshape(3, 3).copy())
-        jac.append(np.vstack([jp, jr])[:, dof])
-    return np.array(pos), np.array(rot), np.array(jac)
+_mujoco_c = oracles.mujoco_site_pose_jacobian  # float64 MuJoCo C pose and mj_jacSite
 
 
 def _chain_fn(ch, site):

@@ -74,20 +74,7 @@ def mjx_jac(fns, qs):
 
 def mujoco_c_site(wc, qs, site):
     """float64 MuJoCo C reference: site pos (N, 3), rot (N, 3, 3), [jacp; jacr] (N, 6, 6)."""
-    m = wc.mj_model
-    d = mujoco.MjData(m)
-    pos, rot, jac = [], [], []
-    for q in np.asarray(qs, np.float64):
-        d.qpos[:] = m.qpos0
-        d.qpos[:6] = q
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_comPos(m, d)
-        jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-        mujoco.mj_jacSite(m, d, jp, jr, site)
-        pos.append(d.site_xpos[site].copy())
-        rot.append(d.site_xmat[site].reshape(3, 3).copy())
-        jac.append(np.concatenate([jp, jr])[:, list(wc.ids.arm_dof)])
-    return np.array(pos), np.array(rot), np.array(jac)
+    return oracles.mujoco_site_pose_jacobian(wc.mj_model, qs, site, wc.ids.arm_qpos)
 
 
 def rot_log(R):
