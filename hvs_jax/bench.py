@@ -161,7 +161,6 @@ def sensing_per_rollout_s(wc, batch: int, seed: int, repeats: int = 5) -> float:
 
 def loop_throughput(batch: int, horizon_s: float, seed: int, repeats: int = 2) -> dict:
     """The full loop (ball touching, Hybrid) against a physics-only rollout of the same horizon."""
-    import dataclasses
 
     from hvs_jax import loop
     from hvs_jax.experiments import servo
@@ -170,10 +169,11 @@ def loop_throughput(batch: int, horizon_s: float, seed: int, repeats: int = 2) -
     task = exp.task
     sc = jax.tree.map(lambda x: x[:batch], exp.scenarios)
     p = loop.default_params(task.wc.config)
-    f = jax.jit(jax.vmap(lambda sc: loop.rollout(task, p, sc)))
-    args = parallel.shard_batch(sc)
-    jax.block_until_ready(f(args))
-    loop_s = best_time(lambda: jax.block_until_ready(f(args)), repeats)
+    f = loop.batched_rollout(task)
+    ps = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + jnp.shape(x)), p)
+    args = parallel.shard_batch((ps, sc))
+    jax.block_until_ready(f(*args))
+    loop_s = best_time(lambda: jax.block_until_ready(f(*args)), repeats)
     steps = task.n_ticks * task.steps_per_tick
     q0 = parallel.shard_batch(sc.q0)
     q_ref = parallel.shard_batch(jnp.broadcast_to(sc.q0, (steps,) + sc.q0.shape), axis=1)

@@ -17,6 +17,7 @@ Metrics accumulate in the carry; `rollout(..., trace=True)` also returns per-tic
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 
 import jax
@@ -25,7 +26,7 @@ import numpy as np
 from jax.tree_util import register_dataclass
 
 from hvs_jax import goal as goal_lib
-from hvs_jax import kinematics, physics
+from hvs_jax import kinematics, parallel, physics
 from hvs_jax.planner import ik, trajectory
 from hvs_jax.sensing import fusion, kinect, master, sense, stereo
 from hvs_jax.workcell import PARK_Z_M, Workcell
@@ -364,3 +365,22 @@ def rollout(task: Task, p: LoopParams, sc: Scenario, trace: bool = False):
     final, tr = jax.lax.scan(lambda c, x: tick(task, p, reg, he, c, x), init_state(task, p, sc),
                              (ticks, sc.target_pos_m, quats, keys, goal_ticks))
     return (final.metrics, tr) if trace else final.metrics
+
+
+@functools.lru_cache(maxsize=16)
+def batched_rollout(task: Task):
+    """jit(vmap(rollout)) over (LoopParams, Scenario) batches; one compiled function per task."""
+    return jax.jit(jax.vmap(lambda p, sc: rollout(task, p, sc)))
+
+
+def run_batch(task: Task, params: LoopParams, scenarios: Scenario, pad_to: int | None = None) -> dict:
+    """Rollouts of a batch (leading axis of every leaf), padded and sharded over all devices.
+
+    pad_to fixes the compiled batch size (chunks of a sweep share one shape); returns the
+    Metrics fields as numpy arrays of the real batch size.
+    """
+    n = jax.tree.leaves(scenarios)[0].shape[0]
+    size = parallel.padded_size(max(n, pad_to or 0))
+    args = parallel.shard_batch(parallel.pad_batch((params, scenarios), size))
+    metrics = batched_rollout(task)(*args)
+    return {k: np.asarray(v)[:n] for k, v in dataclasses.asdict(metrics).items()}

@@ -14,8 +14,6 @@ import csv
 import dataclasses
 import itertools
 import json
-import math
-import sys
 import time
 from pathlib import Path
 
@@ -24,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hvs_jax import config as config_lib
-from hvs_jax import loop, parallel
+from hvs_jax import loop
 from hvs_jax.config import ConfigError
 from hvs_jax.experiments import servo, table1
 
@@ -143,16 +141,14 @@ def run(spec: SweepSpec, out: Path, progress=None, max_chunks: int | None = None
     total_rollouts = sum(len(j[3]) for j in jobs)
     todo = [j for j in jobs if j[0] not in done]
     t0, ran, n_done = time.perf_counter(), 0, total_rollouts - sum(len(j[3]) for j in todo)
-    compiled = {}
+    compiled = {}  # (experiment, static group) -> the built scenarios of each seed
     new_file = not results.exists()
     for cid, exp_name, cfg_static, rows in todo[:max_chunks]:
         key = (exp_name, id(cfg_static))
         if key not in compiled:
-            builds = {seed: servo.build(exp_name, cfg_static, seed=seed) for seed in spec.seeds}
-            task = builds[spec.seeds[0]].task
-            f = jax.jit(jax.vmap(lambda p, sc, task=task: loop.rollout(task, p, sc)))
-            compiled[key] = (builds, f)
-        builds, f = compiled[key]
+            compiled[key] = {seed: servo.build(exp_name, cfg_static, seed=seed) for seed in spec.seeds}
+        builds = compiled[key]
+        task = builds[spec.seeds[0]].task
         ps, scs = [], []
         for si, mode, seed, c in rows:
             cfg = config_lib.replace(cfg_static, spec.settings[si])
@@ -160,9 +156,7 @@ def run(spec: SweepSpec, out: Path, progress=None, max_chunks: int | None = None
             scs.append(jax.tree.map(lambda x: x[c], builds[seed].scenarios))
         n = len(rows)
         stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)
-        batch = parallel.pad_batch((stack(ps), stack(scs)), parallel.padded_size(spec.chunk))
-        m = f(*parallel.shard_batch(batch))
-        m = {k: np.asarray(v)[:n] for k, v in dataclasses.asdict(m).items()}
+        m = loop.run_batch(task, stack(ps), stack(scs), pad_to=spec.chunk)
         with open(results, "a", newline="") as fh:
             w = csv.writer(fh)
             if new_file:

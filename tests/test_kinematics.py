@@ -13,7 +13,6 @@ accumulate a few ulps.
 import hvs_jax  # noqa: F401  (must precede any jax import)
 
 import jax
-import mujoco
 import numpy as np
 import pytest
 

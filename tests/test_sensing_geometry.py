@@ -279,7 +279,6 @@ def test_quantize_depth_by_hand(stereo_quiet):
 def test_flat_face_reads_its_depth_plane(tiny, stereo_quiet):
     """All rays on the box's top face at depth 0.25 m: the reported depth is plane 7, 0.248276 m."""
     cam_z = OCCLUDER_TOP_Z_M + 0.25
-    cam = np.array([0.0, 0.0, cam_z])
     # Aim at the face 6 cm to -x, disk 4 cm: within the 45 x 30.8 deg frustum at 0.25 m
     # (half widths 0.104 m and 0.069 m).
     aim = (-0.06, 0.0, OCCLUDER_TOP_Z_M)

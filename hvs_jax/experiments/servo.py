@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hvs_jax import config as config_lib
-from hvs_jax import kinematics, loop, parallel
+from hvs_jax import loop
 from hvs_jax import workcell as workcell_lib
 from hvs_jax.planner import ik
 from hvs_jax.sensing import sense
@@ -242,9 +242,5 @@ def run(exp: Experiment, params: loop.LoopParams | None = None, modes=MODES) -> 
     p_batch = jax.tree.map(lambda *x: jnp.stack(x), *ps)  # (modes, ...)
     p_flat = jax.tree.map(lambda x: jnp.repeat(x, n, axis=0), p_batch)
     sc_flat = jax.tree.map(lambda x: jnp.concatenate([x] * len(modes)), exp.scenarios)
-    total = n * len(modes)
-    padded = parallel.padded_size(total)
-    args = parallel.shard_batch(parallel.pad_batch((p_flat, sc_flat), padded))
-    f = jax.jit(jax.vmap(lambda p, sc: loop.rollout(exp.task, p, sc)))
-    metrics = f(*args)
-    return {k: np.asarray(v)[:total].reshape(len(modes), n) for k, v in dataclasses.asdict(metrics).items()}
+    metrics = loop.run_batch(exp.task, p_flat, sc_flat)
+    return {k: v.reshape(len(modes), n) for k, v in metrics.items()}
