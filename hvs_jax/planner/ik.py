@@ -238,14 +238,10 @@ def solve_one(
         task_window = jnp.where(i == window_start, task, task_window)
         return q, f, H, g, task, ya, lam, task_window
 
-    # Iteration 0 takes a zero step (H = 0, g = 0) and accepts q_init (f = inf): the loop body
-    # holds the only kinematics pass in the graph, which halves the compile time.
-    zeros = jnp.zeros(3, jnp.float32)
-    window_start = max(iterations - _STALL_WINDOW, 0)  # f is kept after this iteration
-    inf = jnp.float32(jnp.inf)
-    carry = (q_init, inf, jnp.zeros((6, 6), jnp.float32), jnp.zeros(6, jnp.float32), jnp.float32(0.0),
-             (zeros, zeros), jnp.float32(_LAM_INIT / _LAM_DOWN), inf)
-    q, f, H, g, task, (y, a), lam, task_window = jax.lax.fori_loop(0, iterations + 1, step, carry)
+    window_start = max(iterations - _STALL_WINDOW - 1, -1)  # task_window = task after this one
+    f, H, g, task, ya = evaluate(q_init)
+    carry = (q_init, f, H, g, task, ya, jnp.float32(_LAM_INIT), jnp.where(window_start < 0, task, jnp.inf))
+    q, f, H, g, task, (y, a), lam, task_window = jax.lax.fori_loop(0, iterations, step, carry)
 
     pos_err = _safe_norm(y - y_goal)
     ang_err = jnp.where(a_ok, jnp.arctan2(_safe_norm(jnp.cross(a, a_hat)), jnp.dot(a, a_hat)), 0.0)
