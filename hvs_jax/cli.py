@@ -223,6 +223,39 @@ def cmd_run(args) -> int:
     return 0
 
 
+def cmd_record(args) -> int:
+    import os
+
+    from hvs_jax import config as config_lib
+    from hvs_jax import record
+    from hvs_jax.experiments import servo
+
+    cfg = config_lib.load(args.config)
+    out = Path(args.out)
+    if out.suffix != ".rrd" or out.is_dir():
+        raise UsageError(f"--out {args.out}: expected a .rrd file")
+    try:  # fail now, not after the rollout
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"--out {args.out}: cannot create its folder ({e.strerror})") from None
+    if not os.access(out if out.exists() else out.parent, os.W_OK):
+        raise UsageError(f"--out {args.out}: not writable")
+    spawn = args.spawn and record.display_available()
+    if args.spawn and not spawn:
+        print("hvs record: no display (DISPLAY and WAYLAND_DISPLAY unset): saving only; "
+              f"view it with `rerun {out}`", file=sys.stderr, flush=True)
+    e = cfg.experiment
+    exp = servo.build(e.name, cfg, repeats=int(e.repeats), seed=args.seed)
+    if not 0 <= args.rollout < len(exp.labels):
+        raise UsageError(f"--rollout {args.rollout}: {e.name} has rollouts 0..{len(exp.labels) - 1}")
+    print(f"{e.name} rollout {args.rollout} ({exp.labels[args.rollout]}), {args.mode}", file=sys.stderr, flush=True)
+    m = record.record(exp, args.rollout, args.mode, out, seed=args.seed, spawn=spawn)
+    print(f"success {bool(m['success'])}  time_to_goal_s {float(m['time_to_goal_s']):.1f}  "
+          f"final_distance_m {float(m['final_distance_m']):.3f}  einh_ticks {int(m['einh_ticks'])}")
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
+    return 0
+
+
 def cmd_sweep(args) -> int:
     from hvs_jax import sweep
 
@@ -234,6 +267,22 @@ def cmd_sweep(args) -> int:
         if b:
             print(f"{name}: best {e['metric']} {b[e['metric']]:.3f} {b['ci95']} at {b['params']}")
     print(f"wrote {out / 'summary.json'} and {out / 'results.csv'}")
+    return 0
+
+
+def cmd_tune(args) -> int:
+    from hvs_jax import tune
+
+    spec = tune.load_spec(args.tune)
+    out = out_dir(args.out)
+    s = tune.run(spec, out, progress=lambda m: print(m, file=sys.stderr, flush=True))
+    check = s["gradient_check"]
+    print(f"gradient check {'passed' if check['passed'] else 'FAILED'} (rtol {check['rtol']})")
+    print(f"tuned at step {s['tuned_step']}: " + ", ".join(f"{k}={v:.4g}" for k, v in s["tuned"].items()))
+    for r in s["held_out"]:
+        print(f"  held-out {r['setting']:<9} success {r['success_rate']:.3f} [{r['ci95_lo']:.2f}, {r['ci95_hi']:.2f}]"
+              f" over {r['rollouts']} rollouts  ({', '.join(f'{k}={v:.4g}' for k, v in r['params'].items())})")
+    print(f"wrote {out / 'summary.json'} and {out / 'history.csv'}")
     return 0
 
 
@@ -284,10 +333,25 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--mode", choices=("both", "hybrid", "kinect_only"), default="both")
     r.set_defaults(fn=cmd_run)
 
+    rec = sub.add_parser("record", help="one rollout of an experiment as a rerun recording (.rrd)")
+    rec.add_argument("config", help="TOML config, e.g. configs/ball.toml")
+    rec.add_argument("--out", required=True, help="output .rrd file (open it with `rerun FILE`)")
+    rec.add_argument("--rollout", type=int, default=0, help="rollout index, as in `hvs run`'s summary (default 0)")
+    rec.add_argument("--mode", choices=("hybrid", "kinect_only"), default="hybrid")
+    rec.add_argument("--seed", type=seed_int, default=0)
+    rec.add_argument("--spawn", action="store_true",
+                     help="also stream to a rerun viewer (without a display: saves only, with a note)")
+    rec.set_defaults(fn=cmd_record)
+
     sw = sub.add_parser("sweep", help="grid or random sweep of loop parameters; resumable")
     sw.add_argument("sweep", help="sweep TOML, e.g. sweeps/alpha_hysteresis.toml")
     sw.add_argument("--out", required=True, help="output folder (rerun to resume)")
     sw.set_defaults(fn=cmd_sweep)
+
+    tu = sub.add_parser("tune", help="gradient tuning (optax) through the relaxed loop; held-out check")
+    tu.add_argument("tune", help="tune TOML, e.g. sweeps/tune_alpha_hysteresis.toml")
+    tu.add_argument("--out", required=True, help="output folder")
+    tu.set_defaults(fn=cmd_tune)
     return p
 
 

@@ -331,6 +331,33 @@ def replace(cfg: Config, overrides: Mapping[str, Any]) -> Config:
     return from_dict(table)
 
 
+def _field(cfg_cls, dotted: str):
+    *parents, leaf = dotted.split(".")
+    cls = cfg_cls
+    for name in parents:
+        fields = {f.name: f for f in dataclasses.fields(cls)} if dataclasses.is_dataclass(cls) else {}
+        if name not in fields or fields[name].default_factory is dataclasses.MISSING:
+            raise ConfigError(f"unknown config key '{dotted}'")
+        cls = type(fields[name].default_factory())
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    if leaf not in fields or "unit" not in fields[leaf].metadata:
+        raise ConfigError(f"unknown config key '{dotted}'")
+    return fields[leaf]
+
+
+def field_meta(dotted: str) -> dict:
+    """Unit, source and bounds of a dotted config key, e.g. 'goal.alpha'."""
+    return dict(_field(Config, dotted).metadata)
+
+
+def get(cfg: Config, dotted: str):
+    """The value of a dotted config key in `cfg`."""
+    _field(Config, dotted)
+    for name in dotted.split("."):
+        cfg = getattr(cfg, name)
+    return cfg
+
+
 def to_dict(cfg) -> dict:
     """A nested plain dict (lists for tuples), as written to summary.json."""
     out = {}

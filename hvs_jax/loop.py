@@ -12,6 +12,12 @@ Per tick (`sim.tick_s`, one EinH frame):
      joint trajectory;
   5. the arm executes the tick: MJX physics tracking the trajectory (or kinematically).
 Metrics accumulate in the carry; `rollout(..., trace=True)` also returns per-tick traces.
+
+A Task with `relax` set runs the differentiable relaxation used by `hvs tune`: the Master's
+choice becomes a probability (master.switch_soft) that blends the two estimates, the 2 cm
+rule of Eq. 1 a sigmoid (goal.discount_soft), and each tick is rematerialised on the
+backward pass. Every rollout also accumulates a smooth surrogate of success and time to
+goal (`Metrics.soft_miss_log`, `Metrics.soft_time_s`), hard or relaxed.
 """
 
 from __future__ import annotations
@@ -56,6 +62,23 @@ class LoopParams:
         return dataclasses.replace(self, **kw)
 
 
+@dataclass(frozen=True)
+class Relaxation:
+    """Temperatures of the differentiable relaxation (`hvs tune`); static, in metres.
+
+    The defaults are assumed: a few millimetres to a centimetre, the scale of the sensors'
+    errors, so the relaxed loop stays close to the hard one while its gradients are not
+    zero almost everywhere.
+    """
+
+    switch_m: float = 0.01  # master.switch_soft: sigmoid((margin - hysteresis) / T)
+    discount_m: float = 0.005  # goal.discount_soft: alpha -> 1 over ~T around near_m
+    success_m: float = 0.002  # soft success per tick: sigmoid((tol - distance) / T)
+
+
+SOFT_SUCCESS_M = Relaxation.success_m  # the soft metrics' temperature when the loop is hard
+
+
 @dataclass(frozen=True, eq=False)
 class Task:
     """Static description of one experiment's loop; hashed by identity (a jit static arg)."""
@@ -70,6 +93,7 @@ class Task:
     criterion: str = "touch"  # touch | aim | mouth | deliver
     success_tol_m: float = SUCCESS_TOL_M
     operator_holds: bool = True  # the operator's arm follows the target
+    relax: Relaxation | None = None  # None: the paper's hard rules; set: the relaxation for gradients
 
     @property
     def steps_per_tick(self) -> int:
@@ -139,6 +163,18 @@ class Metrics:
     einh_ticks: jax.Array  # ticks spent in EinH
     lost_ticks: jax.Array  # ticks with no valid estimate from the active source
     ik_failures: jax.Array  # plans whose IK did not converge
+    # Smooth surrogates (`hvs tune`): with p_i = sigmoid((tol - distance_i) / T) the soft
+    # chance of success at counted tick i, soft_miss_log = -sum log(1 - p_i) (soft success
+    # = 1 - exp(-soft_miss_log)) and soft_time_s = sum over ticks of tick_s * prod_{j<i}
+    # (1 - p_j), the expected first-success time (the horizon when never).
+    soft_miss_log: jax.Array
+    soft_time_s: jax.Array
+    # A checksum of the rollout's discrete path, tick by tick: segment boundaries, plans, the
+    # yaw hold, detections and, in the hard loop, the Master's choice (relaxed, it only
+    # blends). Equal
+    # checksums = the same piece of the piecewise-smooth rollout, where finite differences
+    # may be compared with autodiff.
+    events: jax.Array
 
 
 @register_dataclass
@@ -158,6 +194,7 @@ class LoopState:
     a_next: jax.Array  # a* of the planned one
     have_next: jax.Array  # bool: a planned segment is waiting
     mode: jax.Array  # master.ETOH / EINH
+    p_einh: jax.Array  # probability of EinH (relaxed Master); = mode in the hard loop
     s_m: jax.Array  # the target estimate in use
     s_ok: jax.Array  # bool: an estimate has been obtained
     kinect_buf: jax.Array  # (delay + 1, 4): [x, y, z, ok] EtoH fused detections in flight
@@ -179,20 +216,27 @@ def _operator_mocap(task: Task, mocap, target_pos):
 
 
 def approach_axis(task: Task, p: LoopParams, y_m, s_m, a_prev):
-    """a* (Sec. 2.3): [sin g, cos g, 0] with g = yaw(s - y) clipped; -z for delivery (Sec. 3.5)."""
+    """(a*, held) (Sec. 2.3): [sin g, cos g, 0], g = yaw(s - y) clipped, or a_prev held when
+    s - y is shorter than yaw_hold_m horizontally; -z for delivery (Sec. 3.5)."""
     if task.approach == "down":
-        return jnp.array([0.0, 0.0, -1.0])
+        return jnp.array([0.0, 0.0, -1.0]), jnp.array(False)
     a = goal_lib.approach_axis(goal_lib.goal_yaw(y_m, s_m, p.goal.yaw_limit_rad))
-    return jnp.where(jnp.linalg.norm((s_m - y_m)[:2]) < p.yaw_hold_m, a_prev, a)
+    held = jnp.linalg.norm((s_m - y_m)[:2]) < p.yaw_hold_m
+    return jnp.where(held, a_prev, a), held
 
 
 def plan(task: Task, p: LoopParams, y_prev_m, q_prev, a_prev, s_m):
-    """Eq. 1 then Eq. 2 for the next segment from s = s_{k-1}, y*_{k-1}, q*_{k-1}: (y*, a*, q*, converged)."""
-    a_star = approach_axis(task, p, y_prev_m, s_m, a_prev)
+    """Eq. 1 then Eq. 2 for the next segment from s = s_{k-1}, y*_{k-1}, q*_{k-1}.
+
+    Returns y*, a*, q*, whether the IK converged and whether a* held its previous yaw.
+    """
+    a_star, yaw_held = approach_axis(task, p, y_prev_m, s_m, a_prev)
     aim = s_m - task.standoff_m * a_star
-    y_star = goal_lib.goal_position(y_prev_m, aim, p.goal.alpha, p.goal.box_min_m, p.goal.box_max_m, p.goal.near_m)
+    temperature_m = None if task.relax is None else task.relax.discount_m
+    y_star = goal_lib.goal_position(y_prev_m, aim, p.goal.alpha, p.goal.box_min_m, p.goal.box_max_m, p.goal.near_m,
+                                    temperature_m)
     r = ik.solve_one(task.wc, q_prev, y_star, a_star, p.weights, q_ref=q_prev, iterations=IK_ITERATIONS)
-    return y_star, a_star, r.q, r.converged
+    return y_star, a_star, r.q, r.converged, yaw_held
 
 
 def _criterion(task: Task, d, target_pos, target_rot):
@@ -222,6 +266,11 @@ def _criterion(task: Task, d, target_pos, target_rot):
     return ok, jnp.array(False), jnp.linalg.norm(above[:2]), jnp.linalg.norm(above[:2])
 
 
+def _event_code(*flags) -> jax.Array:
+    """The tick's discrete outcomes as the bits of one uint32."""
+    return sum((jnp.asarray(f).astype(jnp.uint32) << k) for k, f in enumerate(flags)).astype(jnp.uint32)
+
+
 def _push(buf, value):
     """Delay line: append value, return (oldest, new buffer)."""
     buf = jnp.concatenate([buf[1:], value[None]], axis=0)
@@ -239,6 +288,7 @@ def init_state(task: Task, p: LoopParams, sc: Scenario) -> LoopState:
     return LoopState(
         qpos=q0, qvel=z(6), segment=seg, seg_t_s=jnp.asarray(0.0), wait_s=jnp.asarray(0.0),
         y_goal_m=y0, q_next=q0, y_next_m=y0, a_goal=a0, a_next=a0, have_next=jnp.array(False), mode=jnp.asarray(master.ETOH, jnp.int32),
+        p_einh=jnp.asarray(0.0),
         s_m=y0, s_ok=jnp.array(False),
         kinect_buf=z((task.kinect_delay + 1, 4)), stereo_buf=z((task.stereo_delay + 1, 4)),
         n_segments=jnp.asarray(0, jnp.int32),
@@ -247,6 +297,7 @@ def init_state(task: Task, p: LoopParams, sc: Scenario) -> LoopState:
             iterations=jnp.asarray(0, jnp.int32), accuracy_m=jnp.asarray(1.0), final_distance_m=jnp.asarray(1.0),
             min_distance_m=jnp.asarray(10.0), einh_ticks=jnp.asarray(0, jnp.int32),
             lost_ticks=jnp.asarray(0, jnp.int32), ik_failures=jnp.asarray(0, jnp.int32),
+            soft_miss_log=jnp.asarray(0.0), soft_time_s=jnp.asarray(0.0), events=jnp.asarray(0, jnp.uint32),
         ),
     )
 
@@ -276,11 +327,22 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
     # --- the Master (Sec. 2.1) ---
     etoh_margin = sense.einh_margin_m(p.stereo, d, s, etoh[:3])
     einh_margin = sense.einh_margin_m(p.stereo, d, s, einh[:3])
-    mode = master.switch(st.mode, jnp.where(etoh_ok, etoh_margin, -1.0), einh_ok, einh_margin,
-                         p.hysteresis_m, p.kinect_only)
-    use_einh = (mode == master.EINH) & einh_ok
-    have = jnp.where(use_einh, True, etoh_ok)
-    s_new = jnp.where(use_einh, einh[:3], jnp.where(etoh_ok, etoh[:3], st.s_m))
+    etoh_margin = jnp.where(etoh_ok, etoh_margin, -1.0)
+    s_etoh = jnp.where(etoh_ok, etoh[:3], st.s_m)  # the last estimate when EtoH has none
+    if task.relax is None:
+        mode = master.switch(st.mode, etoh_margin, einh_ok, einh_margin, p.hysteresis_m, p.kinect_only)
+        p_einh = mode.astype(jnp.float32)
+        use_einh = (mode == master.EINH) & einh_ok
+        s_new = jnp.where(use_einh, einh[:3], s_etoh)
+    else:  # relaxed: EinH with probability p_einh, s the blend of the two estimates
+        p_einh = master.switch_soft(st.p_einh, etoh_margin, einh_ok.astype(jnp.float32), einh_margin,
+                                    p.hysteresis_m, task.relax.switch_m)
+        p_einh = jnp.where(p.kinect_only, 0.0, p_einh)
+        mode = jnp.where(p_einh > 0.5, master.EINH, master.ETOH).astype(jnp.int32)
+        use_einh = (mode == master.EINH) & einh_ok
+        w_einh = jnp.where(einh_ok, p_einh, 0.0)
+        s_new = w_einh * einh[:3] + (1.0 - w_einh) * s_etoh
+    have = use_einh | etoh_ok
     s_ok = st.s_ok | have
 
     # --- planning and segment boundaries (Sec. 2.3-2.4, Fig. 3) ---
@@ -295,7 +357,7 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
     # (half a tick of margin against float error in sums of tick_s).
     may_plan = jnp.asarray(True) if task.planning == "parallel" else at_rest & (st.wait_s <= 0.5 * tick_dt)
     plan_now = s_ok & ~st.have_next & may_plan
-    y_plan, a_plan, q_plan, conv = plan(task, p, st.y_goal_m, st.segment.q_goal, st.a_goal, s_new)
+    y_plan, a_plan, q_plan, conv, yaw_held = plan(task, p, st.y_goal_m, st.segment.q_goal, st.a_goal, s_new)
     q_next = jnp.where(plan_now, q_plan, st.q_next)
     y_next = jnp.where(plan_now, y_plan, st.y_next_m)
     have_next = st.have_next | plan_now
@@ -330,6 +392,9 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
     counts = i >= goal_tick
     ok, bad = ok & counts, bad & counts
     first = ok & ~m.success & ~m.failed
+    hard_mode = mode if task.relax is None else jnp.int32(0)
+    t_soft = SOFT_SUCCESS_M if task.relax is None else task.relax.success_m
+    miss_log = jnp.where(counts, jax.nn.softplus((task.success_tol_m - dist) / t_soft), 0.0)
     metrics = Metrics(
         success=m.success | first,
         failed=m.failed | (bad & ~m.success),
@@ -341,15 +406,26 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
         einh_ticks=m.einh_ticks + (mode == master.EINH).astype(jnp.int32),
         lost_ticks=m.lost_ticks + (~have).astype(jnp.int32),
         ik_failures=m.ik_failures + (plan_now & ~conv).astype(jnp.int32),
+        soft_miss_log=m.soft_miss_log + miss_log,
+        soft_time_s=m.soft_time_s + tick_dt * jnp.exp(-m.soft_miss_log),
+        events=m.events * jnp.uint32(1_000_003) ^ _event_code(boundary, plan_now, plan_now & yaw_held, etoh_ok,
+                                                              einh_ok, hard_mode),
     )
     new = LoopState(
         qpos=qpos, qvel=qvel, segment=segment, seg_t_s=seg_t, wait_s=wait_s, y_goal_m=y_goal,
-        q_next=q_next, y_next_m=y_next, a_goal=a_goal, a_next=a_next, have_next=have_next, mode=mode, s_m=s_new, s_ok=s_ok,
+        q_next=q_next, y_next_m=y_next, a_goal=a_goal, a_next=a_next, have_next=have_next, mode=mode, p_einh=p_einh,
+        s_m=s_new, s_ok=s_ok,
         kinect_buf=kinect_buf, stereo_buf=stereo_buf, n_segments=n_segments, metrics=metrics,
     )
     trace = {"tip_m": d.site_xpos[wc.ids.tip_site], "target_m": d.site_xpos[s.target.aim_site], "s_m": s_new,
-             "mode": mode, "distance_m": dist, "boundary": boundary, "y_goal_m": y_goal, "qpos": st.qpos,
-             "etoh_m": etoh[:3], "etoh_ok": etoh_ok, "einh_m": einh[:3], "einh_ok": einh_ok}
+             "mode": mode, "p_einh": p_einh, "distance_m": dist, "boundary": boundary, "y_goal_m": y_goal, "qpos": st.qpos,
+             "etoh_m": etoh[:3], "etoh_ok": etoh_ok, "einh_m": einh[:3], "einh_ok": einh_ok,
+             # for recordings (hvs_jax.record): the scene's mocap poses, each Kinect's own detection
+             # as sensed this tick (before the 5 Hz rate, latency and fusion) and the running
+             # segment's fields, flat ("segment.q_goal", ...) so every trace value is an array
+             "mocap_pos_m": mocap, "mocap_quat": mocap_quat, "kinect_m": kin_det.position_m,
+             "kinect_ok": kin_det.detected,
+             **{f"segment.{f.name}": getattr(segment, f.name) for f in dataclasses.fields(segment)}}
     return new, trace
 
 
@@ -362,7 +438,10 @@ def rollout(task: Task, p: LoopParams, sc: Scenario, trace: bool = False):
     keys = jax.random.split(k_ticks, task.n_ticks)
     quats = jnp.broadcast_to(sc.target_quat, (task.n_ticks, 4))
     goal_ticks = jnp.broadcast_to(sc.goal_tick, (task.n_ticks,))
-    final, tr = jax.lax.scan(lambda c, x: tick(task, p, reg, he, c, x), init_state(task, p, sc),
+    step = lambda c, x: tick(task, p, reg, he, c, x)  # noqa: E731
+    if task.relax is not None:  # gradients: recompute each tick on the way back, keep only the carry
+        step = jax.checkpoint(step)
+    final, tr = jax.lax.scan(step, init_state(task, p, sc),
                              (ticks, sc.target_pos_m, quats, keys, goal_ticks))
     return (final.metrics, tr) if trace else final.metrics
 
@@ -383,4 +462,4 @@ def run_batch(task: Task, params: LoopParams, scenarios: Scenario, pad_to: int |
     size = parallel.padded_size(max(n, pad_to or 0))
     args = parallel.shard_batch(parallel.pad_batch((params, scenarios), size))
     metrics = batched_rollout(task)(*args)
-    return {k: np.asarray(v)[:n] for k, v in dataclasses.asdict(metrics).items()}
+    return {k: parallel.to_host(v)[:n] for k, v in dataclasses.asdict(metrics).items()}

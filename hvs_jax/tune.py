@@ -1,0 +1,415 @@
+"""Gradient tuning of the loop's hand-set parameters with optax (`hvs tune`).
+
+The paper sets alpha = 0.8, the 5 cm hysteresis, the 2 cm rule and W1, W2, C by hand
+(Sec. 2.1, 2.3). Here they are tuned by gradient through the loop's relaxation
+(`loop.Relaxation`): the Master's choice a probability that blends EtoH and EinH
+(master.switch_soft), the 2 cm rule a sigmoid (goal.discount_soft), the arm following its
+reference exactly (kinematic execution), and success and time to goal replaced by their
+smooth surrogates accumulated in the carry (`loop.Metrics.soft_miss_log`, `.soft_time_s`):
+
+    J(theta) = mean over rollouts of [ -(1 - exp(-soft_miss_log)) + w_time * soft_time_s / horizon_s ]
+
+Noise is reparameterised: every draw is a fixed function of the scenario's key and the
+parameters, and the keys stay the same at every step (common random numbers), so J is a
+deterministic function of theta. Parameters are optimised in units of their config range
+(u = (theta - lo) / (hi - lo), projected onto [0, 1] after each Adam step). The gradient is
+checked against central finite differences at the start; the tuned values are then judged
+by the hard metric -- the paper's loop with its hard rules and the configured execution
+(MJX physics by default) -- on held-out seeds, beside the paper's defaults and the best
+point of a small grid scored on the training seeds.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import time
+from pathlib import Path
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from hvs_jax import config as config_lib
+from hvs_jax import loop, parallel
+from hvs_jax.config import ConfigError
+from hvs_jax.experiments import servo, table1
+
+
+def _set_goal(field):
+    return lambda p, v: p.replace(goal=p.goal.replace(**{field: v}))
+
+
+def _set_weight(field, n):
+    # The config gives a scale; the loop's weight is its inverse square (ik.default_weights).
+    return lambda p, v: p.replace(weights=p.weights.replace(**{field: jnp.broadcast_to(1.0 / v**2, (n,))}))
+
+
+# Dotted config key -> how its (traced) value enters LoopParams; the same as
+# loop.default_params(config_lib.replace(cfg, {key: value})) (tests/test_tune.py).
+TUNABLE: dict[str, Callable[[loop.LoopParams, jax.Array], loop.LoopParams]] = {
+    "goal.alpha": _set_goal("alpha"),
+    "goal.near_m": _set_goal("near_m"),
+    "goal.yaw_hold_m": lambda p, v: p.replace(yaw_hold_m=v),
+    "master.hysteresis_m": lambda p, v: p.replace(hysteresis_m=v),
+    "planner.w1_m": _set_weight("w1", 3),
+    "planner.w2_rad": _set_weight("w2", 3),
+    "planner.c_rad": _set_weight("c", 6),
+}
+SUCCESS_EXPERIMENTS = ("ball", "straw", "hand", "free")  # a success rate to tune for
+GRAD_CHECK_RTOL = 0.3  # |autodiff - central FD| / max(|FD|, |autodiff|), per parameter (see gradient_check)
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneSpec:
+    """A tuning run, read from TOML by `load_spec` (see sweeps/tune_alpha_hysteresis.toml)."""
+
+    experiment: str
+    mode: str
+    params: tuple  # dotted keys, each in TUNABLE
+    train_seeds: tuple
+    heldout_seeds: tuple
+    cases: tuple | None  # indices of the experiment's rollouts to use (None: all)
+    steps: int
+    learning_rate: float  # Adam step, in units of each parameter's config range
+    horizon_s: float | None  # None: the experiment's own
+    time_weight: float
+    fd_step: float  # central-difference step, in units of the config range
+    relax: loop.Relaxation
+    grid: dict  # dotted key -> list of values; {} for no grid
+    base: config_lib.Config
+
+
+def bounds(key: str) -> tuple[float, float]:
+    """(lo, hi) of a numeric config key, from its metadata."""
+    meta = config_lib.field_meta(key)
+    if meta["lo"] is None or meta["hi"] is None:
+        raise ConfigError(f"config key '{key}' has no range to tune in")
+    return float(meta["lo"]), float(meta["hi"])
+
+
+def _float(table, key, default, lo=None, hi=None):
+    v = table.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ConfigError(f"tune.{key} must be a number")
+    v = float(v)
+    if (lo is not None and v < lo) or (hi is not None and v > hi) or not np.isfinite(v):
+        raise ConfigError(f"tune.{key} = {v} is out of range [{lo}, {hi}]")
+    return v
+
+
+def _seeds(table, key, default):
+    v = table.get(key, default)
+    if not isinstance(v, list) or not v or not all(isinstance(x, int) and not isinstance(x, bool) for x in v):
+        raise ConfigError(f"tune.{key} must be a non-empty list of integers")
+    return tuple(v)
+
+
+def load_spec(path: str | Path) -> TuneSpec:
+    """Read and check a tune file; ConfigError names what is wrong."""
+    path = Path(path)
+    t = config_lib.read_toml(path, "tune")
+    for k in t:
+        if k not in ("tune", "relax", "grid"):
+            raise ConfigError(f"unknown tune section '{k}' (known: grid, relax, tune)")
+    s = t.get("tune", {})
+    allowed = {"experiment", "mode", "params", "train_seeds", "heldout_seeds", "cases", "steps", "learning_rate",
+               "horizon_s", "time_weight", "fd_step", "config"}
+    for k in s:
+        if k not in allowed:
+            raise ConfigError(f"unknown tune key 'tune.{k}' (known: {', '.join(sorted(allowed))})")
+    exp = s.get("experiment", "ball")
+    if exp not in SUCCESS_EXPERIMENTS:
+        raise ConfigError(f"tune.experiment: {exp!r} is not one of {', '.join(SUCCESS_EXPERIMENTS)}")
+    mode = s.get("mode", "hybrid")
+    if mode not in servo.MODES:
+        raise ConfigError(f"tune.mode: unknown mode {mode!r} (known: {', '.join(servo.MODES)})")
+    params = s.get("params", ["goal.alpha", "master.hysteresis_m"])
+    if not isinstance(params, list) or not params:
+        raise ConfigError("tune.params must be a non-empty list of config keys")
+    for k in params:
+        if k not in TUNABLE:
+            raise ConfigError(f"tune.params: {k!r} cannot be tuned (tunable: {', '.join(TUNABLE)})")
+    train, held = _seeds(s, "train_seeds", [0]), _seeds(s, "heldout_seeds", [1, 2, 3])
+    if set(train) & set(held):
+        raise ConfigError("tune.train_seeds and tune.heldout_seeds must not overlap")
+    cases = s.get("cases")
+    if cases is not None and (not isinstance(cases, list) or not cases
+                              or not all(isinstance(c, int) and c >= 0 for c in cases)):
+        raise ConfigError("tune.cases must be a non-empty list of rollout indices")
+    horizon = s.get("horizon_s")
+    horizon = None if horizon is None else _float(s, "horizon_s", None, 0.5, 600.0)
+    r = t.get("relax", {})
+    known_r = {f.name for f in dataclasses.fields(loop.Relaxation)}
+    for k in r:
+        if k not in known_r:
+            raise ConfigError(f"unknown tune key 'relax.{k}' (known: {', '.join(sorted(known_r))})")
+    relax = loop.Relaxation(**{k: _float(r, k, None, 1e-5, 1.0) for k in r})
+    cfg_path = s.get("config")
+    if cfg_path is not None:
+        cfg_path = Path(cfg_path)
+        if not cfg_path.is_absolute() and not cfg_path.exists():
+            cfg_path = path.parent / cfg_path
+    base = config_lib.load(cfg_path)
+    grid = t.get("grid", {})
+    for k, vals in grid.items():
+        if k not in params:
+            raise ConfigError(f"grid.{k}: not one of tune.params")
+        if not isinstance(vals, list) or not vals:
+            raise ConfigError(f"grid.{k} must be a non-empty list of values")
+        for v in vals:
+            config_lib.replace(base, {k: v})  # checks type and range
+    spec = TuneSpec(
+        experiment=exp, mode=mode, params=tuple(params), train_seeds=train, heldout_seeds=held,
+        cases=None if cases is None else tuple(cases), steps=int(_float(s, "steps", 30, 0, 10_000)),
+        learning_rate=_float(s, "learning_rate", 0.05, 1e-6, 1.0), horizon_s=horizon,
+        time_weight=_float(s, "time_weight", 0.5, 0.0, 100.0), fd_step=_float(s, "fd_step", 1e-3, 1e-5, 0.5),
+        relax=relax, grid=dict(grid), base=base,
+    )
+    n = len(servo.build(exp, base, seed=train[0], horizon_s=horizon).labels)
+    if spec.cases and max(spec.cases) >= n:
+        raise ConfigError(f"tune.cases: index {max(spec.cases)} is out of range ({exp} has {n} rollouts)")
+    return spec
+
+
+# ----------------------------------------------------------------------- the relaxed objective
+
+
+def _build(spec: TuneSpec, seed: int, relaxed: bool, cfg: config_lib.Config | None = None) -> servo.Experiment:
+    """The experiment for one seed: relaxed (kinematic, soft rules) for training, else the hard loop."""
+    cfg = cfg or spec.base
+    if relaxed:
+        exp = servo.build(spec.experiment, cfg, seed=seed, horizon_s=spec.horizon_s, execution="kinematic")
+        exp = dataclasses.replace(exp, task=dataclasses.replace(exp.task, relax=spec.relax))
+    else:
+        exp = servo.build(spec.experiment, cfg, seed=seed, horizon_s=spec.horizon_s)
+    if spec.cases is not None:
+        idx = np.asarray(spec.cases)
+        exp = dataclasses.replace(exp, scenarios=jax.tree.map(lambda x: x[idx], exp.scenarios),
+                                  labels=[exp.labels[i] for i in spec.cases])
+    return exp
+
+
+def _scenarios(spec: TuneSpec, seeds, relaxed: bool, cfg=None):
+    """(task, scenarios of every seed concatenated, rollouts per seed)."""
+    exps = [_build(spec, s, relaxed, cfg) for s in seeds]
+    sc = jax.tree.map(lambda *x: jnp.concatenate(x), *(e.scenarios for e in exps))
+    return exps[0].task, sc, len(exps[0].labels)
+
+
+def with_values(p: loop.LoopParams, keys, values) -> loop.LoopParams:
+    """LoopParams with each dotted key set to its (traced) value, as the config would set it."""
+    for k, v in zip(keys, values):
+        p = TUNABLE[k](p, jnp.asarray(v, jnp.float32))
+    return p
+
+
+def surrogate(metrics: loop.Metrics, horizon_s: float, time_weight: float) -> jax.Array:
+    """Each rollout's term of J (module docstring): -soft success + time_weight * soft time / horizon."""
+    return -(1.0 - jnp.exp(-metrics.soft_miss_log)) + time_weight * metrics.soft_time_s / horizon_s
+
+
+class Objective:
+    """J(u) on the training rollouts, u the parameters in units of their range; value and grad jitted."""
+
+    def __init__(self, spec: TuneSpec):
+        task, sc, _ = _scenarios(spec, spec.train_seeds, relaxed=True)
+        self.spec, self.task = spec, task
+        self.lo, self.hi = (np.array(x, np.float32) for x in zip(*(bounds(k) for k in spec.params)))
+        n = jax.tree.leaves(sc)[0].shape[0]
+        size = parallel.padded_size(n)
+        base = loop.default_params(spec.base).replace(kinect_only=jnp.asarray(spec.mode == "kinect_only"))
+        weight = jnp.arange(size) < n  # padding rollouts (repeats of the last) do not count
+        self._args = parallel.shard_batch(parallel.pad_batch((sc, weight.astype(jnp.float32)), size))
+        horizon_s = task.n_ticks * spec.base.sim.tick_s
+
+        def per_rollout(u, sc):
+            values = self.lo + jnp.clip(u, 0.0, 1.0) * (self.hi - self.lo)
+            p = with_values(base, spec.params, values)
+            metrics = jax.vmap(lambda s: loop.rollout(task, p, s))(sc)
+            return surrogate(metrics, horizon_s, spec.time_weight), metrics.events
+
+        def j(u, sc, w):  # the weighted mean of the rollouts' terms, and the terms
+            per, events = per_rollout(u, sc)
+            return jnp.sum(per * w) / jnp.sum(w), (per, events)
+
+        self.n = n
+        # One compiled function for everything (values for finite differences included): a
+        # second, forward-only compile of the loop would cost more than it saves.
+        self._value_and_grad = jax.jit(jax.value_and_grad(j, has_aux=True))
+
+    def to_u(self, values) -> np.ndarray:
+        return (np.asarray(values, np.float32) - self.lo) / (self.hi - self.lo)
+
+    def to_values(self, u) -> np.ndarray:
+        return self.lo + np.clip(np.asarray(u, np.float32), 0.0, 1.0) * (self.hi - self.lo)
+
+    def per_rollout(self, u):
+        """Each training rollout's term of J and its discrete-path checksum (numpy, real rollouts)."""
+        (_, (v, ev)), _ = self._value_and_grad(jnp.asarray(u, jnp.float32), *self._args)
+        return np.asarray(v)[:self.n], np.asarray(ev)[:self.n]
+
+    def value(self, u) -> float:
+        return float(np.mean(self.per_rollout(u)[0]))
+
+    def value_and_grad(self, u, mask=None):
+        """J and dJ/du by reverse mode; `mask` (n,) bool restricts the mean to some rollouts."""
+        w = self._args[1]
+        if mask is not None:
+            w = parallel.shard_batch(parallel.pad_batch(jnp.asarray(mask, jnp.float32), w.shape[0]) * w)
+        (v, _), g = self._value_and_grad(jnp.asarray(u, jnp.float32), self._args[0], w)
+        return float(v), np.asarray(g)
+
+
+def gradient_check(obj: Objective, u, step: float) -> dict:
+    """Reverse-mode dJ/du against central differences, per parameter.
+
+    The relaxed loop is piecewise smooth: segment boundaries fall on ticks, detections are
+    pixel counts, so J jumps where a discrete outcome flips. Autodiff is the derivative
+    within the piece; a finite difference across a jump is not. So, per parameter, the
+    check takes the rollouts whose discrete path (`Metrics.events`) is the same at u - h e_i,
+    u and u + h e_i and compares, on them, (J(u + h e_i) - J(u - h e_i)) / 2h with the
+    autodiff gradient of their mean; it passes when every relative error is within
+    GRAD_CHECK_RTOL and the rollouts compared are at least half. The finite difference of
+    the whole batch, jumps included, is reported beside it: the part of the change the
+    relaxation's gradient does not see.
+
+    The tolerance is loose because one discrete part is finer than the checksum: each
+    sensor's estimate is the mean of the ray-bundle hits on the target, and the hit mask
+    changes in tiny steps as the arm moves; a finite difference sums those steps, autodiff
+    sees none. Measured on 4 ball rollouts (10 s) at the defaults: alpha within 0.4-1.2%,
+    the hysteresis within 17-24% (whose effect runs through the stereo's view).
+    """
+    u = np.asarray(u, np.float32)
+    _, ev0 = obj.per_rollout(u)
+    _, g_all = obj.value_and_grad(u)
+    rows = []
+    for i, k in enumerate(obj.spec.params):
+        e = np.zeros_like(u)
+        e[i] = step
+        up, dn = np.minimum(u + e, 1.0), np.maximum(u - e, 0.0)
+        (v_up, ev_up), (v_dn, ev_dn) = obj.per_rollout(up), obj.per_rollout(dn)
+        du = float(up[i] - dn[i])
+        same = (ev_up == ev0) & (ev_dn == ev0)
+        fd_all = float(np.mean(v_up - v_dn)) / du
+        fd, ad, rel = None, None, None
+        if same.any():
+            fd = float(np.mean((v_up - v_dn)[same])) / du
+            ad = float(obj.value_and_grad(u, mask=same)[1][i])
+            rel = abs(ad - fd) / max(abs(fd), abs(ad), 1e-6)
+        ok = rel is not None and rel <= GRAD_CHECK_RTOL and same.mean() >= 0.5
+        rows.append({"param": k, "autodiff": ad, "finite_difference": fd, "relative_error": rel,
+                     "rollouts_compared": int(same.sum()), "rollouts": int(same.size), "ok": bool(ok),
+                     "autodiff_all": float(g_all[i]), "finite_difference_all": fd_all})
+    return {"step": step, "rtol": GRAD_CHECK_RTOL, "params": rows, "passed": all(r["ok"] for r in rows)}
+
+
+def optimise(obj: Objective, u0, steps: int, learning_rate: float, progress=None) -> list[dict]:
+    """Adam on J(u), projected onto [0, 1]^k; one history row per step (step 0 = the start)."""
+    opt = optax.adam(learning_rate)
+    u = jnp.asarray(u0, jnp.float32)
+    state = opt.init(u)
+    history = []
+    t0 = time.perf_counter()
+    for step in range(steps + 1):
+        value, g = obj.value_and_grad(u)
+        history.append({"step": step, "objective": value,
+                        **dict(zip(obj.spec.params, obj.to_values(u).tolist()))})
+        if progress:
+            vals = ", ".join(f"{k}={v:.4g}" for k, v in zip(obj.spec.params, obj.to_values(u)))
+            progress(f"step {step}/{steps}  J={value:.4f}  {vals}  ({time.perf_counter() - t0:.0f} s)")
+        if step == steps:
+            break
+        g = jnp.where(jnp.isfinite(g), g, 0.0)  # a non-finite gradient is no step, never a NaN parameter
+        updates, state = opt.update(g, state, u)
+        u = jnp.clip(optax.apply_updates(u, updates), 0.0, 1.0)
+    return history
+
+
+# ----------------------------------------------------------------------- hard-metric evaluation
+
+
+def hard_success(spec: TuneSpec, settings: list[dict], seeds) -> list[dict]:
+    """The hard success rate (paper's rules, configured execution) of each setting on `seeds`."""
+    task, sc, _ = _scenarios(spec, seeds, relaxed=False)
+    n = jax.tree.leaves(sc)[0].shape[0]
+    ps = [loop.default_params(config_lib.replace(spec.base, st)).replace(
+        kinect_only=jnp.asarray(spec.mode == "kinect_only")) for st in settings]
+    # Every setting on every scenario: settings-major, one batch.
+    p_all = jax.tree.map(lambda *a: jnp.concatenate([jnp.broadcast_to(x, (n,) + x.shape) for x in a]), *ps)
+    sc_all = jax.tree.map(lambda x: jnp.concatenate([x] * len(settings)), sc)
+    m = loop.run_batch(task, p_all, sc_all)
+    ok = (m["success"] & ~m["failed"]).reshape(len(settings), n)
+    out = []
+    for st, o in zip(settings, ok):
+        lo, hi = table1.wilson(int(o.sum()), o.size)
+        out.append({"params": st, "success_rate": float(o.mean()), "ci95_lo": lo, "ci95_hi": hi,
+                    "rollouts": int(o.size)})
+    return out
+
+
+def _grid_settings(spec: TuneSpec) -> list[dict]:
+    if not spec.grid:
+        return []
+    keys = list(spec.grid)
+    return [dict(zip(keys, vals)) for vals in np.array(np.meshgrid(*(spec.grid[k] for k in keys),
+                                                                   indexing="ij")).reshape(len(keys), -1).T.tolist()]
+
+
+def _g(x) -> str:
+    return "-" if x is None else f"{x:.4g}"
+
+
+def run(spec: TuneSpec, out: Path, progress=None) -> dict:
+    """Gradient check, Adam, the grid's best, held-out hard metrics; writes history.csv and summary.json."""
+    say = progress or (lambda m: None)
+    out.mkdir(parents=True, exist_ok=True)
+    defaults = {k: float(config_lib.get(spec.base, k)) for k in spec.params}
+    obj = Objective(spec)
+    u0 = obj.to_u([defaults[k] for k in spec.params])
+    say(f"gradient check at the defaults ({len(spec.params)} parameters, step {spec.fd_step} of each range)")
+    check = gradient_check(obj, u0, spec.fd_step)
+    for r in check["params"]:
+        say(f"  {r['param']}: on {r['rollouts_compared']}/{r['rollouts']} rollouts of unchanged path: autodiff "
+            f"{_g(r['autodiff'])}, finite difference {_g(r['finite_difference'])}, relative error "
+            f"{_g(r['relative_error'])} ({'ok' if r['ok'] else 'FAIL'}); whole batch, jumps included: "
+            f"{_g(r['finite_difference_all'])}")
+    history = optimise(obj, u0, spec.steps, spec.learning_rate, say)
+    with open(out / "history.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["step", "objective", *spec.params])
+        w.writeheader()
+        w.writerows(history)
+    best_step = min(history, key=lambda h: h["objective"])
+    tuned = {k: float(best_step[k]) for k in spec.params}
+
+    grid_best = None
+    grid = _grid_settings(spec)
+    if grid:
+        say(f"grid: {len(grid)} settings, hard metric on training seeds {list(spec.train_seeds)}")
+        scored = hard_success(spec, [{**defaults, **g} for g in grid], spec.train_seeds)
+        best = max(scored, key=lambda r: r["success_rate"])
+        u = obj.to_u([best["params"][k] for k in spec.params])
+        grid_best = {**best["params"], "objective": obj.value(u), "train_success_rate": best["success_rate"]}
+    settings = {"tuned": tuned, "defaults": defaults}
+    if grid_best:
+        settings["grid_best"] = {k: grid_best[k] for k in spec.params}
+    say(f"held-out seeds {list(spec.heldout_seeds)}: hard metric of {', '.join(settings)}")
+    held = hard_success(spec, list(settings.values()), spec.heldout_seeds)
+    summary = {
+        "experiment": spec.experiment, "mode": spec.mode, "params": list(spec.params),
+        "tuned": tuned, "tuned_step": int(best_step["step"]), "defaults": defaults, "grid_best": grid_best,
+        "held_out": [{"setting": name, **{k: v for k, v in r.items() if k != "params"}, "params": r["params"]}
+                     for name, r in zip(settings, held)],
+        "gradient_check": check,
+        "objective": {"start": history[0]["objective"], "tuned": best_step["objective"],
+                      "formula": "mean(-(1 - exp(-soft_miss_log)) + time_weight * soft_time_s / horizon_s)",
+                      "time_weight": spec.time_weight},
+        "relax": dataclasses.asdict(spec.relax), "train_seeds": list(spec.train_seeds),
+        "heldout_seeds": list(spec.heldout_seeds), "cases": None if spec.cases is None else list(spec.cases),
+        "steps": spec.steps, "learning_rate": spec.learning_rate,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary

@@ -1,0 +1,91 @@
+"""hvs tune: the parameter mapping, the spec's checks, the gradient check and a small tuning that must pay off."""
+
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hvs_jax import cli, loop, tune
+from hvs_jax import config as config_lib
+
+DATA = Path(__file__).parent / "data"
+
+# A value inside each tunable key's range, away from the default.
+TUNED_VALUES = {"goal.alpha": 0.55, "goal.near_m": 0.031, "goal.yaw_hold_m": 0.07, "master.hysteresis_m": 0.12,
+                "planner.w1_m": 2e-3, "planner.w2_rad": 0.03, "planner.c_rad": 0.5}
+WEIGHT_RTOL = 1e-6  # 1 / v^2 in float32 on the device against float64 on the host, then cast
+
+
+def test_every_tunable_key_is_covered_here():
+    assert set(TUNED_VALUES) == set(tune.TUNABLE)
+
+
+@pytest.mark.parametrize("key", sorted(TUNED_VALUES))
+def test_traced_mapping_matches_the_config(key):
+    """with_values(default_params(cfg), key=v) == default_params(cfg with key = v), leaf by leaf."""
+    cfg = config_lib.Config()
+    v = TUNED_VALUES[key]
+    got = tune.with_values(loop.default_params(cfg), [key], [jnp.float32(v)])
+    want = loop.default_params(config_lib.replace(cfg, {key: v}))
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=WEIGHT_RTOL)
+
+
+def _spec_file(tmp_path, text):
+    p = tmp_path / "t.toml"
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[tune]\nexperiment = 'bullseye'\n", "is not one of"),
+    ("[tune]\nparams = ['arm.kp_nm_per_rad']\n", "cannot be tuned"),
+    ("[tune]\ntrain_seeds = [1]\nheldout_seeds = [1]\n", "must not overlap"),
+    ("[tune]\ncases = [99]\n", "out of range"),
+    ("[tune]\nsteps = -1\n", "out of range"),
+    ("[tune]\nlr = 0.1\n", "unknown tune key"),
+    ("[relax]\nswitch_m = 0\n", "out of range"),
+    ("[grid]\n'goal.alpha' = [2.0]\n", "out of range"),
+    ("[tune]\nparams = ['goal.alpha']\n[grid]\n'master.hysteresis_m' = [0.0]\n", "not one of tune.params"),
+])
+def test_bad_tune_files_are_config_errors(tmp_path, text, message):
+    with pytest.raises(config_lib.ConfigError, match=message):
+        tune.load_spec(_spec_file(tmp_path, text))
+
+
+def test_cli_bad_tune_file_exits_2(tmp_path, capsys):
+    assert cli.main(["tune", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not found" in err[0]
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    """tests/data/tune_small.toml through `hvs tune` (one compile of the relaxed loop, one of the hard one)."""
+    out = tmp_path_factory.mktemp("tune")
+    assert cli.main(["tune", str(DATA / "tune_small.toml"), "--out", str(out)]) == 0
+    return out, json.loads((out / "summary.json").read_text())
+
+
+def test_gradient_check_passes(small_run):
+    _, s = small_run
+    check = s["gradient_check"]
+    assert check["passed"], check
+    (row,) = check["params"]
+    assert row["rollouts_compared"] >= row["rollouts"] / 2
+    assert row["relative_error"] <= tune.GRAD_CHECK_RTOL
+
+
+def test_tuning_beats_the_start_on_held_out_seeds(small_run):
+    """From alpha = 0.3 the gradient raises alpha, and the hard success rate on unseen seeds rises."""
+    out, s = small_run
+    held = {r["setting"]: r for r in s["held_out"]}
+    assert s["tuned"]["goal.alpha"] > s["defaults"]["goal.alpha"] == pytest.approx(0.3)
+    assert held["tuned"]["success_rate"] > held["defaults"]["success_rate"]
+    assert s["objective"]["tuned"] < s["objective"]["start"]
+    lines = (out / "history.csv").read_text().splitlines()
+    assert lines[0] == "step,objective,goal.alpha" and len(lines) == 1 + 4 + 1
+    assert s["grid_best"] is None
