@@ -3,6 +3,12 @@
 On CPU hvs_jax exposes one single-threaded device per core (see `hvs_jax._env`), so a
 batch sharded over `jax.devices()` runs one shard per core; on GPUs the same code shards
 over the GPUs. Batches are padded to a multiple of the device count and cut back after.
+
+Across hosts: call `jax.distributed.initialize()` in every process before the first hvs_jax
+call that touches jax; `jax.devices()`, and so the mesh, then spans every host's devices.
+Every process builds the same global batch (the scenarios are seeded), `shard_batch` places
+each process's share on its own devices, and `to_host` gathers the results back to every
+process. Tested here only on one host with forced host devices (tests/test_parallel.py).
 """
 
 from __future__ import annotations
@@ -52,6 +58,15 @@ def pad_batch(tree, n_to: int, axis: int = 0):
         return jnp.concatenate([x, jnp.repeat(last, extra, axis=axis)], axis=axis)
 
     return jax.tree.map(pad, tree)
+
+
+def to_host(x) -> np.ndarray:
+    """A (possibly multi-host) jax array as one numpy array on this process."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+    return np.asarray(x)
 
 
 def shard_batch(tree, axis: int = 0):
