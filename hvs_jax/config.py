@@ -315,6 +315,17 @@ def load(path: str | Path | None = None) -> Config:
     return Config() if path is None else from_dict(read_toml(path))
 
 
+def load_named(name: str | Path | None, spec_path: str | Path) -> Config:
+    """The config a sweep or tune file names (None: the defaults), relative to that file's
+    folder unless the path exists as given (from the working directory)."""
+    if name is None:
+        return Config()
+    path = Path(name)
+    if not path.is_absolute() and not path.exists():
+        path = Path(spec_path).parent / path
+    return load(path)
+
+
 def replace(cfg: Config, overrides: Mapping[str, Any]) -> Config:
     """`cfg` with dotted keys overridden, e.g. {"workcell.mount_height_m": 1.5}, checked."""
     table = to_dict(cfg)

@@ -4,11 +4,12 @@ On CPU hvs_jax exposes one single-threaded device per core (see `hvs_jax._env`),
 batch sharded over `jax.devices()` runs one shard per core; on GPUs the same code shards
 over the GPUs. Batches are padded to a multiple of the device count and cut back after.
 
-Across hosts: call `jax.distributed.initialize()` in every process before the first hvs_jax
-call that touches jax; `jax.devices()`, and so the mesh, then spans every host's devices.
-Every process builds the same global batch (the scenarios are seeded), `shard_batch` places
-each process's share on its own devices, and `to_host` gathers the results back to every
-process. Tested here only on one host with forced host devices (tests/test_parallel.py).
+Across hosts: call `initialize_distributed` (jax.distributed, with gloo collectives on CPU)
+in every process before anything runs on a device; `jax.devices()`, and so the mesh, then
+spans every process's devices. Every process builds the same global batch (the scenarios are
+seeded), `shard_batch` places each process's share on its own devices, and `to_host`
+gathers the results back to every process. tests/test_parallel.py checks forced host
+devices and two local processes against one device.
 """
 
 from __future__ import annotations
@@ -58,6 +59,17 @@ def pad_batch(tree, n_to: int, axis: int = 0):
         return jnp.concatenate([x, jnp.repeat(last, extra, axis=axis)], axis=axis)
 
     return jax.tree.map(pad, tree)
+
+
+def initialize_distributed(coordinator_address: str, num_processes: int, process_id: int) -> None:
+    """Join a multi-process run (one process per host, or several on one): jax.distributed.
+
+    On CPU the cross-process collectives are gloo's (the setting touches CPU devices only).
+    Call it before anything runs on a device.
+    """
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(coordinator_address=coordinator_address, num_processes=num_processes,
+                               process_id=process_id)
 
 
 def to_host(x) -> np.ndarray:

@@ -75,12 +75,7 @@ def load_spec(path: str | Path) -> SweepSpec:
     chunk = int(s.get("chunk", 256))
     if chunk < 1:
         raise ConfigError("sweep.chunk must be at least 1")
-    cfg_path = s.get("config")
-    if cfg_path is not None:
-        cfg_path = Path(cfg_path)
-        if not cfg_path.is_absolute() and not cfg_path.exists():
-            cfg_path = path.parent / cfg_path
-    base = config_lib.load(cfg_path)
+    base = config_lib.load_named(s.get("config"), path)
     grid, rnd = t.get("grid", {}), t.get("random", {})
     if grid and rnd:
         raise ConfigError("a sweep has either [grid] or [random], not both")

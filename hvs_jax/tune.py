@@ -91,13 +91,13 @@ def bounds(key: str) -> tuple[float, float]:
     return float(meta["lo"]), float(meta["hi"])
 
 
-def _float(table, key, default, lo=None, hi=None):
+def _float(table, key, default, lo=None, hi=None, section="tune"):
     v = table.get(key, default)
     if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise ConfigError(f"tune.{key} must be a number")
+        raise ConfigError(f"{section}.{key} must be a number")
     v = float(v)
     if (lo is not None and v < lo) or (hi is not None and v > hi) or not np.isfinite(v):
-        raise ConfigError(f"tune.{key} = {v} is out of range [{lo}, {hi}]")
+        raise ConfigError(f"{section}.{key} = {v} is out of range [{lo}, {hi}]")
     return v
 
 
@@ -147,13 +147,8 @@ def load_spec(path: str | Path) -> TuneSpec:
     for k in r:
         if k not in known_r:
             raise ConfigError(f"unknown tune key 'relax.{k}' (known: {', '.join(sorted(known_r))})")
-    relax = loop.Relaxation(**{k: _float(r, k, None, 1e-5, 1.0) for k in r})
-    cfg_path = s.get("config")
-    if cfg_path is not None:
-        cfg_path = Path(cfg_path)
-        if not cfg_path.is_absolute() and not cfg_path.exists():
-            cfg_path = path.parent / cfg_path
-    base = config_lib.load(cfg_path)
+    relax = loop.Relaxation(**{k: _float(r, k, None, 1e-5, 1.0, "relax") for k in r})
+    base = config_lib.load_named(s.get("config"), path)
     grid = t.get("grid", {})
     for k, vals in grid.items():
         if k not in params:
@@ -178,9 +173,9 @@ def load_spec(path: str | Path) -> TuneSpec:
 # ----------------------------------------------------------------------- the relaxed objective
 
 
-def _build(spec: TuneSpec, seed: int, relaxed: bool, cfg: config_lib.Config | None = None) -> servo.Experiment:
+def _build(spec: TuneSpec, seed: int, relaxed: bool) -> servo.Experiment:
     """The experiment for one seed: relaxed (kinematic, soft rules) for training, else the hard loop."""
-    cfg = cfg or spec.base
+    cfg = spec.base
     if relaxed:
         exp = servo.build(spec.experiment, cfg, seed=seed, horizon_s=spec.horizon_s, execution="kinematic")
         exp = dataclasses.replace(exp, task=dataclasses.replace(exp.task, relax=spec.relax))
@@ -193,11 +188,10 @@ def _build(spec: TuneSpec, seed: int, relaxed: bool, cfg: config_lib.Config | No
     return exp
 
 
-def _scenarios(spec: TuneSpec, seeds, relaxed: bool, cfg=None):
-    """(task, scenarios of every seed concatenated, rollouts per seed)."""
-    exps = [_build(spec, s, relaxed, cfg) for s in seeds]
-    sc = jax.tree.map(lambda *x: jnp.concatenate(x), *(e.scenarios for e in exps))
-    return exps[0].task, sc, len(exps[0].labels)
+def _scenarios(spec: TuneSpec, seeds, relaxed: bool):
+    """(task, the scenarios of every seed concatenated)."""
+    exps = [_build(spec, s, relaxed) for s in seeds]
+    return exps[0].task, jax.tree.map(lambda *x: jnp.concatenate(x), *(e.scenarios for e in exps))
 
 
 def with_values(p: loop.LoopParams, keys, values) -> loop.LoopParams:
@@ -216,7 +210,7 @@ class Objective:
     """J(u) on the training rollouts, u the parameters in units of their range; value and grad jitted."""
 
     def __init__(self, spec: TuneSpec):
-        task, sc, _ = _scenarios(spec, spec.train_seeds, relaxed=True)
+        task, sc = _scenarios(spec, spec.train_seeds, relaxed=True)
         self.spec, self.task = spec, task
         self.lo, self.hi = (np.array(x, np.float32) for x in zip(*(bounds(k) for k in spec.params)))
         n = jax.tree.leaves(sc)[0].shape[0]
@@ -334,7 +328,7 @@ def optimise(obj: Objective, u0, steps: int, learning_rate: float, progress=None
 
 def hard_success(spec: TuneSpec, settings: list[dict], seeds) -> list[dict]:
     """The hard success rate (paper's rules, configured execution) of each setting on `seeds`."""
-    task, sc, _ = _scenarios(spec, seeds, relaxed=False)
+    task, sc = _scenarios(spec, seeds, relaxed=False)
     n = jax.tree.leaves(sc)[0].shape[0]
     ps = [loop.default_params(config_lib.replace(spec.base, st)).replace(
         kinect_only=jnp.asarray(spec.mode == "kinect_only")) for st in settings]

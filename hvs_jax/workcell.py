@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
+import jax
 import mujoco
 import numpy as np
 from mujoco import mjx
@@ -189,7 +190,10 @@ def load(config: config_lib.Config | str | Path | None = None) -> Workcell:
     mj_model = spec.compile()
     ids = _resolve_ids(mj_model, cfg)
     assert ids.arm_qpos == tuple(range(6)), "the arm joints must be qpos[0:6] (interface contract)"
-    return Workcell(config=cfg, mj_model=mj_model, mjx_model=mjx.put_model(mj_model), ids=ids)
+    # This process's first device: mjx's default, jax.devices()[0], belongs to process 0 only
+    # under jax.distributed (a constant no other host could read).
+    mjx_model = mjx.put_model(mj_model, device=jax.local_devices()[0])
+    return Workcell(config=cfg, mj_model=mj_model, mjx_model=mjx_model, ids=ids)
 
 
 def with_config(wc: Workcell, **sections) -> Workcell:

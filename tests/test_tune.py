@@ -47,7 +47,7 @@ def _spec_file(tmp_path, text):
     ("[tune]\ncases = [99]\n", "out of range"),
     ("[tune]\nsteps = -1\n", "out of range"),
     ("[tune]\nlr = 0.1\n", "unknown tune key"),
-    ("[relax]\nswitch_m = 0\n", "out of range"),
+    ("[relax]\nswitch_m = 0\n", "relax.switch_m = 0.0 is out of range"),
     ("[grid]\n'goal.alpha' = [2.0]\n", "out of range"),
     ("[tune]\nparams = ['goal.alpha']\n[grid]\n'master.hysteresis_m' = [0.0]\n", "not one of tune.params"),
 ])
