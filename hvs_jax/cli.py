@@ -203,6 +203,7 @@ def cmd_table1(args) -> int:
 
 def cmd_run(args) -> int:
     from hvs_jax import config as config_lib
+    from hvs_jax import loop
     from hvs_jax.experiments import servo, table1
 
     out = out_dir(args.out)
@@ -214,7 +215,8 @@ def cmd_run(args) -> int:
     metrics = servo.run(exp, modes=modes)
     rows = table1.rows_for(e.name, metrics, modes)
     table1.write(rows, out)
-    per = [{"mode": m, "label": lab, **{k: v[i][j].item() for k, v in metrics.items()}}
+    per = [{"mode": m, "label": lab,
+            **{k: v[i][j].item() for k, v in metrics.items() if k not in loop.INTERNAL_METRICS}}
            for i, m in enumerate(modes) for j, lab in enumerate(exp.labels)]
     _write_json(out / "summary.json", {"experiment": e.name, "rows": rows, "rollouts": per, "seed": args.seed,
                                        "config": config_lib.to_dict(cfg)})

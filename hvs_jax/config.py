@@ -320,6 +320,8 @@ def load_named(name: str | Path | None, spec_path: str | Path) -> Config:
     folder unless the path exists as given (from the working directory)."""
     if name is None:
         return Config()
+    if not isinstance(name, (str, Path)):
+        raise ConfigError(f"the config a spec names must be a path (a string), got {type(name).__name__}")
     path = Path(name)
     if not path.is_absolute() and not path.exists():
         path = Path(spec_path).parent / path

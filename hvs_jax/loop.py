@@ -15,9 +15,9 @@ Metrics accumulate in the carry; `rollout(..., trace=True)` also returns per-tic
 
 A Task with `relax` set runs the differentiable relaxation used by `hvs tune`: the Master's
 choice becomes a probability (master.switch_soft) that blends the two estimates, the 2 cm
-rule of Eq. 1 a sigmoid (goal.discount_soft), and each tick is rematerialised on the
-backward pass. Every rollout also accumulates a smooth surrogate of success and time to
-goal (`Metrics.soft_miss_log`, `Metrics.soft_time_s`), hard or relaxed.
+rule of Eq. 1 a sigmoid (goal.discount_soft), the stereo's 30 depth planes a dither of one
+plane's width (stereo.dither_depth), and each tick is rematerialised on the backward pass. Every rollout also accumulates a smooth surrogate of success and time to
+goal (`Metrics.soft_success`, `Metrics.soft_time_s`, see `soft_progress`), hard or relaxed.
 """
 
 from __future__ import annotations
@@ -28,7 +28,6 @@ from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax.tree_util import register_dataclass
 
 from hvs_jax import goal as goal_lib
@@ -71,12 +70,14 @@ class Relaxation:
     zero almost everywhere.
     """
 
-    switch_m: float = 0.01  # master.switch_soft: sigmoid((margin - hysteresis) / T)
-    discount_m: float = 0.005  # goal.discount_soft: alpha -> 1 over ~T around near_m
-    success_m: float = 0.002  # soft success per tick: sigmoid((tol - distance) / T)
+    switch_temperature_m: float = 0.01  # master.switch_soft: sigmoid((margin - hysteresis) / T)
+    discount_temperature_m: float = 0.005  # goal.discount_soft: alpha -> 1 over ~T around near_m
+    success_temperature_m: float = 0.002  # soft success: sigmoid((tol - soft min distance) / T)
+    softmin_temperature_m: float = 0.0002  # soft min over ticks: -T log sum exp(-d_i / T)
+    dither_depth: bool = True  # the stereo's depth planes as a dither (stereo.dither_depth)
 
 
-SOFT_SUCCESS_M = Relaxation.success_m  # the soft metrics' temperature when the loop is hard
+SOFT_METRICS = Relaxation()  # the soft metrics' temperatures when the loop is hard
 
 
 @dataclass(frozen=True, eq=False)
@@ -163,14 +164,15 @@ class Metrics:
     einh_ticks: jax.Array  # ticks spent in EinH
     lost_ticks: jax.Array  # ticks with no valid estimate from the active source
     ik_failures: jax.Array  # plans whose IK did not converge
-    # Smooth surrogates (`hvs tune`): with p_i = sigmoid((tol - distance_i) / T) the soft
-    # chance of success at counted tick i, soft_miss_log = -sum log(1 - p_i) (soft success
-    # = 1 - exp(-soft_miss_log)) and soft_time_s = sum over ticks of tick_s * prod_{j<i}
-    # (1 - p_j), the expected first-success time (the horizon when never).
-    soft_miss_log: jax.Array
+    # Smooth surrogates (`hvs tune`, `soft_progress`): the soft minimum of the criterion's
+    # distance over the counted ticks so far, soft success = sigmoid((tol - it) / T) and the
+    # soft time to goal, the sum of tick_s * (1 - soft success) over the ticks.
+    soft_min_distance_m: jax.Array
+    soft_success: jax.Array
     soft_time_s: jax.Array
     # A checksum of the rollout's discrete path, tick by tick: segment boundaries, plans, the
-    # yaw hold, detections and, in the hard loop, the Master's choice (relaxed, it only
+    # yaw hold, detections, each sensor's count of rays kept on the target (their estimates
+    # are means over those rays) and, in the hard loop, the Master's choice (relaxed, it only
     # blends). Equal
     # checksums = the same piece of the piecewise-smooth rollout, where finite differences
     # may be compared with autodiff.
@@ -232,7 +234,7 @@ def plan(task: Task, p: LoopParams, y_prev_m, q_prev, a_prev, s_m):
     """
     a_star, yaw_held = approach_axis(task, p, y_prev_m, s_m, a_prev)
     aim = s_m - task.standoff_m * a_star
-    temperature_m = None if task.relax is None else task.relax.discount_m
+    temperature_m = None if task.relax is None else task.relax.discount_temperature_m
     y_star = goal_lib.goal_position(y_prev_m, aim, p.goal.alpha, p.goal.box_min_m, p.goal.box_max_m, p.goal.near_m,
                                     temperature_m)
     r = ik.solve_one(task.wc, q_prev, y_star, a_star, p.weights, q_ref=q_prev, iterations=IK_ITERATIONS)
@@ -266,9 +268,38 @@ def _criterion(task: Task, d, target_pos, target_rot):
     return ok, jnp.array(False), jnp.linalg.norm(above[:2]), jnp.linalg.norm(above[:2])
 
 
+INTERNAL_METRICS = ("events",)  # Metrics fields for checks (hvs tune), not for reports
+NO_DISTANCE_M = 1e3  # the soft minimum before any counted tick: far beyond any criterion
+
+
+def soft_progress(soft_min_m, soft_time_s, distance_m, counts, tol_m: float, tick_s: float, relax: Relaxation):
+    """One tick of the smooth success and time-to-goal surrogates (Metrics.soft_*).
+
+        m_i = -T_min log(exp(-m_{i-1} / T_min) + exp(-d_i / T_min))  (counted ticks; else m_{i-1})
+        success_i = sigmoid((tol - m_i) / T_success),   time_i = time_{i-1} + tick_s (1 - success_i)
+
+    m is a soft minimum of the criterion's distance, below the hard minimum by at most
+    T_min log(ticks); success_i rises towards 1 once the tip has come within tol and stays
+    there (a hard success is min d <= tol), so hovering near but outside the tolerance does
+    not add up to a success. Returns (m_i, success_i, time_i).
+    """
+    t = relax.softmin_temperature_m
+    m = -t * jnp.logaddexp(-soft_min_m / t, -distance_m / t)
+    m = jnp.where(counts, m, soft_min_m)
+    ok = jax.nn.sigmoid((tol_m - m) / relax.success_temperature_m)
+    return m, ok, soft_time_s + tick_s * (1.0 - ok)
+
+
 def _event_code(*flags) -> jax.Array:
     """The tick's discrete outcomes as the bits of one uint32."""
     return sum((jnp.asarray(f).astype(jnp.uint32) << k) for k, f in enumerate(flags)).astype(jnp.uint32)
+
+
+def _ray_code(*counts) -> jax.Array:
+    """The sensors' kept-ray counts (the discrete part of each estimate) mixed into one uint32."""
+    flat = jnp.concatenate([jnp.atleast_1d(c) for c in counts]).astype(jnp.uint32)
+    primes = jnp.asarray([1, 131, 17_161, 2_248_091, 4_256_249, 7_368_787, 9_999_991][:flat.shape[0]], jnp.uint32)
+    return jnp.sum(flat * primes, dtype=jnp.uint32)
 
 
 def _push(buf, value):
@@ -297,7 +328,8 @@ def init_state(task: Task, p: LoopParams, sc: Scenario) -> LoopState:
             iterations=jnp.asarray(0, jnp.int32), accuracy_m=jnp.asarray(1.0), final_distance_m=jnp.asarray(1.0),
             min_distance_m=jnp.asarray(10.0), einh_ticks=jnp.asarray(0, jnp.int32),
             lost_ticks=jnp.asarray(0, jnp.int32), ik_failures=jnp.asarray(0, jnp.int32),
-            soft_miss_log=jnp.asarray(0.0), soft_time_s=jnp.asarray(0.0), events=jnp.asarray(0, jnp.uint32),
+            soft_min_distance_m=jnp.asarray(NO_DISTANCE_M), soft_success=jnp.asarray(0.0),
+            soft_time_s=jnp.asarray(0.0), events=jnp.asarray(0, jnp.uint32),
         ),
     )
 
@@ -320,7 +352,7 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
     fresh = (i % task.kinect_every) == 0
     kin_entry = jnp.where(fresh, jnp.append(etoh_now, etoh_ok_now.astype(jnp.float32)), st.kinect_buf[-1])
     etoh, kinect_buf = _push(st.kinect_buf, kin_entry)
-    st_det = sense.sense_stereo(s, p.stereo, he, d, k_st)
+    st_det = sense.sense_stereo(s, p.stereo, he, d, k_st, dither=task.relax is not None and task.relax.dither_depth)
     einh, stereo_buf = _push(st.stereo_buf, jnp.append(st_det.position_m, st_det.detected.astype(jnp.float32)))
     etoh_ok, einh_ok = etoh[3] > 0.5, einh[3] > 0.5
 
@@ -336,7 +368,7 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
         s_new = jnp.where(use_einh, einh[:3], s_etoh)
     else:  # relaxed: EinH with probability p_einh, s the blend of the two estimates
         p_einh = master.switch_soft(st.p_einh, etoh_margin, einh_ok.astype(jnp.float32), einh_margin,
-                                    p.hysteresis_m, task.relax.switch_m)
+                                    p.hysteresis_m, task.relax.switch_temperature_m)
         p_einh = jnp.where(p.kinect_only, 0.0, p_einh)
         mode = jnp.where(p_einh > 0.5, master.EINH, master.ETOH).astype(jnp.int32)
         use_einh = (mode == master.EINH) & einh_ok
@@ -393,8 +425,8 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
     ok, bad = ok & counts, bad & counts
     first = ok & ~m.success & ~m.failed
     hard_mode = mode if task.relax is None else jnp.int32(0)
-    t_soft = SOFT_SUCCESS_M if task.relax is None else task.relax.success_m
-    miss_log = jnp.where(counts, jax.nn.softplus((task.success_tol_m - dist) / t_soft), 0.0)
+    soft_min, soft_ok, soft_time = soft_progress(m.soft_min_distance_m, m.soft_time_s, dist, counts,
+                                                 task.success_tol_m, tick_dt, task.relax or SOFT_METRICS)
     metrics = Metrics(
         success=m.success | first,
         failed=m.failed | (bad & ~m.success),
@@ -406,10 +438,10 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
         einh_ticks=m.einh_ticks + (mode == master.EINH).astype(jnp.int32),
         lost_ticks=m.lost_ticks + (~have).astype(jnp.int32),
         ik_failures=m.ik_failures + (plan_now & ~conv).astype(jnp.int32),
-        soft_miss_log=m.soft_miss_log + miss_log,
-        soft_time_s=m.soft_time_s + tick_dt * jnp.exp(-m.soft_miss_log),
-        events=m.events * jnp.uint32(1_000_003) ^ _event_code(boundary, plan_now, plan_now & yaw_held, etoh_ok,
-                                                              einh_ok, hard_mode),
+        soft_min_distance_m=soft_min, soft_success=soft_ok, soft_time_s=soft_time,
+        events=(m.events * jnp.uint32(1_000_003) ^ _event_code(boundary, plan_now, plan_now & yaw_held, etoh_ok,
+                                                               einh_ok, hard_mode)
+                ^ (_ray_code(jnp.where(fresh, kin_det.rays, 0), st_det.rays) << jnp.uint32(6))),
     )
     new = LoopState(
         qpos=qpos, qvel=qvel, segment=segment, seg_t_s=seg_t, wait_s=wait_s, y_goal_m=y_goal,
@@ -450,6 +482,13 @@ def rollout(task: Task, p: LoopParams, sc: Scenario, trace: bool = False):
 def batched_rollout(task: Task):
     """jit(vmap(rollout)) over (LoopParams, Scenario) batches; one compiled function per task."""
     return jax.jit(jax.vmap(lambda p, sc: rollout(task, p, sc)))
+
+
+def cross(params: list[LoopParams], scenarios: Scenario) -> tuple[LoopParams, Scenario]:
+    """Every LoopParams of the list on every scenario, as one batch, params-major."""
+    n = jax.tree.leaves(scenarios)[0].shape[0]
+    p_all = jax.tree.map(lambda *a: jnp.concatenate([jnp.broadcast_to(x, (n,) + jnp.shape(x)) for x in a]), *params)
+    return p_all, jax.tree.map(lambda x: jnp.concatenate([x] * len(params)), scenarios)
 
 
 def run_batch(task: Task, params: LoopParams, scenarios: Scenario, pad_to: int | None = None) -> dict:

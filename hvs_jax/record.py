@@ -20,7 +20,8 @@ one row per `sim.tick_s`, the scene at the tick's start). Entities (world frame,
   latencies; `world/estimate/kinect_<k>` each Kinect's own detection at its 5 Hz samples,
   before latency and fusion. No detection: the entity is empty at that time. The cameras
   are drawn at their true poses; the estimates carry the rollout's calibration errors.
-- `plots/distance_m` (tip to the aim point, the success criterion's distance), `plots/mode`
+- `plots/distance_m` (the success criterion's distance: to the ball's surface for touching,
+  horizontal to the palm for delivery, to the aim point otherwise), `plots/mode`
   (master.ETOH = 0, EINH = 1), `plots/segments` (segments started so far); `events`: the
   Master's switches and the segment boundaries as text; `rollout`: which rollout, its
   mode and its metrics, as a text document.
@@ -29,20 +30,18 @@ one row per `sim.tick_s`, the scene at the tick's start). Entities (world frame,
 from __future__ import annotations
 
 import dataclasses
-import functools
 import os
 import sys
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
 import mujoco
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
 from hvs_jax import loop
-from hvs_jax.experiments.servo import MODES, Experiment
+from hvs_jax.experiments import servo
+from hvs_jax.experiments.servo import Experiment
 from hvs_jax.planner import trajectory
 from hvs_jax.sensing import master
 from hvs_jax.workcell import PARK_Z_M, TARGET_GEOM_GROUP, TOOL_GEOM_GROUP, Workcell
@@ -56,26 +55,6 @@ COLORS = {  # RGB of the points and lines
     "target": (40, 200, 80), "tip": (255, 255, 255), "goal": (255, 150, 0), "plan": (255, 150, 0),
     "fused": (255, 230, 0), "etoh": (60, 120, 255), "einh": (230, 60, 230), "kinect": (120, 200, 255),
 }
-
-
-@functools.lru_cache(maxsize=4)
-def _traced_rollout(task: loop.Task):
-    """jit(rollout with its trace) of one scenario; one compiled function per task, either mode."""
-    return jax.jit(lambda p, sc: loop.rollout(task, p, sc, trace=True))
-
-
-def trace_rollout(exp: Experiment, index: int, mode: str, params: loop.LoopParams | None = None):
-    """Rollout `index` of `exp` in `mode` ('hybrid' | 'kinect_only'): (metrics, trace) as numpy."""
-    n = len(exp.labels)
-    if not 0 <= index < n:
-        raise IndexError(f"rollout {index} is not in 0..{n - 1} ({exp.name} has {n} rollouts)")
-    if mode not in MODES:
-        raise ValueError(f"mode {mode!r} is not one of {', '.join(MODES)}")
-    base = params or loop.default_params(exp.task.wc.config)
-    p = base.replace(kinect_only=jnp.asarray(mode == "kinect_only"))
-    sc = jax.tree.map(lambda x: x[index], exp.scenarios)
-    metrics, tr = _traced_rollout(exp.task)(p, sc)
-    return {k: np.asarray(v) for k, v in dataclasses.asdict(metrics).items()}, jax.tree.map(np.asarray, tr)
 
 
 def _set_scene(wc: Workcell, d: mujoco.MjData, qpos, mocap_pos_m=None, mocap_quat=None) -> None:
@@ -247,7 +226,7 @@ def _rollout_document(exp: Experiment, index: int, mode: str, metrics: dict, see
              f"mode **{mode}**" + (f", seed {seed}" if seed is not None else ""), "",
              "| metric | value |", "|---|---|"]
     lines += [f"| {k} | {v.item():.4g} |" if v.dtype.kind == "f" else f"| {k} | {v.item()} |"
-              for k, v in metrics.items()]
+              for k, v in metrics.items() if k not in loop.INTERNAL_METRICS]
     return "\n".join(lines)
 
 
@@ -271,7 +250,7 @@ def record(exp: Experiment, index: int, mode: str, path: str | Path, *, seed: in
     spawned viewer if `spawn`); returns the rollout's metrics. `seed` is only noted in the recording."""
     wc = exp.task.wc
     p = params or loop.default_params(wc.config)
-    metrics, tr = trace_rollout(exp, index, mode, p)
+    metrics, tr = servo.trace_rollout(exp, index, mode, p)
     t_s = np.arange(exp.task.n_ticks) * wc.config.sim.tick_s
     poses = scene_poses(wc, tr["qpos"], tr["mocap_pos_m"], tr["mocap_quat"])
 

@@ -50,6 +50,25 @@ def _is_static(key: str) -> bool:
     return key.startswith(STATIC_PREFIXES)
 
 
+def check_table(table, name: str, allowed=None) -> dict:
+    """A spec file's section `name` as a dict, its keys all in `allowed` (None: any); else ConfigError."""
+    if not isinstance(table, dict):
+        raise ConfigError(f"'{name}' must be a table ([{name}])")
+    for k in table:
+        if allowed is not None and k not in allowed:
+            raise ConfigError(f"unknown key '{name}.{k}' (known: {', '.join(sorted(allowed))})")
+    return table
+
+
+def grid_settings(grid: dict) -> list[dict]:
+    """Every combination of a [grid] section's values (dotted key -> list), in file order."""
+    keys = list(grid)
+    for k in keys:
+        if not isinstance(grid[k], list) or not grid[k]:
+            raise ConfigError(f"grid.{k} must be a non-empty list of values")
+    return [dict(zip(keys, vals)) for vals in itertools.product(*(grid[k] for k in keys))]
+
+
 def load_spec(path: str | Path) -> SweepSpec:
     """Read and check a sweep file; ConfigError names what is wrong."""
     path = Path(path)
@@ -58,11 +77,8 @@ def load_spec(path: str | Path) -> SweepSpec:
     for k in t:
         if k not in known:
             raise ConfigError(f"unknown sweep section '{k}' (known: {', '.join(sorted(known))})")
-    s = t.get("sweep", {})
-    allowed = {"experiments", "modes", "seeds", "chunk", "config", "samples", "sample_seed"}
-    for k in s:
-        if k not in allowed:
-            raise ConfigError(f"unknown sweep key 'sweep.{k}' (known: {', '.join(sorted(allowed))})")
+    s = check_table(t.get("sweep", {}), "sweep",
+                    {"experiments", "modes", "seeds", "chunk", "config", "samples", "sample_seed"})
     experiments = tuple(s.get("experiments", ["ball"]))
     for e in experiments:
         if e not in servo.EXPERIMENTS:
@@ -76,15 +92,11 @@ def load_spec(path: str | Path) -> SweepSpec:
     if chunk < 1:
         raise ConfigError("sweep.chunk must be at least 1")
     base = config_lib.load_named(s.get("config"), path)
-    grid, rnd = t.get("grid", {}), t.get("random", {})
+    grid, rnd = check_table(t.get("grid", {}), "grid"), check_table(t.get("random", {}), "random")
     if grid and rnd:
         raise ConfigError("a sweep has either [grid] or [random], not both")
     if grid:
-        keys = list(grid)
-        for k in keys:
-            if not isinstance(grid[k], list) or not grid[k]:
-                raise ConfigError(f"grid.{k} must be a non-empty list of values")
-        settings = [dict(zip(keys, vals)) for vals in itertools.product(*(grid[k] for k in keys))]
+        settings = grid_settings(grid)
     elif rnd:
         n = int(s.get("samples", 16))
         rng = np.random.default_rng(int(s.get("sample_seed", 0)))

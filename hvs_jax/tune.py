@@ -5,14 +5,17 @@ The paper sets alpha = 0.8, the 5 cm hysteresis, the 2 cm rule and W1, W2, C by 
 (`loop.Relaxation`): the Master's choice a probability that blends EtoH and EinH
 (master.switch_soft), the 2 cm rule a sigmoid (goal.discount_soft), the arm following its
 reference exactly (kinematic execution), and success and time to goal replaced by their
-smooth surrogates accumulated in the carry (`loop.Metrics.soft_miss_log`, `.soft_time_s`):
+smooth surrogates accumulated in the carry (`loop.soft_progress`: a soft minimum of the tip's
+distance to the ball's surface, its sigmoid against the 5 mm tolerance, and the soft time
+spent before it):
 
-    J(theta) = mean over rollouts of [ -(1 - exp(-soft_miss_log)) + w_time * soft_time_s / horizon_s ]
+    J(theta) = mean over rollouts of [ -soft_success + w_time * soft_time_s / horizon_s ]
 
 Noise is reparameterised: every draw is a fixed function of the scenario's key and the
 parameters, and the keys stay the same at every step (common random numbers), so J is a
-deterministic function of theta. Parameters are optimised in units of their config range
-(u = (theta - lo) / (hi - lo), projected onto [0, 1] after each Adam step). The gradient is
+deterministic function of theta. Parameters are optimised in units of their config range,
+u in [0, 1] (projected after each Adam step): theta = lo + u (hi - lo), or lo (hi / lo)^u for
+a range of more than two decades (the IK weights' scales). The gradient is
 checked against central finite differences at the start; the tuned values are then judged
 by the hard metric -- the paper's loop with its hard rules and the configured execution
 (MJX physics by default) -- on held-out seeds, beside the paper's defaults and the best
@@ -25,8 +28,8 @@ import csv
 import dataclasses
 import json
 import time
-from pathlib import Path
 from collections.abc import Callable
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -34,7 +37,7 @@ import numpy as np
 import optax
 
 from hvs_jax import config as config_lib
-from hvs_jax import loop, parallel
+from hvs_jax import loop, parallel, sweep
 from hvs_jax.config import ConfigError
 from hvs_jax.experiments import servo, table1
 
@@ -59,8 +62,15 @@ TUNABLE: dict[str, Callable[[loop.LoopParams, jax.Array], loop.LoopParams]] = {
     "planner.w2_rad": _set_weight("w2", 3),
     "planner.c_rad": _set_weight("c", 6),
 }
-SUCCESS_EXPERIMENTS = ("ball", "straw", "hand", "free")  # a success rate to tune for
-GRAD_CHECK_RTOL = 0.3  # |autodiff - central FD| / max(|FD|, |autodiff|), per parameter (see gradient_check)
+# Experiments whose surrogate matches the hard criterion: touching, success iff the distance to
+# the ball's surface comes within the tolerance (loop._criterion). The others' criteria (aim,
+# mouth, deliver) are not a distance against a tolerance.
+SUCCESS_EXPERIMENTS = ("ball", "free")
+LOG_SCALE_DECADES = 2.0  # a range wider than this (hi / lo > 100) is optimised in log(theta)
+SEED_MAX = 2**32  # seeds are numpy / jax PRNG seeds: 0 <= seed < 2^32
+GRAD_CHECK_RTOL = 0.1  # |autodiff - central FD| / max(|FD|, |autodiff|, floor), per parameter (gradient_check)
+GRAD_CHECK_FLOOR = 1e-3  # dJ/du below this (J over a parameter's whole range) counts as zero
+FD_STEP = 3e-5  # central-difference step in units of the range: most rollouts keep their discrete path
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,11 +111,26 @@ def _float(table, key, default, lo=None, hi=None, section="tune"):
     return v
 
 
-def _seeds(table, key, default):
+def _flag(table, key, section="tune") -> bool:
+    v = table[key]
+    if not isinstance(v, bool):
+        raise ConfigError(f"{section}.{key} must be true or false")
+    return v
+
+
+def _ints(table, key, default, lo: int, hi: int, what: str) -> tuple:
     v = table.get(key, default)
-    if not isinstance(v, list) or not v or not all(isinstance(x, int) and not isinstance(x, bool) for x in v):
-        raise ConfigError(f"tune.{key} must be a non-empty list of integers")
+    if (not isinstance(v, list) or not v
+            or not all(isinstance(x, int) and not isinstance(x, bool) and lo <= x < hi for x in v)):
+        raise ConfigError(f"tune.{key} must be a non-empty list of {what} in [{lo}, {hi})")
     return tuple(v)
+
+
+def _int(table, key, default, lo: int, hi: int) -> int:
+    v = table.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+        raise ConfigError(f"tune.{key} must be an integer in [{lo}, {hi}]")
+    return v
 
 
 def load_spec(path: str | Path) -> TuneSpec:
@@ -115,12 +140,9 @@ def load_spec(path: str | Path) -> TuneSpec:
     for k in t:
         if k not in ("tune", "relax", "grid"):
             raise ConfigError(f"unknown tune section '{k}' (known: grid, relax, tune)")
-    s = t.get("tune", {})
-    allowed = {"experiment", "mode", "params", "train_seeds", "heldout_seeds", "cases", "steps", "learning_rate",
-               "horizon_s", "time_weight", "fd_step", "config"}
-    for k in s:
-        if k not in allowed:
-            raise ConfigError(f"unknown tune key 'tune.{k}' (known: {', '.join(sorted(allowed))})")
+    s = sweep.check_table(t.get("tune", {}), "tune", {
+        "experiment", "mode", "params", "train_seeds", "heldout_seeds", "cases", "steps", "learning_rate",
+        "horizon_s", "time_weight", "fd_step", "config"})
     exp = s.get("experiment", "ball")
     if exp not in SUCCESS_EXPERIMENTS:
         raise ConfigError(f"tune.experiment: {exp!r} is not one of {', '.join(SUCCESS_EXPERIMENTS)}")
@@ -128,40 +150,32 @@ def load_spec(path: str | Path) -> TuneSpec:
     if mode not in servo.MODES:
         raise ConfigError(f"tune.mode: unknown mode {mode!r} (known: {', '.join(servo.MODES)})")
     params = s.get("params", ["goal.alpha", "master.hysteresis_m"])
-    if not isinstance(params, list) or not params:
+    if not isinstance(params, list) or not params or not all(isinstance(k, str) for k in params):
         raise ConfigError("tune.params must be a non-empty list of config keys")
     for k in params:
         if k not in TUNABLE:
             raise ConfigError(f"tune.params: {k!r} cannot be tuned (tunable: {', '.join(TUNABLE)})")
-    train, held = _seeds(s, "train_seeds", [0]), _seeds(s, "heldout_seeds", [1, 2, 3])
+    if len(set(params)) != len(params):
+        raise ConfigError("tune.params names a key twice")
+    train = _ints(s, "train_seeds", [0], 0, SEED_MAX, "seeds")
+    held = _ints(s, "heldout_seeds", [1, 2, 3], 0, SEED_MAX, "seeds")
     if set(train) & set(held):
         raise ConfigError("tune.train_seeds and tune.heldout_seeds must not overlap")
-    cases = s.get("cases")
-    if cases is not None and (not isinstance(cases, list) or not cases
-                              or not all(isinstance(c, int) and c >= 0 for c in cases)):
-        raise ConfigError("tune.cases must be a non-empty list of rollout indices")
+    cases = None if s.get("cases") is None else _ints(s, "cases", None, 0, 10_000, "rollout indices")
     horizon = s.get("horizon_s")
     horizon = None if horizon is None else _float(s, "horizon_s", None, 0.5, 600.0)
-    r = t.get("relax", {})
-    known_r = {f.name for f in dataclasses.fields(loop.Relaxation)}
-    for k in r:
-        if k not in known_r:
-            raise ConfigError(f"unknown tune key 'relax.{k}' (known: {', '.join(sorted(known_r))})")
-    relax = loop.Relaxation(**{k: _float(r, k, None, 1e-5, 1.0, "relax") for k in r})
+    r = sweep.check_table(t.get("relax", {}), "relax", {f.name for f in dataclasses.fields(loop.Relaxation)})
+    relax = loop.Relaxation(**{k: _flag(r, k, "relax") if isinstance(getattr(loop.Relaxation, k), bool)
+                               else _float(r, k, None, 1e-5, 1.0, "relax") for k in r})
     base = config_lib.load_named(s.get("config"), path)
-    grid = t.get("grid", {})
-    for k, vals in grid.items():
-        if k not in params:
-            raise ConfigError(f"grid.{k}: not one of tune.params")
-        if not isinstance(vals, list) or not vals:
-            raise ConfigError(f"grid.{k} must be a non-empty list of values")
-        for v in vals:
-            config_lib.replace(base, {k: v})  # checks type and range
+    grid = sweep.check_table(t.get("grid", {}), "grid", params)
+    for setting in sweep.grid_settings(grid):
+        config_lib.replace(base, setting)  # checks type and range
     spec = TuneSpec(
         experiment=exp, mode=mode, params=tuple(params), train_seeds=train, heldout_seeds=held,
-        cases=None if cases is None else tuple(cases), steps=int(_float(s, "steps", 30, 0, 10_000)),
+        cases=cases, steps=_int(s, "steps", 30, 0, 10_000),
         learning_rate=_float(s, "learning_rate", 0.05, 1e-6, 1.0), horizon_s=horizon,
-        time_weight=_float(s, "time_weight", 0.5, 0.0, 100.0), fd_step=_float(s, "fd_step", 1e-3, 1e-5, 0.5),
+        time_weight=_float(s, "time_weight", 0.5, 0.0, 100.0), fd_step=_float(s, "fd_step", FD_STEP, 1e-6, 0.5),
         relax=relax, grid=dict(grid), base=base,
     )
     n = len(servo.build(exp, base, seed=train[0], horizon_s=horizon).labels)
@@ -203,16 +217,55 @@ def with_values(p: loop.LoopParams, keys, values) -> loop.LoopParams:
 
 def surrogate(metrics: loop.Metrics, horizon_s: float, time_weight: float) -> jax.Array:
     """Each rollout's term of J (module docstring): -soft success + time_weight * soft time / horizon."""
-    return -(1.0 - jnp.exp(-metrics.soft_miss_log)) + time_weight * metrics.soft_time_s / horizon_s
+    return -metrics.soft_success + time_weight * metrics.soft_time_s / horizon_s
+
+
+@dataclasses.dataclass(frozen=True)
+class Scale:
+    """theta <-> u in [0, 1] over each parameter's config range: linear, or logarithmic where
+    the range spans more than LOG_SCALE_DECADES decades (theta = lo (hi / lo)^u)."""
+
+    lo: np.ndarray  # (k,) float64
+    hi: np.ndarray
+    log: np.ndarray  # (k,) bool
+
+    @classmethod
+    def of(cls, keys) -> "Scale":
+        lo, hi = (np.array(x, np.float64) for x in zip(*(bounds(k) for k in keys)))
+        with np.errstate(divide="ignore"):
+            log = (lo > 0) & (np.log10(hi / np.where(lo > 0, lo, 1.0)) > LOG_SCALE_DECADES)
+        return cls(lo, hi, log)
+
+    def traced_values(self, u) -> jax.Array:
+        """theta(u) inside jit, float32 (u clipped to [0, 1], so the gradient is 0 outside)."""
+        u = jnp.clip(u, 0.0, 1.0)
+        lo, hi = jnp.asarray(self.lo, jnp.float32), jnp.asarray(self.hi, jnp.float32)
+        ratio = jnp.asarray(np.where(self.log, self.hi / np.where(self.lo > 0, self.lo, 1.0), 1.0), jnp.float32)
+        return jnp.where(jnp.asarray(self.log), lo * ratio**u, lo + u * (hi - lo))
+
+    def values(self, u) -> np.ndarray:
+        """theta(u) on the host, float64, clipped into the config range (so a config accepts it)."""
+        u = np.clip(np.asarray(u, np.float64), 0.0, 1.0)
+        safe_lo = np.where(self.lo > 0, self.lo, 1.0)
+        theta = np.where(self.log, safe_lo * (self.hi / safe_lo) ** u, self.lo + u * (self.hi - self.lo))
+        return np.where(u >= 1.0, self.hi, np.clip(theta, self.lo, self.hi))  # the ends exactly
+
+    def units(self, values) -> np.ndarray:
+        """u(theta), float32."""
+        v = np.clip(np.asarray(values, np.float64), self.lo, self.hi)
+        safe_lo = np.where(self.lo > 0, self.lo, 1.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.where(self.log, np.log(np.maximum(v, safe_lo) / safe_lo) / np.log(self.hi / safe_lo),
+                         (v - self.lo) / (self.hi - self.lo))
+        return u.astype(np.float32)
 
 
 class Objective:
-    """J(u) on the training rollouts, u the parameters in units of their range; value and grad jitted."""
+    """J(u) on the training rollouts, u the parameters in units of their range (`Scale`); jitted."""
 
     def __init__(self, spec: TuneSpec):
         task, sc = _scenarios(spec, spec.train_seeds, relaxed=True)
-        self.spec, self.task = spec, task
-        self.lo, self.hi = (np.array(x, np.float32) for x in zip(*(bounds(k) for k in spec.params)))
+        self.spec, self.task, self.scale = spec, task, Scale.of(spec.params)
         n = jax.tree.leaves(sc)[0].shape[0]
         size = parallel.padded_size(n)
         base = loop.default_params(spec.base).replace(kinect_only=jnp.asarray(spec.mode == "kinect_only"))
@@ -220,15 +273,12 @@ class Objective:
         self._args = parallel.shard_batch(parallel.pad_batch((sc, weight.astype(jnp.float32)), size))
         horizon_s = task.n_ticks * spec.base.sim.tick_s
 
-        def per_rollout(u, sc):
-            values = self.lo + jnp.clip(u, 0.0, 1.0) * (self.hi - self.lo)
-            p = with_values(base, spec.params, values)
+        def j(u, sc, w):
+            """The weighted mean of the rollouts' terms; aux: each term and its discrete-path checksum."""
+            p = with_values(base, spec.params, self.scale.traced_values(u))
             metrics = jax.vmap(lambda s: loop.rollout(task, p, s))(sc)
-            return surrogate(metrics, horizon_s, spec.time_weight), metrics.events
-
-        def j(u, sc, w):  # the weighted mean of the rollouts' terms, and the terms
-            per, events = per_rollout(u, sc)
-            return jnp.sum(per * w) / jnp.sum(w), (per, events)
+            terms = surrogate(metrics, horizon_s, spec.time_weight)
+            return jnp.sum(terms * w) / jnp.sum(w), (terms, metrics.events)
 
         self.n = n
         # One compiled function for everything (values for finite differences included): a
@@ -236,18 +286,18 @@ class Objective:
         self._value_and_grad = jax.jit(jax.value_and_grad(j, has_aux=True))
 
     def to_u(self, values) -> np.ndarray:
-        return (np.asarray(values, np.float32) - self.lo) / (self.hi - self.lo)
+        return self.scale.units(values)
 
     def to_values(self, u) -> np.ndarray:
-        return self.lo + np.clip(np.asarray(u, np.float32), 0.0, 1.0) * (self.hi - self.lo)
+        return self.scale.values(u)
 
-    def per_rollout(self, u):
+    def terms(self, u):
         """Each training rollout's term of J and its discrete-path checksum (numpy, real rollouts)."""
         (_, (v, ev)), _ = self._value_and_grad(jnp.asarray(u, jnp.float32), *self._args)
-        return np.asarray(v)[:self.n], np.asarray(ev)[:self.n]
+        return parallel.to_host(v)[:self.n], parallel.to_host(ev)[:self.n]
 
     def value(self, u) -> float:
-        return float(np.mean(self.per_rollout(u)[0]))
+        return float(np.mean(self.terms(u)[0]))
 
     def value_and_grad(self, u, mask=None):
         """J and dJ/du by reverse mode; `mask` (n,) bool restricts the mean to some rollouts."""
@@ -262,30 +312,29 @@ def gradient_check(obj: Objective, u, step: float) -> dict:
     """Reverse-mode dJ/du against central differences, per parameter.
 
     The relaxed loop is piecewise smooth: segment boundaries fall on ticks, detections are
-    pixel counts, so J jumps where a discrete outcome flips. Autodiff is the derivative
-    within the piece; a finite difference across a jump is not. So, per parameter, the
-    check takes the rollouts whose discrete path (`Metrics.events`) is the same at u - h e_i,
-    u and u + h e_i and compares, on them, (J(u + h e_i) - J(u - h e_i)) / 2h with the
-    autodiff gradient of their mean; it passes when every relative error is within
-    GRAD_CHECK_RTOL and the rollouts compared are at least half. The finite difference of
-    the whole batch, jumps included, is reported beside it: the part of the change the
-    relaxation's gradient does not see.
+    ray counts, so J jumps where a discrete outcome flips. Autodiff is the derivative within
+    the piece; a finite difference across a jump is not. So, per parameter, the check takes
+    the rollouts whose discrete path (`Metrics.events`: boundaries, plans, detections, the
+    rays each sensor kept) is the same at u - h e_i, u and u + h e_i and compares, on them,
+    (J(u + h e_i) - J(u - h e_i)) / 2h with the autodiff gradient of their mean; it passes
+    when every relative error is within GRAD_CHECK_RTOL and at least half the rollouts were
+    compared. The finite difference of the whole batch, jumps included, is reported beside it.
 
-    The tolerance is loose because one discrete part is finer than the checksum: each
-    sensor's estimate is the mean of the ray-bundle hits on the target, and the hit mask
-    changes in tiny steps as the arm moves; a finite difference sums those steps, autodiff
-    sees none. Measured on 4 ball rollouts (10 s) at the defaults: alpha within 0.4-1.2%,
-    the hysteresis within 17-24% (whose effect runs through the stereo's view).
+    The step is small (FD_STEP of the range) because the pieces are: at 1e-3 only 5 and 1 of
+    the 22 ball rollouts kept their path for alpha and the hysteresis. Measured on
+    sweeps/tune_alpha_hysteresis.toml at the defaults: step 3e-5, 20 and 18 of 22 rollouts
+    compared, alpha within 5.9%, the hysteresis within 0.7%; step 1e-5, 6.2% and 3.5%
+    (float32 rounding starts to show).
     """
     u = np.asarray(u, np.float32)
-    _, ev0 = obj.per_rollout(u)
+    _, ev0 = obj.terms(u)
     _, g_all = obj.value_and_grad(u)
     rows = []
     for i, k in enumerate(obj.spec.params):
         e = np.zeros_like(u)
         e[i] = step
         up, dn = np.minimum(u + e, 1.0), np.maximum(u - e, 0.0)
-        (v_up, ev_up), (v_dn, ev_dn) = obj.per_rollout(up), obj.per_rollout(dn)
+        (v_up, ev_up), (v_dn, ev_dn) = obj.terms(up), obj.terms(dn)
         du = float(up[i] - dn[i])
         same = (ev_up == ev0) & (ev_dn == ev0)
         fd_all = float(np.mean(v_up - v_dn)) / du
@@ -293,7 +342,7 @@ def gradient_check(obj: Objective, u, step: float) -> dict:
         if same.any():
             fd = float(np.mean((v_up - v_dn)[same])) / du
             ad = float(obj.value_and_grad(u, mask=same)[1][i])
-            rel = abs(ad - fd) / max(abs(fd), abs(ad), 1e-6)
+            rel = abs(ad - fd) / max(abs(fd), abs(ad), GRAD_CHECK_FLOOR)
         ok = rel is not None and rel <= GRAD_CHECK_RTOL and same.mean() >= 0.5
         rows.append({"param": k, "autodiff": ad, "finite_difference": fd, "relative_error": rel,
                      "rollouts_compared": int(same.sum()), "rollouts": int(same.size), "ok": bool(ok),
@@ -326,16 +375,13 @@ def optimise(obj: Objective, u0, steps: int, learning_rate: float, progress=None
 # ----------------------------------------------------------------------- hard-metric evaluation
 
 
-def hard_success(spec: TuneSpec, settings: list[dict], seeds) -> list[dict]:
-    """The hard success rate (paper's rules, configured execution) of each setting on `seeds`."""
-    task, sc = _scenarios(spec, seeds, relaxed=False)
-    n = jax.tree.leaves(sc)[0].shape[0]
+def hard_success(spec: TuneSpec, task: loop.Task, scenarios: loop.Scenario, settings: list[dict]) -> list[dict]:
+    """The hard success rate (the paper's rules, the configured execution) of each setting (dotted
+    key -> value) on `scenarios`, as one batch through `task`'s one compiled function."""
+    n = jax.tree.leaves(scenarios)[0].shape[0]
     ps = [loop.default_params(config_lib.replace(spec.base, st)).replace(
         kinect_only=jnp.asarray(spec.mode == "kinect_only")) for st in settings]
-    # Every setting on every scenario: settings-major, one batch.
-    p_all = jax.tree.map(lambda *a: jnp.concatenate([jnp.broadcast_to(x, (n,) + x.shape) for x in a]), *ps)
-    sc_all = jax.tree.map(lambda x: jnp.concatenate([x] * len(settings)), sc)
-    m = loop.run_batch(task, p_all, sc_all)
+    m = loop.run_batch(task, *loop.cross(ps, scenarios))
     ok = (m["success"] & ~m["failed"]).reshape(len(settings), n)
     out = []
     for st, o in zip(settings, ok):
@@ -343,14 +389,6 @@ def hard_success(spec: TuneSpec, settings: list[dict], seeds) -> list[dict]:
         out.append({"params": st, "success_rate": float(o.mean()), "ci95_lo": lo, "ci95_hi": hi,
                     "rollouts": int(o.size)})
     return out
-
-
-def _grid_settings(spec: TuneSpec) -> list[dict]:
-    if not spec.grid:
-        return []
-    keys = list(spec.grid)
-    return [dict(zip(keys, vals)) for vals in np.array(np.meshgrid(*(spec.grid[k] for k in keys),
-                                                                   indexing="ij")).reshape(len(keys), -1).T.tolist()]
 
 
 def _g(x) -> str:
@@ -379,11 +417,12 @@ def run(spec: TuneSpec, out: Path, progress=None) -> dict:
     best_step = min(history, key=lambda h: h["objective"])
     tuned = {k: float(best_step[k]) for k in spec.params}
 
+    hard_task, train_sc = _scenarios(spec, spec.train_seeds, relaxed=False)
     grid_best = None
-    grid = _grid_settings(spec)
+    grid = sweep.grid_settings(spec.grid) if spec.grid else []
     if grid:
         say(f"grid: {len(grid)} settings, hard metric on training seeds {list(spec.train_seeds)}")
-        scored = hard_success(spec, [{**defaults, **g} for g in grid], spec.train_seeds)
+        scored = hard_success(spec, hard_task, train_sc, [{**defaults, **g} for g in grid])
         best = max(scored, key=lambda r: r["success_rate"])
         u = obj.to_u([best["params"][k] for k in spec.params])
         grid_best = {**best["params"], "objective": obj.value(u), "train_success_rate": best["success_rate"]}
@@ -391,7 +430,8 @@ def run(spec: TuneSpec, out: Path, progress=None) -> dict:
     if grid_best:
         settings["grid_best"] = {k: grid_best[k] for k in spec.params}
     say(f"held-out seeds {list(spec.heldout_seeds)}: hard metric of {', '.join(settings)}")
-    held = hard_success(spec, list(settings.values()), spec.heldout_seeds)
+    _, held_sc = _scenarios(spec, spec.heldout_seeds, relaxed=False)
+    held = hard_success(spec, hard_task, held_sc, list(settings.values()))
     summary = {
         "experiment": spec.experiment, "mode": spec.mode, "params": list(spec.params),
         "tuned": tuned, "tuned_step": int(best_step["step"]), "defaults": defaults, "grid_best": grid_best,
@@ -399,7 +439,7 @@ def run(spec: TuneSpec, out: Path, progress=None) -> dict:
                      for name, r in zip(settings, held)],
         "gradient_check": check,
         "objective": {"start": history[0]["objective"], "tuned": best_step["objective"],
-                      "formula": "mean(-(1 - exp(-soft_miss_log)) + time_weight * soft_time_s / horizon_s)",
+                      "formula": "mean(-soft_success + time_weight * soft_time_s / horizon_s)",
                       "time_weight": spec.time_weight},
         "relax": dataclasses.asdict(spec.relax), "train_seeds": list(spec.train_seeds),
         "heldout_seeds": list(spec.heldout_seeds), "cases": None if spec.cases is None else list(spec.cases),

@@ -90,10 +90,7 @@ def default_value(key: str):
     """The default config's value of a dotted key (the paper's, where the paper gives one)."""
     from hvs_jax import config as config_lib
 
-    node = config_lib.to_dict(config_lib.Config())
-    for part in key.split("."):
-        node = node[part]
-    return node
+    return config_lib.get(config_lib.Config(), key)
 
 
 def style() -> None:

@@ -4,7 +4,7 @@
 
 A figure whose input cannot be made (say, a command that does not exist yet) is reported
 and skipped; the exit status is 1 if any failed. From empty runs/, the inputs take about
-10 minutes on 2 cores (table1 ~4 min, the sweep ~3-5 min, tracking, one traced rollout).
+15 minutes on 2 cores (table1 ~4 min, the sweep ~3-5 min, the tune ~3 min, tracking, one traced rollout).
 """
 
 from __future__ import annotations

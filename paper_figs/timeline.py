@@ -36,26 +36,21 @@ def cache_path(runs: Path, waypoint: int, mode: str, seed: int, horizon_s: float
 
 def simulate(waypoint: int, mode: str, seed: int, horizon_s: float | None) -> dict:
     """One traced ball rollout, as numpy: the trace keys plus what the plot needs to know."""
-    import jax
-    import jax.numpy as jnp
-
     from hvs_jax import config as config_lib
-    from hvs_jax import loop
     from hvs_jax.experiments import servo
 
     cfg = config_lib.load()
     exp = servo.build("ball", cfg, seed=seed, horizon_s=horizon_s)
     if not 0 <= waypoint < len(exp.labels):
         raise SystemExit(f"--waypoint must be in [0, {len(exp.labels)}), got {waypoint}")
-    p = loop.default_params(cfg).replace(kinect_only=jnp.asarray(mode == "kinect_only"))
-    sc = jax.tree.map(lambda x: x[waypoint], exp.scenarios)
     print(f"simulating ball {exp.labels[waypoint]}, {mode}, {exp.task.n_ticks} ticks", file=sys.stderr, flush=True)
-    metrics, tr = jax.jit(lambda p, sc: loop.rollout(exp.task, p, sc, trace=True))(p, sc)
-    out = {k: np.asarray(tr[k]) for k in TRACE_KEYS}
+    metrics, tr = servo.trace_rollout(exp, waypoint, mode)
+    out = {k: tr[k] for k in TRACE_KEYS}
     out.update(
         tick_s=cfg.sim.tick_s, alpha=cfg.goal.alpha, near_m=cfg.goal.near_m, planning=exp.task.planning,
-        goal_tick=int(sc.goal_tick), success=bool(metrics.success), time_to_goal_s=float(metrics.time_to_goal_s),
-        label=exp.labels[waypoint], mode_name=mode, seed=seed, success_tol_m=exp.task.success_tol_m,
+        goal_tick=int(exp.scenarios.goal_tick[waypoint]), success=bool(metrics["success"]),
+        time_to_goal_s=float(metrics["time_to_goal_s"]), label=exp.labels[waypoint], mode_name=mode, seed=seed,
+        success_tol_m=exp.task.success_tol_m,
     )
     return out
 

@@ -27,7 +27,7 @@ from _common import plt
 
 NAME = "tuning"
 DEFAULT_TUNE = C.SWEEPS / "tune_alpha_hysteresis.toml"
-SETTING = {"tuned": ("tuned (optax)", C.OURS), "defaults": ("defaults (paper)", "0.45"),
+SETTING = {"tuned": ("tuned (optax)", C.OURS), "defaults": ("defaults (config)", "0.45"),
            "grid_best": ("grid best", C.PAPER)}
 
 

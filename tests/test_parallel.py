@@ -90,7 +90,11 @@ def test_two_processes_equal_one(unsharded):
     args = [f"127.0.0.1:{port}", "2"]
     procs = [subprocess.Popen([sys.executable, "-c", _SCRIPT, *args, str(i)], env=_env(1), stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True) for i in range(2)]
-    outs = [p.communicate(timeout=600) for p in procs]
+    try:
+        outs = [p.communicate(timeout=600) for p in procs]
+    finally:  # a hung peer must not outlive the test
+        for p in procs:
+            p.kill()
     for p, (_, err) in zip(procs, outs):
         assert p.returncode == 0, err[-2000:]
     one = dict(unsharded)

@@ -82,7 +82,7 @@ def test_summary_names_the_best(one_shot):
 
 @pytest.mark.parametrize("text, fragment", [
     ('[sweep]\nexperiments = ["juggle"]\n', "unknown experiment"),
-    ('[sweep]\nbogus = 1\n', "unknown sweep key"),
+    ('[sweep]\nbogus = 1\n', "unknown key 'sweep.bogus'"),
     ('[grid]\n"goal.alpha" = [2.0]\n', "out of range"),
     ('[grid]\n"goal.alfa" = [0.5]\n', "unknown config key"),
     ('[grid]\n"goal.alpha" = [0.5]\n[random]\n"goal.alpha" = [0.5, 1.0]\n', "not both"),

@@ -30,6 +30,7 @@ def test_traced_mapping_matches_the_config(key):
     v = TUNED_VALUES[key]
     got = tune.with_values(loop.default_params(cfg), [key], [jnp.float32(v)])
     want = loop.default_params(config_lib.replace(cfg, {key: v}))
+    assert jax.tree.structure(got) == jax.tree.structure(want)
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=WEIGHT_RTOL)
 
@@ -45,21 +46,50 @@ def _spec_file(tmp_path, text):
     ("[tune]\nparams = ['arm.kp_nm_per_rad']\n", "cannot be tuned"),
     ("[tune]\ntrain_seeds = [1]\nheldout_seeds = [1]\n", "must not overlap"),
     ("[tune]\ncases = [99]\n", "out of range"),
-    ("[tune]\nsteps = -1\n", "out of range"),
-    ("[tune]\nlr = 0.1\n", "unknown tune key"),
-    ("[relax]\nswitch_m = 0\n", "relax.switch_m = 0.0 is out of range"),
+    ("[tune]\nsteps = -1\n", "integer in \\[0, 10000\\]"),
+    ("[tune]\nlr = 0.1\n", "unknown key 'tune.lr'"),
+    ("[relax]\nswitch_temperature_m = 0\n", "relax.switch_temperature_m = 0.0 is out of range"),
     ("[grid]\n'goal.alpha' = [2.0]\n", "out of range"),
-    ("[tune]\nparams = ['goal.alpha']\n[grid]\n'master.hysteresis_m' = [0.0]\n", "not one of tune.params"),
+    ("[tune]\nparams = ['goal.alpha']\n[grid]\n'master.hysteresis_m' = [0.0]\n", "unknown key 'grid.master"),
+    ("[tune]\nexperiment = 'straw'\n", "is not one of ball, free"),
+    ("[tune]\nheldout_seeds = [-1]\n", "list of seeds in"),
+    ("[tune]\nparams = [['goal.alpha']]\n", "list of config keys"),
+    ("[tune]\nparams = ['goal.alpha', 'goal.alpha']\n", "twice"),
+    ("[tune]\nconfig = 3\n", "must be a path"),
+    ("[tune]\ncases = [true]\n", "rollout indices"),
+    ("[tune]\nsteps = 2.7\n", "must be an integer"),
+    ("tune = 5\n", "must be a table"),
+    ("relax = 1\n", "must be a table"),
+    ("[relax]\ndither_depth = 1\n", "must be true or false"),
 ])
 def test_bad_tune_files_are_config_errors(tmp_path, text, message):
     with pytest.raises(config_lib.ConfigError, match=message):
         tune.load_spec(_spec_file(tmp_path, text))
 
 
-def test_cli_bad_tune_file_exits_2(tmp_path, capsys):
-    assert cli.main(["tune", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "o")]) == 2
+@pytest.mark.parametrize("text, message", [(None, "not found"), ("[tune]\nsteps = 'many'\n", "must be an integer")])
+def test_cli_bad_tune_file_exits_2(tmp_path, capsys, text, message):
+    path = tmp_path / "t.toml"
+    if text is not None:
+        path.write_text(text)
+    assert cli.main(["tune", str(path), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "not found" in err[0]
+    assert len(err) == 1 and message in err[0]
+
+
+@pytest.mark.parametrize("key", sorted(TUNED_VALUES))
+def test_scale_round_trips_and_stays_in_range(key):
+    """u -> theta -> u is the identity, the ends map onto the config's bounds exactly (a config
+    accepts them), and ranges of more than two decades are logarithmic."""
+    scale = tune.Scale.of([key])
+    lo, hi = tune.bounds(key)
+    np.testing.assert_array_equal(scale.values([0.0]), [lo])
+    np.testing.assert_array_equal(scale.values([1.0]), [hi])
+    config_lib.replace(config_lib.Config(), {key: float(scale.values([0.0])[0])})
+    u = np.array([0.37], np.float32)
+    np.testing.assert_allclose(scale.units(scale.values(u)), u, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(scale.traced_values(jnp.asarray(u))), scale.values(u), rtol=1e-5)
+    assert bool(scale.log[0]) == (lo > 0 and hi / lo > 100)
 
 
 @pytest.fixture(scope="module")
@@ -75,8 +105,7 @@ def test_gradient_check_passes(small_run):
     check = s["gradient_check"]
     assert check["passed"], check
     (row,) = check["params"]
-    assert row["rollouts_compared"] >= row["rollouts"] / 2
-    assert row["relative_error"] <= tune.GRAD_CHECK_RTOL
+    assert row["autodiff"] < 0  # a larger alpha reaches the ball sooner: J falls
 
 
 def test_tuning_beats_the_start_on_held_out_seeds(small_run):

@@ -10,6 +10,7 @@ Protocol choices the paper leaves open are marked "assumed" below.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 
 import jax
@@ -239,8 +240,25 @@ def run(exp: Experiment, params: loop.LoopParams | None = None, modes=MODES) -> 
     base = params or loop.default_params(exp.task.wc.config)
     n = len(exp.labels)
     ps = [base.replace(kinect_only=jnp.asarray(m == "kinect_only")) for m in modes]
-    p_batch = jax.tree.map(lambda *x: jnp.stack(x), *ps)  # (modes, ...)
-    p_flat = jax.tree.map(lambda x: jnp.repeat(x, n, axis=0), p_batch)
-    sc_flat = jax.tree.map(lambda x: jnp.concatenate([x] * len(modes)), exp.scenarios)
-    metrics = loop.run_batch(exp.task, p_flat, sc_flat)
+    metrics = loop.run_batch(exp.task, *loop.cross(ps, exp.scenarios))
     return {k: v.reshape(len(modes), n) for k, v in metrics.items()}
+
+
+@functools.lru_cache(maxsize=4)
+def _traced_rollout(task: loop.Task):
+    """jit(rollout with its trace) of one scenario; one compiled function per task, either mode."""
+    return jax.jit(lambda p, sc: loop.rollout(task, p, sc, trace=True))
+
+
+def trace_rollout(exp: Experiment, index: int, mode: str, params: loop.LoopParams | None = None):
+    """Rollout `index` of `exp` in `mode` ('hybrid' | 'kinect_only'): (metrics, trace) as numpy."""
+    n = len(exp.labels)
+    if not 0 <= index < n:
+        raise IndexError(f"rollout {index} is not in 0..{n - 1} ({exp.name} has {n} rollouts)")
+    if mode not in MODES:
+        raise ValueError(f"mode {mode!r} is not one of {', '.join(MODES)}")
+    base = params or loop.default_params(exp.task.wc.config)
+    p = base.replace(kinect_only=jnp.asarray(mode == "kinect_only"))
+    sc = jax.tree.map(lambda x: x[index], exp.scenarios)
+    metrics, tr = _traced_rollout(exp.task)(p, sc)
+    return {k: np.asarray(v) for k, v in dataclasses.asdict(metrics).items()}, jax.tree.map(np.asarray, tr)

@@ -19,6 +19,7 @@ class Detection:
     detected: jax.Array  # (...,) bool: enough segmented pixels
     pixels: jax.Array  # (...,) estimated segmented pixel count
     range_m: jax.Array  # (...,) camera to the estimate
+    rays: jax.Array  # (...,) int32: bundle rays kept on the target (the estimate's discrete part)
 
 
 def on_target(dist_m, hit_geom, target_geoms) -> jax.Array:

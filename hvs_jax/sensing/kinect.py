@@ -108,4 +108,5 @@ def detect(p: KinectParams, cam_pos, R_world_cam, dirs, dist_m, hit_geom, target
     return detection.Detection(
         position_m=jnp.where(detected, reported, 0.0), detected=detected, pixels=pixels,
         range_m=jnp.where(detected, jnp.linalg.norm(reported - cam_pos), NOT_SEEN_RANGE_M),
+        rays=n.astype(jnp.int32),
     )

@@ -80,8 +80,10 @@ def sense_kinects(s: SensingSetup, p: kinect.KinectParams, reg: kinect.Registrat
     return jax.vmap(detect)(cam_pos, cam_rot, dirs, dist, geom, ranges, reg.R, reg.t_m, keys)
 
 
-def sense_stereo(s: SensingSetup, p: stereo.StereoParams, he: stereo.HandEye, d: mjx.Data, key) -> Detection:
-    """The EinH stereo's detection (camera pose from the arm's joints through FK)."""
+def sense_stereo(s: SensingSetup, p: stereo.StereoParams, he: stereo.HandEye, d: mjx.Data, key,
+                 dither: bool = False) -> Detection:
+    """The EinH stereo's detection (camera pose from the arm's joints through FK); `dither`
+    (static): the relaxed loop's smooth depth planes (stereo.dither_depth)."""
     cam_pos, cam_rot = d.cam_xpos[s.einh_cam], d.cam_xmat[s.einh_cam].reshape(3, 3)
     aim = _aim(d, s.target.body, s.target.einh_centre_body_m)
     radius = s.target.einh_radius_m
@@ -89,7 +91,7 @@ def sense_stereo(s: SensingSetup, p: stereo.StereoParams, he: stereo.HandEye, d:
     dirs = camera.bundle_dirs(cam_pos, aim, radius, jnp.asarray(s.pattern), angle)
     dist, geom = raycast.cast(s.scene, d.geom_xpos, d.geom_xmat, cam_pos, dirs)
     return stereo.detect(p, cam_pos, cam_rot, dirs, dist, geom, s.target.einh_geoms, radius,
-                         jnp.linalg.norm(aim - cam_pos), s.target.glossy, he, jax.random.fold_in(key, 1))
+                         jnp.linalg.norm(aim - cam_pos), s.target.glossy, he, jax.random.fold_in(key, 1), dither)
 
 
 def einh_margin_m(p: stereo.StereoParams, d: mjx.Data, s: SensingSetup, point_world) -> jax.Array:

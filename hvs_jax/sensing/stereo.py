@@ -71,11 +71,24 @@ def hand_eye(p: StereoParams, eps_rot, eps_trans) -> HandEye:
     return HandEye(R=camera.small_rotation(p.hand_eye_rot_rad * eps_rot), t_m=p.hand_eye_trans_m * eps_trans)
 
 
+def plane_step_m(p: StereoParams) -> jax.Array:
+    """The spacing of the `depth_planes` planes over [near, far] (Sec. 2: ~7 mm)."""
+    return (p.range_max_m - p.range_min_m) / (p.depth_planes - 1.0)
+
+
 def quantize_depth(p: StereoParams, depth_m):
     """Snap depth to the nearest of `depth_planes` planes evenly spaced over [near, far] (Sec. 2)."""
-    step = (p.range_max_m - p.range_min_m) / (p.depth_planes - 1.0)
+    step = plane_step_m(p)
     k = jnp.clip(jnp.round((depth_m - p.range_min_m) / step), 0.0, p.depth_planes - 1.0)
     return p.range_min_m + k * step
+
+
+def dither_depth(p: StereoParams, depth_m, key):
+    """The smooth stand-in for `quantize_depth` in the relaxed loop (hvs tune): depth plus an
+    error uniform over one plane step, the distribution of the rounding error, drawn once per
+    key (common random numbers), so the estimate moves smoothly with the camera."""
+    u = jax.random.uniform(key, jnp.shape(depth_m), minval=-0.5, maxval=0.5)
+    return depth_m + u * plane_step_m(p)
 
 
 def frustum_margin_m(p: StereoParams, cam_pos, R_world_cam, point_world):
@@ -85,14 +98,18 @@ def frustum_margin_m(p: StereoParams, cam_pos, R_world_cam, point_world):
 
 
 def detect(p: StereoParams, cam_pos, R_world_cam, dirs, dist_m, hit_geom, target_geoms,
-           bundle_radius_m, bundle_range_m, glossy, he: HandEye, key) -> detection.Detection:
-    """The stereo's detection from its ray bundle, in the world frame via the believed pose."""
+           bundle_radius_m, bundle_range_m, glossy, he: HandEye, key, dither: bool = False) -> detection.Detection:
+    """The stereo's detection from its ray bundle, in the world frame via the believed pose.
+
+    `dither` (static) replaces the depth planes by `dither_depth`, for the relaxed loop.
+    """
     k_noise, k_gloss = jax.random.split(key)
     points, p_cam, keep, depth = detection.visible_points(
         dist_m, hit_geom, target_geoms, dirs, cam_pos, R_world_cam, p.tan_half_h, p.tan_half_v,
         p.range_min_m, p.range_max_m)
     glossy_now = glossy & jax.random.bernoulli(k_gloss, p.glossy_probability)
-    measured = quantize_depth(p, depth - jnp.where(glossy_now, p.glossy_depth_bias_m, 0.0))
+    read = depth - jnp.where(glossy_now, p.glossy_depth_bias_m, 0.0)
+    measured = dither_depth(p, read, jax.random.fold_in(key, 2)) if dither else quantize_depth(p, read)
     scale = measured / jnp.maximum(depth, 1e-6)
     p_cam = p_cam * scale[:, None] + p.point_noise_m * jax.random.normal(k_noise, p_cam.shape)
     centroid_cam, n = detection.masked_mean(p_cam, keep)
@@ -103,4 +120,5 @@ def detect(p: StereoParams, cam_pos, R_world_cam, dirs, dist_m, hit_geom, target
     return detection.Detection(
         position_m=jnp.where(detected, reported, 0.0), detected=detected, pixels=pixels,
         range_m=jnp.where(detected, jnp.linalg.norm(reported - cam_pos), 1e3),
+        rays=n.astype(jnp.int32),
     )
