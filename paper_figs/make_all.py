@@ -4,7 +4,8 @@
 
 A figure whose input cannot be made (say, a command that does not exist yet) is reported
 and skipped; the exit status is 1 if any failed. From empty runs/, the inputs take about
-15 minutes on 2 cores (table1 ~4 min, the sweep ~3-5 min, the tune ~3 min, tracking, one traced rollout).
+8 minutes on 2 cores with a warm compile cache (table1 ~3 min, the sweep ~3 min, the tune
+~1.5 min, tracking, one traced rollout); longer cold.
 """
 
 from __future__ import annotations
