@@ -242,7 +242,7 @@ def run(out_dir: Path, seed: int = 0, batch: int = 1024, steps: int = 200, progr
     try:
         from hvs_jax import oracles
 
-        ik_stats = oracles.ik_throughput(wc, batch=parallel.padded_size(1024), seed=seed, repeats=10)
+        ik_stats = oracles.ik_throughput(wc, batch=parallel.padded_size(1024), seed=seed, repeats=30)
         progress(f"  ours {ik_stats['jax_solves_per_s']:,.0f} /s, pytorch-kinematics {ik_stats['pk_solves_per_s']:,.0f} /s")
     except ImportError as e:
         progress(f"  pytorch-kinematics unavailable ({e}); ratio not measured")

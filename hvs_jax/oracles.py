@@ -17,6 +17,9 @@ module imports without them (they are the `[test]` extra).
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 import time
 
 import mujoco
@@ -405,8 +408,11 @@ def ik_throughput(wc, batch: int = 1024, seed: int = 0, repeats: int = 3, tool: 
     `initial_config` layout, so the solver is built with num_retries=1 and then handed the
     (N, 6) warm starts. `pk_compile` sets its use_compile (torch.compile, ~30 s warm-up).
 
-    Timing: best of `repeats`, after the tuning runs (which warm both up), the two solvers
-    timed alternately so that background load hits both alike. Ours: jit of
+    Timing: best of `repeats`, after the tuning runs (which warm both up). pytorch-kinematics
+    runs in a process of its own (`_pk_ik_main`), between two halves of our repeats, so that
+    background load hits both alike: once torch's thread pool has run an op, XLA:CPU in the
+    same process stays ~35% slower (measured: 1.29 -> 1.73 ms for these 1024 solves, 1.0 s
+    after one 2-thread torch matmul; a numpy matmul or importing torch does not do it). Ours: jit of
     `ik.solve` over the batch padded to parallel.padded_size and sharded over jax.devices()
     with parallel.shard_batch, inputs on device, until block_until_ready; pk: `solve` on
     torch tensors with torch.set_num_threads(all cores) (restored after). Rates count the
@@ -415,7 +421,7 @@ def ik_throughput(wc, batch: int = 1024, seed: int = 0, repeats: int = 3, tool: 
     (another process) can slow them 10-100x, which inflates `ratio`; on a quiet machine all
     cores are faster. Raises ImportError if pytorch_kinematics (or torch) is missing.
     """
-    pk, torch = _import_pk()
+    _import_pk()  # fail early, with the install hint, if the oracle is missing
     import jax
     import jax.numpy as jnp
 
@@ -441,7 +447,60 @@ def ik_throughput(wc, batch: int = 1024, seed: int = 0, repeats: int = 3, tool: 
         if jax_ok.mean() >= min_converged:
             break
 
-    # ---- pytorch-kinematics: same problems, 6-DoF goal pose of the tip
+    def time_ours(k):
+        return [_wall_s(lambda: jax.block_until_ready(f(*args))) for _ in range(k)]
+
+    # ---- pytorch-kinematics, in its own process, between two halves of ours
+    from hvs_jax import config as config_lib
+
+    jax_times = time_ours((repeats + 1) // 2)
+    spec = {"config": config_lib.to_dict(wc.config),
+            "args": dict(batch=batch, seed=seed, tool=tool, repeats=repeats, pk_compile=pk_compile,
+                         min_converged=min_converged)}
+    r = subprocess.run([sys.executable, "-c", "import sys; from hvs_jax import oracles; "
+                        "oracles._pk_ik_main(sys.argv[1])", json.dumps(spec)],
+                       capture_output=True, text=True, timeout=1800)
+    if r.returncode != 0:
+        raise RuntimeError(f"the pytorch-kinematics IK process failed: {r.stderr[-2000:]}")
+    pk_stats = json.loads(r.stdout.strip().splitlines()[-1])
+    jax_times += time_ours(repeats // 2 or 1)
+    jax_dt = min(jax_times)
+    cores = _env.cpu_cores()
+    jax_rate, pk_rate = batch / jax_dt, pk_stats["pk_solves_per_s"]
+    return {
+        "jax_solves_per_s": jax_rate,
+        "pk_solves_per_s": pk_rate,
+        "ratio": jax_rate / pk_rate,
+        "jax_converged_fraction": float(jax_ok.mean()),
+        **{k: v for k, v in pk_stats.items() if k != "pk_solves_per_s"},
+        "jax_iterations": int(jax_iters),
+        "batch": int(batch),
+        "jax_devices": len(jax.devices()),
+        "torch_threads": int(cores),
+        "pk_compile": bool(pk_compile),
+        "note": (f"pk solves the 6-DoF tip pose (position + full rotation), ours the 5-DoF goal of "
+                 f"Eq. 2 (position + approach axis); same {batch} goals near home and warm starts "
+                 f"(+-0.25 rad); converged = MuJoCo FK tip <= 1 mm and axis <= 0.5 deg; each solver "
+                 f"at the fewest iterations giving >= {min_converged:.0%}; pk early-stops when all "
+                 f"converge, ours runs a fixed count; best of {repeats}, float32, CPU; pk timed in "
+                 f"its own process"),
+    }
+
+
+def _pk_ik_main(spec_json: str) -> None:
+    """The pytorch-kinematics side of `ik_throughput`, in a process of its own: prints JSON."""
+    from hvs_jax import config as config_lib
+    from hvs_jax import workcell
+
+    spec = json.loads(spec_json)
+    wc = workcell.load(config_lib.from_dict(spec["config"]))
+    print(json.dumps(_pk_ik(wc, **spec["args"])))
+
+
+def _pk_ik(wc, batch: int, seed: int, tool: str, repeats: int, pk_compile: bool, min_converged: float) -> dict:
+    """pk.PseudoInverseIK on `ik_problems(wc, batch, seed, tool)`: its ladder rung, rate and referee score."""
+    pk, torch = _import_pk()
+    q_true, q_init, pos, rot = ik_problems(wc, batch, seed, tool)
     chain = pk_chain(wc, f"tip_{tool}", dtype=torch.float32)
     goal = np.tile(np.eye(4), (batch, 1, 1))
     goal[:, :3, :3], goal[:, :3, 3] = rot, pos
@@ -458,48 +517,27 @@ def ik_throughput(wc, batch: int = 1024, seed: int = 0, repeats: int = 3, tool: 
         return s
 
     cores = _env.cpu_cores()
-    old_threads = torch.get_num_threads()
     torch.set_num_threads(cores)
-    try:
-        for pk_max in IK_ITERATION_LADDER:
-            solver = pk_solver(pk_max)
-            sol = solver.solve(target)
-            pk_ok = ik_solved(wc, sol.solutions[:, 0].numpy(), pos, rot, tool)
-            if pk_ok.mean() >= min_converged:
-                break
-        # Interleaved, so that a burst of background load hits both alike.
-        jax_times, pk_times, pk1_times = [], [], []
-        for _ in range(repeats):
-            jax_times.append(_wall_s(lambda: jax.block_until_ready(f(*args))))
-            pk_times.append(_wall_s(lambda: solver.solve(target)))
-            if cores > 1:  # for reference: one torch thread is immune to a busy core
-                torch.set_num_threads(1)
-                pk1_times.append(_wall_s(lambda: solver.solve(target)))
-                torch.set_num_threads(cores)
-        jax_dt, pk_dt = min(jax_times), min(pk_times)
-        pk1_dt = min(pk1_times) if pk1_times else pk_dt
-    finally:
-        torch.set_num_threads(old_threads)
-
-    jax_rate, pk_rate = batch / jax_dt, batch / pk_dt
+    for pk_max in IK_ITERATION_LADDER:
+        solver = pk_solver(pk_max)
+        sol = solver.solve(target)
+        pk_ok = ik_solved(wc, sol.solutions[:, 0].numpy(), pos, rot, tool)
+        if pk_ok.mean() >= min_converged:
+            break
+    pk_times, pk1_times = [], []
+    for _ in range(repeats):
+        pk_times.append(_wall_s(lambda: solver.solve(target)))
+        if cores > 1:  # for reference: one torch thread is immune to a busy core
+            torch.set_num_threads(1)
+            pk1_times.append(_wall_s(lambda: solver.solve(target)))
+            torch.set_num_threads(cores)
+    pk_dt = min(pk_times)
+    pk1_dt = min(pk1_times) if pk1_times else pk_dt
     return {
-        "jax_solves_per_s": jax_rate,
-        "pk_solves_per_s": pk_rate,
-        "ratio": jax_rate / pk_rate,
-        "jax_converged_fraction": float(jax_ok.mean()),
+        "pk_solves_per_s": batch / pk_dt,
         "pk_converged_fraction": float(pk_ok.mean()),
         "pk_own_converged_fraction": float(sol.converged_any.float().mean()),
-        "jax_iterations": int(jax_iters),
         "pk_iterations": int(sol.iterations),
         "pk_max_iterations": int(pk_max),
         "pk_solves_per_s_1_thread": batch / pk1_dt,
-        "batch": int(batch),
-        "jax_devices": len(jax.devices()),
-        "torch_threads": int(cores),
-        "pk_compile": bool(pk_compile),
-        "note": (f"pk solves the 6-DoF tip pose (position + full rotation), ours the 5-DoF goal of "
-                 f"Eq. 2 (position + approach axis); same {batch} goals near home and warm starts "
-                 f"(+-0.25 rad); converged = MuJoCo FK tip <= 1 mm and axis <= 0.5 deg; each solver "
-                 f"at the fewest iterations giving >= {min_converged:.0%}; pk early-stops when all "
-                 f"converge, ours runs a fixed count; best of {repeats}, float32, CPU"),
     }
