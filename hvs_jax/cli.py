@@ -89,7 +89,7 @@ def cmd_bench(args) -> int:
 
     out = out_dir(args.out)
     s = bench.run(out, seed=args.seed, batch=args.batch, steps=args.steps,
-                  progress=lambda msg: print(msg, file=sys.stderr, flush=True))
+                  progress=_status)
     for key in ("mjx_vs_native_physics", "kinematics_vs_pytorch_kinematics", "sensing_vs_physics_tick",
                 "loop_robot_s_per_wall_s", "loop_vs_physics_only", "ik_vs_pytorch_kinematics",
                 "compile_cold_s", "compile_warm_s"):
@@ -103,6 +103,19 @@ def _load_workcell(config_path):
     from hvs_jax import workcell
 
     return workcell.load(config_path)
+
+
+def _status(msg: str) -> None:
+    """A progress or status line: stderr, so stdout keeps only the results."""
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _config_experiment(cfg, seed: int):
+    """The experiment a config's [experiment] section names, at its repeats, built for `seed`."""
+    from hvs_jax.experiments import servo
+
+    e = cfg.experiment
+    return servo.build(e.name, cfg, repeats=int(e.repeats), seed=seed)
 
 
 def _write_json(path: Path, obj) -> None:
@@ -119,7 +132,7 @@ def cmd_tracking(args) -> int:
 
     out = out_dir(args.out)
     wc = _load_workcell(args.config)
-    print(f"Sec. 3.1 tracking: {args.rollouts} rollouts, seed {args.seed}", file=sys.stderr, flush=True)
+    _status(f"Sec. 3.1 tracking: {args.rollouts} rollouts, seed {args.seed}")
     r = tracking.run(wc, jax.random.PRNGKey(args.seed), n_rollouts=args.rollouts)
     with open(out / "tracking_errors.csv", "w", newline="") as f:
         w = csv.writer(f)
@@ -165,8 +178,7 @@ def cmd_calibrate(args) -> int:
 
     def progress(name, h):
         if h["step"] % 10 == 0 or h["step"] == args.steps - 1:
-            print(f"{name} step {h['step']:3d}  scale {h['scale']:.3f}  median {h['median_mm']:.1f} mm",
-                  file=sys.stderr, flush=True)
+            _status(f"{name} step {h['step']:3d}  scale {h['scale']:.3f}  median {h['median_mm']:.1f} mm")
 
     res = calibrate.fit(wc, jax.random.PRNGKey(args.seed), n_rollouts=args.rollouts, steps=args.steps, progress=progress)
     res["seed"] = args.seed
@@ -190,7 +202,7 @@ def cmd_table1(args) -> int:
     cfg = config_lib.load(args.config)
     t0 = time.perf_counter()
     rows = table1.run(cfg, seed=args.seed, rollouts=args.rollouts,
-                      progress=lambda m: print(f"{m}  ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True))
+                      progress=lambda m: _status(f"{m}  ({time.perf_counter() - t0:.0f} s)"))
     table1.write(rows, out)
     _write_json(out / "summary.json", {
         "experiment": "table1 (paper Table 1, Sec. 3.4-3.5)", "rows": rows, "seed": args.seed,
@@ -208,17 +220,16 @@ def cmd_run(args) -> int:
 
     out = out_dir(args.out)
     cfg = config_lib.load(args.config)
-    e = cfg.experiment
-    exp = servo.build(e.name, cfg, repeats=int(e.repeats), seed=args.seed)
+    exp = _config_experiment(cfg, args.seed)
     modes = servo.MODES if args.mode == "both" else (args.mode,)
-    print(f"{e.name}: {len(exp.labels)} rollouts x {len(modes)} modes", file=sys.stderr, flush=True)
+    _status(f"{exp.name}: {len(exp.labels)} rollouts x {len(modes)} modes")
     metrics = servo.run(exp, modes=modes)
-    rows = table1.rows_for(e.name, metrics, modes)
+    rows = table1.rows_for(exp.name, metrics, modes)
     table1.write(rows, out)
     per = [{"mode": m, "label": lab,
             **{k: v[i][j].item() for k, v in metrics.items() if k not in loop.INTERNAL_METRICS}}
            for i, m in enumerate(modes) for j, lab in enumerate(exp.labels)]
-    _write_json(out / "summary.json", {"experiment": e.name, "rows": rows, "rollouts": per, "seed": args.seed,
+    _write_json(out / "summary.json", {"experiment": exp.name, "rows": rows, "rollouts": per, "seed": args.seed,
                                        "config": config_lib.to_dict(cfg)})
     print((out / "table1.md").read_text(), end="")
     print(f"wrote {out / 'summary.json'}")
@@ -230,7 +241,6 @@ def cmd_record(args) -> int:
 
     from hvs_jax import config as config_lib
     from hvs_jax import record
-    from hvs_jax.experiments import servo
 
     cfg = config_lib.load(args.config)
     out = Path(args.out)
@@ -244,13 +254,11 @@ def cmd_record(args) -> int:
         raise UsageError(f"--out {args.out}: not writable")
     spawn = args.spawn and record.display_available()
     if args.spawn and not spawn:
-        print("hvs record: no display (DISPLAY and WAYLAND_DISPLAY unset): saving only; "
-              f"view it with `rerun {out}`", file=sys.stderr, flush=True)
-    e = cfg.experiment
-    exp = servo.build(e.name, cfg, repeats=int(e.repeats), seed=args.seed)
+        _status(f"hvs record: no display (DISPLAY and WAYLAND_DISPLAY unset): saving only; view it with `rerun {out}`")
+    exp = _config_experiment(cfg, args.seed)
     if not 0 <= args.rollout < len(exp.labels):
-        raise UsageError(f"--rollout {args.rollout}: {e.name} has rollouts 0..{len(exp.labels) - 1}")
-    print(f"{e.name} rollout {args.rollout} ({exp.labels[args.rollout]}), {args.mode}", file=sys.stderr, flush=True)
+        raise UsageError(f"--rollout {args.rollout}: {exp.name} has rollouts 0..{len(exp.labels) - 1}")
+    _status(f"{exp.name} rollout {args.rollout} ({exp.labels[args.rollout]}), {args.mode}")
     m = record.record(exp, args.rollout, args.mode, out, seed=args.seed, spawn=spawn)
     print(f"success {bool(m['success'])}  time_to_goal_s {float(m['time_to_goal_s']):.1f}  "
           f"final_distance_m {float(m['final_distance_m']):.3f}  einh_ticks {int(m['einh_ticks'])}")
@@ -263,7 +271,7 @@ def cmd_sweep(args) -> int:
 
     spec = sweep.load_spec(args.sweep)
     out = out_dir(args.out)
-    summary = sweep.run(spec, out, progress=lambda m: print(m, file=sys.stderr, flush=True))
+    summary = sweep.run(spec, out, progress=_status)
     for name, e in summary["experiments"].items():
         b = e["best"]
         if b:
@@ -277,7 +285,7 @@ def cmd_tune(args) -> int:
 
     spec = tune.load_spec(args.tune)
     out = out_dir(args.out)
-    s = tune.run(spec, out, progress=lambda m: print(m, file=sys.stderr, flush=True))
+    s = tune.run(spec, out, progress=_status)
     check = s["gradient_check"]
     print(f"gradient check {'passed' if check['passed'] else 'FAILED'} (rtol {check['rtol']})")
     print(f"tuned at step {s['tuned_step']}: " + ", ".join(f"{k}={v:.4g}" for k, v in s["tuned"].items()))
