@@ -265,7 +265,7 @@ class Objective:
 
     def __init__(self, spec: TuneSpec):
         task, sc = _scenarios(spec, spec.train_seeds, relaxed=True)
-        self.spec, self.task, self.scale = spec, task, Scale.of(spec.params)
+        self.spec, self.scale = spec, Scale.of(spec.params)
         n = jax.tree.leaves(sc)[0].shape[0]
         size = parallel.padded_size(n)
         base = loop.default_params(spec.base).replace(kinect_only=jnp.asarray(spec.mode == "kinect_only"))
@@ -285,27 +285,27 @@ class Objective:
         # second, forward-only compile of the loop would cost more than it saves.
         self._value_and_grad = jax.jit(jax.value_and_grad(j, has_aux=True))
 
-    def to_u(self, values) -> np.ndarray:
-        return self.scale.units(values)
+    def evaluate(self, u, mask=None):
+        """(J, dJ/du, each training rollout's term, its discrete-path checksum) in one pass.
 
-    def to_values(self, u) -> np.ndarray:
-        return self.scale.values(u)
-
-    def terms(self, u):
-        """Each training rollout's term of J and its discrete-path checksum (numpy, real rollouts)."""
-        (_, (v, ev)), _ = self._value_and_grad(jnp.asarray(u, jnp.float32), *self._args)
-        return parallel.to_host(v)[:self.n], parallel.to_host(ev)[:self.n]
-
-    def value(self, u) -> float:
-        return float(np.mean(self.terms(u)[0]))
-
-    def value_and_grad(self, u, mask=None):
-        """J and dJ/du by reverse mode; `mask` (n,) bool restricts the mean to some rollouts."""
+        `mask` (n,) bool restricts J and its gradient to some rollouts (the terms are all of them).
+        """
         w = self._args[1]
         if mask is not None:
             w = parallel.shard_batch(parallel.pad_batch(jnp.asarray(mask, jnp.float32), w.shape[0]) * w)
-        (v, _), g = self._value_and_grad(jnp.asarray(u, jnp.float32), self._args[0], w)
-        return float(v), np.asarray(g)
+        (v, (terms, events)), g = self._value_and_grad(jnp.asarray(u, jnp.float32), self._args[0], w)
+        return float(v), np.asarray(g), parallel.to_host(terms)[:self.n], parallel.to_host(events)[:self.n]
+
+    def terms(self, u):
+        """Each training rollout's term of J and its discrete-path checksum (numpy, real rollouts)."""
+        return self.evaluate(u)[2:]
+
+    def value(self, u) -> float:
+        return self.evaluate(u)[0]
+
+    def value_and_grad(self, u, mask=None):
+        """J and dJ/du by reverse mode; `mask` (n,) bool restricts the mean to some rollouts."""
+        return self.evaluate(u, mask)[:2]
 
 
 def gradient_check(obj: Objective, u, step: float) -> dict:
@@ -327,8 +327,7 @@ def gradient_check(obj: Objective, u, step: float) -> dict:
     (float32 rounding starts to show).
     """
     u = np.asarray(u, np.float32)
-    _, ev0 = obj.terms(u)
-    _, g_all = obj.value_and_grad(u)
+    _, g_all, _, ev0 = obj.evaluate(u)
     rows = []
     for i, k in enumerate(obj.spec.params):
         e = np.zeros_like(u)
@@ -359,10 +358,10 @@ def optimise(obj: Objective, u0, steps: int, learning_rate: float, progress=None
     t0 = time.perf_counter()
     for step in range(steps + 1):
         value, g = obj.value_and_grad(u)
-        history.append({"step": step, "objective": value,
-                        **dict(zip(obj.spec.params, obj.to_values(u).tolist()))})
+        values = dict(zip(obj.spec.params, obj.scale.values(u).tolist()))
+        history.append({"step": step, "objective": value, **values})
         if progress:
-            vals = ", ".join(f"{k}={v:.4g}" for k, v in zip(obj.spec.params, obj.to_values(u)))
+            vals = ", ".join(f"{k}={v:.4g}" for k, v in values.items())
             progress(f"step {step}/{steps}  J={value:.4f}  {vals}  ({time.perf_counter() - t0:.0f} s)")
         if step == steps:
             break
@@ -401,7 +400,7 @@ def run(spec: TuneSpec, out: Path, progress=None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     defaults = {k: float(config_lib.get(spec.base, k)) for k in spec.params}
     obj = Objective(spec)
-    u0 = obj.to_u([defaults[k] for k in spec.params])
+    u0 = obj.scale.units([defaults[k] for k in spec.params])
     say(f"gradient check at the defaults ({len(spec.params)} parameters, step {spec.fd_step} of each range)")
     check = gradient_check(obj, u0, spec.fd_step)
     for r in check["params"]:
@@ -424,7 +423,7 @@ def run(spec: TuneSpec, out: Path, progress=None) -> dict:
         say(f"grid: {len(grid)} settings, hard metric on training seeds {list(spec.train_seeds)}")
         scored = hard_success(spec, hard_task, train_sc, [{**defaults, **g} for g in grid])
         best = max(scored, key=lambda r: r["success_rate"])
-        u = obj.to_u([best["params"][k] for k in spec.params])
+        u = obj.scale.units([best["params"][k] for k in spec.params])
         grid_best = {**best["params"], "objective": obj.value(u), "train_success_rate": best["success_rate"]}
     settings = {"tuned": tuned, "defaults": defaults}
     if grid_best:
