@@ -1,14 +1,22 @@
 """Process set-up that must happen before JAX initialises its CPU backend.
 
-XLA:CPU's fusion emitters (jax >= 0.7) make MJX 100-500x slower on CPU (DESIGN.md,
-"Facts measured"): the flag below restores the old emitters. It only takes effect if it is
-in XLA_FLAGS when the backend starts, so `import hvs_jax` sets it when jax has not yet
-been imported, and every entry point (CLI, sweeps/, paper_figs/, tests) imports hvs_jax
-first. A user who names the flag themselves in XLA_FLAGS keeps their own value.
+XLA:CPU's fusion emitters (jax >= 0.7) make MJX 100-500x slower on CPU (README, "Speed on CPU"):
+the flag below restores the old emitters. It only takes effect if it is in XLA_FLAGS when the
+backend starts, so `import hvs_jax` sets it when jax has not yet been imported, and every entry
+point (CLI, sweeps/, paper_figs/, tests) imports hvs_jax first. A user who names the flag
+themselves in XLA_FLAGS keeps their own value.
+
+XLA aborts the process on a flag it does not know, and upstream XLA is retiring the legacy CPU
+emitters and their flag: each flag is set only when the installed jaxlib knows it (its name is
+in jaxlib's XLA library; looked up once per jaxlib build and cached). A jaxlib without the
+fusion-emitter flag still imports, with one warning that MJX will be slow.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
+import mmap
 import os
 import sys
 import warnings
@@ -17,6 +25,17 @@ from pathlib import Path
 FUSION_FLAG = "--xla_cpu_use_fusion_emitters"
 DEVICE_COUNT_FLAG = "--xla_force_host_platform_device_count"
 EIGEN_FLAG = "--xla_cpu_multi_thread_eigen"
+FLAG_CACHE_FILE = "xla_flags.json"
+LOG_LEVEL_VAR = "TF_CPP_MIN_LOG_LEVEL"
+# jaxlib before 0.10.2 logs an ERROR line per executable on every persistent-cache hit on CPUs
+# whose LLVM tuning adds +prefer-no-gather/+prefer-no-scatter (jax-ml/jax#38445; the entry
+# still loads: measured compile 7.3 s cold, 3.0 s warm with 0.10.1 here).
+NOISY_AOT_LOADER_BEFORE = (0, 10, 2)
+
+# What setup() did, for `hvs info`: flag -> "set by hvs_jax" | "set by the user" | "not in this jaxlib",
+# and other environment variables it set -> why.
+FLAG_STATUS: dict[str, str] = {}
+ENV_STATUS: dict[str, str] = {}
 
 
 def cpu_cores() -> int:
@@ -36,24 +55,146 @@ def host_device_count() -> int:
 def default_flags() -> dict[str, str]:
     """The XLA:CPU settings hvs_jax runs with, flag -> full setting.
 
-    - fusion emitters off: MJX 100-500x faster on CPU with jax >= 0.7 (DESIGN.md).
-    - one CPU device per core, each single-threaded: XLA's intra-op threads slow MJX down
+    - fusion emitters off: MJX 100-500x faster on CPU with jax >= 0.7 (README, "Speed on CPU").
+    - one CPU device per core, each single-threaded (Eigen's thread pool off): XLA's intra-op
+      threads slow MJX down
       (1024 arm rollouts: ~1.2e5 steps/s on 2 threaded cores, ~1.7e5 on one core alone),
       so batches are sharded over per-core devices instead (hvs_jax.parallel); measured
-      ~3.5e5 steps/s on 2 cores. The same two flags cure the large-batch hang in DESIGN.md.
+      ~3.5e5 steps/s on 2 cores. The same flags cured a large-batch hang seen with
+      mujoco-mjx 3.14.
+
+    XLA parses only `--` tokens of XLA_FLAGS as flags (a later bare token such as the
+    `intra_op_parallelism_threads=1` once set here is ignored; a bare first token is read as a
+    file name and aborts), so every setting here is a `--` flag.
     """
     return {
         FUSION_FLAG: f"{FUSION_FLAG}=false",
         DEVICE_COUNT_FLAG: f"{DEVICE_COUNT_FLAG}={host_device_count()}",
         EIGEN_FLAG: f"{EIGEN_FLAG}=false",
-        "intra_op_parallelism_threads": "intra_op_parallelism_threads=1",
     }
 
 
-def set_xla_flags(environ=os.environ) -> list[str]:
-    """Add each default XLA flag the user has not set themselves; returns those added."""
+def _jaxlib_libraries() -> list[Path]:
+    """The shared libraries of the installed jaxlib (found without importing it)."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("jaxlib")
+    if spec is None or not spec.submodule_search_locations:
+        return []
+    root = Path(next(iter(spec.submodule_search_locations)))
+    return sorted(p for p in root.rglob("*.so") if p.is_file())
+
+
+def _flag_cache_path() -> Path:
+    return user_cache_root() / FLAG_CACHE_FILE
+
+
+def _scan(libraries: list[Path], names: list[str]) -> set[str]:
+    """Flags whose name is a string of its own in one of the libraries.
+
+    XLA registers each flag by its name, a NUL-terminated string in the binary's string table,
+    so the name between two NUL bytes is looked for (not as part of a longer flag's name).
+    """
+    found: set[str] = set()
+    for lib in libraries:
+        try:
+            with open(lib, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as m:
+                found.update(n for n in names
+                             if n not in found and m.find(b"\0" + n.lstrip("-").encode() + b"\0") >= 0)
+        except (OSError, ValueError):  # unreadable or empty file
+            continue
+    return found
+
+
+def flag_cache_key(libraries: list[Path]) -> str:
+    """The key of one jaxlib build in xla_flags.json: a hash of its libraries' paths, sizes, times."""
+    stamp = ";".join(f"{p}:{p.stat().st_size}:{p.stat().st_mtime_ns}" for p in libraries)
+    return hashlib.sha256(stamp.encode()).hexdigest()[:16]
+
+
+def known_flags(flags) -> set[str]:
+    """The flags of `flags` that the installed jaxlib knows.
+
+    The answer is cached in the hvs_jax user cache folder (xla_flags.json), keyed by a hash of
+    every jaxlib library's path, size and modification time, so the scan (~0.2 s over jaxlib's
+    ~350 MB) runs once per jaxlib build.
+    Without any jaxlib library to read, every flag is assumed known (jax will say otherwise).
+    """
+    names = sorted(flags)
+    libs = _jaxlib_libraries()
+    if not libs:
+        return set(names)
+    key = flag_cache_key(libs)
+    path = _flag_cache_path()
+    try:
+        entries = dict(json.loads(path.read_text()))
+    except (OSError, ValueError, TypeError):
+        entries = {}
+    hit = entries.get(key)
+    if isinstance(hit, dict) and set(hit.get("checked", [])) >= set(names):
+        return set(hit.get("known", [])) & set(names)
+    found = _scan(libs, names)
+    entries = {k: v for k, v in list(entries.items())[-7:] if k != key}  # a few jaxlib builds
+    entries[key] = {"checked": names, "known": sorted(found)}
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(entries, indent=1) + "\n")
+        tmp.replace(path)
+    except OSError:
+        pass  # read-only cache folder: scan again next time
+    return found
+
+
+def _version_tuple(version: str) -> tuple[int, ...]:
+    parts = []
+    for piece in version.split("+")[0].split("."):
+        digits = "".join(ch for ch in piece if ch.isdigit())
+        if not digits:
+            break
+        parts.append(int(digits))
+    return tuple(parts)
+
+
+def quiet_aot_loader(environ=os.environ, jaxlib_version: str | None = None) -> bool:
+    """Hide the C++ ERROR-level log lines of a jaxlib whose cache loader is noisy (see above).
+
+    Sets TF_CPP_MIN_LOG_LEVEL=3 (FATAL only) for jaxlib < 0.10.2 unless the user set it;
+    returns whether it did. Python exceptions from XLA are unaffected.
+    """
+    if LOG_LEVEL_VAR in environ:
+        return False
+    if jaxlib_version is None:
+        from importlib import metadata
+
+        try:
+            jaxlib_version = metadata.version("jaxlib")
+        except metadata.PackageNotFoundError:
+            return False
+    if _version_tuple(jaxlib_version) >= NOISY_AOT_LOADER_BEFORE:
+        return False
+    environ[LOG_LEVEL_VAR] = "3"
+    return True
+
+
+def set_xla_flags(environ=os.environ, known=None) -> list[str]:
+    """Add each default XLA flag the user has not set and jaxlib knows; returns those added.
+
+    `known`: the set of flags the installed jaxlib accepts (default: `known_flags`). Records
+    each flag's fate in FLAG_STATUS.
+    """
     current = environ.get("XLA_FLAGS", "")
-    added = [setting for flag, setting in default_flags().items() if flag not in current]
+    defaults = default_flags()
+    known = known_flags(defaults) if known is None else known
+    added = []
+    for flag, setting in defaults.items():
+        if flag in current:
+            FLAG_STATUS[flag] = "set by the user"
+        elif flag not in known:
+            FLAG_STATUS[flag] = "not in this jaxlib"
+        else:
+            FLAG_STATUS[flag] = "set by hvs_jax"
+            added.append(setting)
     if added:
         environ["XLA_FLAGS"] = " ".join([current, *added]).strip()
     return added
@@ -70,10 +211,15 @@ def _backend_started() -> bool:
         return True
 
 
-def cache_dir() -> Path:
-    """The persistent compilation cache folder (a user cache folder, as XDG says)."""
+def user_cache_root() -> Path:
+    """hvs_jax's user cache folder, as XDG says: $XDG_CACHE_HOME/hvs_jax or ~/.cache/hvs_jax."""
     root = os.environ.get("XDG_CACHE_HOME") or os.path.join(Path.home(), ".cache")
-    return Path(os.environ.get("HVS_JAX_CACHE_DIR", os.path.join(root, "hvs_jax", "jax")))
+    return Path(root) / "hvs_jax"
+
+
+def cache_dir() -> Path:
+    """The persistent compilation cache folder (HVS_JAX_CACHE_DIR overrides)."""
+    return Path(os.environ.get("HVS_JAX_CACHE_DIR", user_cache_root() / "jax"))
 
 
 def enable_compilation_cache() -> None:
@@ -94,12 +240,20 @@ def enable_compilation_cache() -> None:
 
 
 def _quiet_import_mjx() -> None:
-    """Import mujoco.mjx once with stdout muted: it prints 'Failed to import warp' on CPU."""
+    """Import mujoco.mjx once with its output muted: it prints 'Failed to import warp' (twice
+    with mujoco-mjx 4.1) where warp is absent, as on every CPU machine.
+
+    A broken pair of mujoco and mujoco-mjx may fail here: that is left to the version check
+    (`hvs_jax._lock.check_mjx_pair`), which names both versions, instead of a traceback.
+    """
     import contextlib
     import io
 
-    with contextlib.redirect_stdout(io.StringIO()):
-        from mujoco import mjx  # noqa: F401
+    try:
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            from mujoco import mjx  # noqa: F401
+    except Exception:  # noqa: BLE001 - reported by the version check
+        pass
 
 
 def setup() -> None:
@@ -115,5 +269,14 @@ def setup() -> None:
             )
     else:
         set_xla_flags()
+        if quiet_aot_loader():
+            ENV_STATUS[LOG_LEVEL_VAR] = "3: this jaxlib logs an error per compilation-cache hit (jax-ml/jax#38445)"
+        if FLAG_STATUS.get(FUSION_FLAG) == "not in this jaxlib":
+            warnings.warn(
+                f"the installed jaxlib does not know {FUSION_FLAG}: MJX will run 100-500x slower "
+                "on CPU. Install the locked versions (requirements.lock, see README).",
+                RuntimeWarning,
+                stacklevel=3,
+            )
     enable_compilation_cache()
     _quiet_import_mjx()

@@ -25,8 +25,20 @@ import numpy as np
 from hvs_jax import _env, kinematics, parallel, physics
 from hvs_jax import workcell as workcell_lib
 
-PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "optax", "numpy", "rerun-sdk",
+PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-core", "mujoco-mjx", "optax", "numpy", "rerun-sdk",
             "matplotlib", "torch", "pytorch-kinematics")
+PK_MODULES = ("torch", "pytorch_kinematics")
+
+
+def pytorch_kinematics_missing() -> str | None:
+    """None if the pytorch-kinematics oracle can run, else the note `hvs bench` prints."""
+    import importlib.util
+
+    missing = [m for m in PK_MODULES if importlib.util.find_spec(m) is None]
+    if not missing:
+        return None
+    return (f"{' and '.join(missing)} not installed (the [test] extra): the pytorch-kinematics rows "
+            "(kinematics_vs_pytorch_kinematics, ik_vs_pytorch_kinematics) are skipped")
 
 
 def versions() -> dict:
@@ -229,24 +241,19 @@ def run(out_dir: Path, seed: int = 0, batch: int = 1024, steps: int = 200, progr
     kin_batch = parallel.padded_size(4096)
     progress(f"kinematics + Jacobian: MJX vs pytorch-kinematics, batch {kin_batch}")
     mjx_kps = mjx_kinematics_per_s(wc, kin_batch, seed)
-    try:
+    pk_kps, ik_stats, notes = None, {}, []
+    pk_note = pytorch_kinematics_missing()
+    if pk_note:
+        notes.append(pk_note)
+        progress(f"  MJX {mjx_kps:,.0f} /s; {pk_note}")
+    else:
         from hvs_jax import oracles
 
         pk_kps = oracles.pk_throughput(wc, batch=kin_batch)
-    except ImportError as e:
-        progress(f"  pytorch-kinematics unavailable ({e}); ratio not measured")
-        pk_kps = None
-    progress(f"  MJX {mjx_kps:,.0f} /s, pytorch-kinematics {pk_kps and f'{pk_kps:,.0f}'} /s")
-
-    progress("IK (Eq. 2) against pytorch-kinematics's batched IK, same problems and accuracy")
-    try:
-        from hvs_jax import oracles
-
+        progress(f"  MJX {mjx_kps:,.0f} /s, pytorch-kinematics {pk_kps:,.0f} /s")
+        progress("IK (Eq. 2) against pytorch-kinematics's batched IK, same problems and accuracy")
         ik_stats = oracles.ik_throughput(wc, batch=parallel.padded_size(1024), seed=seed, repeats=30)
         progress(f"  ours {ik_stats['jax_solves_per_s']:,.0f} /s, pytorch-kinematics {ik_stats['pk_solves_per_s']:,.0f} /s")
-    except ImportError as e:
-        progress(f"  pytorch-kinematics unavailable ({e}); ratio not measured")
-        ik_stats = {}
 
     progress("loop: ball touching, 1024 rollouts x 2 s, against physics only")
     loop_stats = loop_throughput(parallel.padded_size(1024), 2.0, seed)
@@ -280,6 +287,7 @@ def run(out_dir: Path, seed: int = 0, batch: int = 1024, steps: int = 200, progr
         "physics_steps": steps,
         "kinematics_batch": kin_batch,
         "seed": seed,
+        "notes": notes,
         "machine": machine(),
         "versions": versions(),
     }

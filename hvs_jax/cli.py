@@ -59,12 +59,17 @@ def seed_int(value: str) -> int:
 def cmd_info(args) -> int:
     import jax
 
-    from hvs_jax import bench, workcell
+    from hvs_jax import _env, _lock, bench, workcell
 
     wc = workcell.load(args.config)
+    lock = _lock.lock_status()
     info = {
         "workcell": wc.summary(),
         "versions": bench.versions(),
+        "mujoco_mjx_pair": "supported",
+        "lock": lock,
+        "xla_flags_status": dict(_env.FLAG_STATUS),
+        "environment_set": dict(_env.ENV_STATUS),
         "machine": bench.machine(),
         "compilation_cache": jax.config.jax_compilation_cache_dir,
     }
@@ -78,8 +83,15 @@ def cmd_info(args) -> int:
     print(f"          cameras {', '.join(w['cameras'])}")
     print(f"          physics dt {w['timestep_s'] * 1e3:g} ms, {w['integrator']}")
     print("versions  " + ", ".join(f"{k} {v}" for k, v in info["versions"].items() if v))
+    v = info["versions"]
+    print(f"          mujoco {v['mujoco']} + mujoco-mjx {v['mujoco-mjx']}: a supported pair")
+    print(f"lock      {_lock.describe_lock_status(lock)}")
     print(f"jax       backend {m['jax_backend']}, devices {', '.join(m['jax_devices'])}")
     print(f"XLA_FLAGS {m['xla_flags']}")
+    for flag, fate in info["xla_flags_status"].items():
+        print(f"          {flag}: {fate}")
+    for var, why in info["environment_set"].items():
+        print(f"env       {var}={why}")
     print(f"cache     {info['compilation_cache']}")
     return 0
 
@@ -95,6 +107,8 @@ def cmd_bench(args) -> int:
                 "compile_cold_s", "compile_warm_s"):
         v = s.get(key)
         print(f"{key:36s} {v:.3f}" if v is not None else f"{key:36s} n/a")
+    for note in s.get("notes", []):
+        print(f"note: {note}")
     print(f"wrote {out / 'summary.json'}")
     return 0
 
@@ -365,9 +379,19 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def check_packages() -> None:
+    """Before any command: the installed mujoco and mujoco-mjx must be a pair this code supports."""
+    from hvs_jax import _lock
+
+    problem = _lock.check_mjx_pair()
+    if problem:
+        raise UsageError(f"hvs: {problem}")
+
+
 def main(argv=None) -> int:
     try:
         args = build_parser().parse_args(argv)
+        check_packages()
         return args.fn(args)
     except (UsageError, ConfigError) as e:
         print(f"hvs: error: {e}" if not str(e).startswith("hvs") else f"{e}", file=sys.stderr)

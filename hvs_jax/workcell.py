@@ -18,6 +18,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from hvs_jax import _lock
 from hvs_jax import config as config_lib
 
 ARM_JOINTS = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
@@ -190,6 +191,9 @@ def load(config: config_lib.Config | str | Path | None = None) -> Workcell:
     mj_model = spec.compile()
     ids = _resolve_ids(mj_model, cfg)
     assert ids.arm_qpos == tuple(range(6)), "the arm joints must be qpos[0:6] (interface contract)"
+    problem = _lock.check_mjx_pair()
+    if problem:  # mjx.put_model would fail with an AttributeError from inside MJX
+        raise RuntimeError(problem)
     # This process's first device: mjx's default, jax.devices()[0], belongs to process 0 only
     # under jax.distributed (a constant no other host could read).
     mjx_model = mjx.put_model(mj_model, device=jax.local_devices()[0])

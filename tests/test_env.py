@@ -62,3 +62,49 @@ def test_script_entry_points_import_hvs_jax_first():
         first_hvs = next((i for i, ln in enumerate(lines) if ln.split()[1].split(".")[0] == "hvs_jax"), None)
         if first_jax is not None:
             assert first_hvs is not None and first_hvs < first_jax, p
+
+
+def test_flags_jaxlib_does_not_know_are_left_out():
+    env = {}
+    added = _env.set_xla_flags(env, known=set(_env.default_flags()) - {_env.FUSION_FLAG})
+    assert _env.FUSION_FLAG not in env["XLA_FLAGS"]
+    assert f"{_env.DEVICE_COUNT_FLAG}=" in env["XLA_FLAGS"]
+    assert len(added) == len(_env.default_flags()) - 1
+    assert _env.FLAG_STATUS[_env.FUSION_FLAG] == "not in this jaxlib"
+
+
+def test_installed_jaxlib_knows_every_flag():
+    """The locked jaxlib has all four settings (the scan reads its real libraries)."""
+    assert _env._jaxlib_libraries(), "no jaxlib shared library found"
+    assert _env._scan(_env._jaxlib_libraries(), list(_env.default_flags())) == set(_env.default_flags())
+    assert _env._scan(_env._jaxlib_libraries(), ["--xla_no_such_flag_hvs_jax"]) == set()
+
+
+def test_jaxlib_without_the_fusion_flag_imports_and_warns_once(tmp_path):
+    """Simulated: the flag cache says this jaxlib build lacks the fusion-emitter flag."""
+    import json
+
+    flags = sorted(_env.default_flags())
+    key = _env.flag_cache_key(_env._jaxlib_libraries())
+    (tmp_path / "hvs_jax").mkdir()
+    (tmp_path / "hvs_jax" / _env.FLAG_CACHE_FILE).write_text(
+        json.dumps({key: {"checked": flags, "known": [f for f in flags if f != _env.FUSION_FLAG]}}))
+    code = ("import hvs_jax, hvs_jax._env as e, os, jax, jax.numpy as jnp; import hvs_jax._env; "
+            "print(float(jnp.arange(4.0).sum())); print(os.environ['XLA_FLAGS']); "
+            "print(e.FLAG_STATUS[e.FUSION_FLAG])")
+    res = _run(code, XDG_CACHE_HOME=str(tmp_path), HVS_JAX_CACHE_DIR=str(tmp_path / "jaxcache"))
+    total, flags_line, fate = res.stdout.strip().splitlines()[-3:]
+    assert total == "6.0"
+    assert _env.FUSION_FLAG not in flags_line and _env.DEVICE_COUNT_FLAG in flags_line
+    assert fate == "not in this jaxlib"
+    assert res.stderr.count("MJX will run 100-500x slower") == 1, res.stderr
+
+
+def test_noisy_jaxlib_cache_loader_is_quieted_unless_the_user_chose_a_level():
+    env = {}
+    assert _env.quiet_aot_loader(env, "0.10.1") and env[_env.LOG_LEVEL_VAR] == "3"
+    env = {}
+    assert not _env.quiet_aot_loader(env, "0.10.2") and _env.LOG_LEVEL_VAR not in env
+    assert not _env.quiet_aot_loader(env, "0.11.0")
+    env = {_env.LOG_LEVEL_VAR: "0"}
+    assert not _env.quiet_aot_loader(env, "0.10.1") and env[_env.LOG_LEVEL_VAR] == "0"
