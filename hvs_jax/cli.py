@@ -61,7 +61,7 @@ def cmd_info(args) -> int:
 
     from hvs_jax import bench, workcell
 
-    wc = workcell.load(args.config)
+    wc = workcell.load(_config(args))
     info = {
         "workcell": wc.summary(),
         "versions": bench.versions(),
@@ -99,10 +99,17 @@ def cmd_bench(args) -> int:
     return 0
 
 
-def _load_workcell(config_path):
+def _config(args):
+    """The config a command was given: its file (or the defaults) with each --set applied, checked alike."""
+    from hvs_jax import config as config_lib
+
+    return config_lib.with_sets(config_lib.load(args.config), args.set)
+
+
+def _load_workcell(args):
     from hvs_jax import workcell
 
-    return workcell.load(config_path)
+    return workcell.load(_config(args))
 
 
 def _status(msg: str) -> None:
@@ -114,8 +121,7 @@ def _config_experiment(cfg, seed: int):
     """The experiment a config's [experiment] section names, at its repeats, built for `seed`."""
     from hvs_jax.experiments import servo
 
-    e = cfg.experiment
-    return servo.build(e.name, cfg, repeats=int(e.repeats), seed=seed)
+    return servo.from_config(cfg, seed)
 
 
 def _write_json(path: Path, obj) -> None:
@@ -131,7 +137,7 @@ def cmd_tracking(args) -> int:
     from hvs_jax.experiments import tracking
 
     out = out_dir(args.out)
-    wc = _load_workcell(args.config)
+    wc = _load_workcell(args)
     _status(f"Sec. 3.1 tracking: {args.rollouts} rollouts, seed {args.seed}")
     r = tracking.run(wc, jax.random.PRNGKey(args.seed), n_rollouts=args.rollouts)
     with open(out / "tracking_errors.csv", "w", newline="") as f:
@@ -174,7 +180,7 @@ def cmd_calibrate(args) -> int:
     from hvs_jax.experiments import calibrate
 
     out = out_dir(args.out)
-    wc = _load_workcell(args.config)
+    wc = _load_workcell(args)
 
     def progress(name, h):
         if h["step"] % 10 == 0 or h["step"] == args.steps - 1:
@@ -199,7 +205,7 @@ def cmd_table1(args) -> int:
     from hvs_jax.experiments import table1
 
     out = out_dir(args.out)
-    cfg = config_lib.load(args.config)
+    cfg = _config(args)
     t0 = time.perf_counter()
     rows = table1.run(cfg, seed=args.seed, rollouts=args.rollouts,
                       progress=lambda m: _status(f"{m}  ({time.perf_counter() - t0:.0f} s)"))
@@ -219,7 +225,7 @@ def cmd_run(args) -> int:
     from hvs_jax.experiments import servo, table1
 
     out = out_dir(args.out)
-    cfg = config_lib.load(args.config)
+    cfg = _config(args)
     exp = _config_experiment(cfg, args.seed)
     modes = servo.MODES if args.mode == "both" else (args.mode,)
     _status(f"{exp.name}: {len(exp.labels)} rollouts x {len(modes)} modes")
@@ -239,10 +245,9 @@ def cmd_run(args) -> int:
 def cmd_record(args) -> int:
     import os
 
-    from hvs_jax import config as config_lib
     from hvs_jax import record
 
-    cfg = config_lib.load(args.config)
+    cfg = _config(args)
     out = Path(args.out)
     if out.suffix != ".rrd" or out.is_dir():
         raise UsageError(f"--out {args.out}: expected a .rrd file")
@@ -269,7 +274,7 @@ def cmd_record(args) -> int:
 def cmd_sweep(args) -> int:
     from hvs_jax import sweep
 
-    spec = sweep.load_spec(args.sweep)
+    spec = sweep.load_spec(args.sweep, sets=args.set)
     out = out_dir(args.out)
     summary = sweep.run(spec, out, progress=_status)
     for name, e in summary["experiments"].items():
@@ -283,7 +288,7 @@ def cmd_sweep(args) -> int:
 def cmd_tune(args) -> int:
     from hvs_jax import tune
 
-    spec = tune.load_spec(args.tune)
+    spec = tune.load_spec(args.tune, sets=args.set)
     out = out_dir(args.out)
     s = tune.run(spec, out, progress=_status)
     check = s["gradient_check"]
@@ -294,6 +299,9 @@ def cmd_tune(args) -> int:
               f" over {r['rollouts']} rollouts  ({', '.join(f'{k}={v:.4g}' for k, v in r['params'].items())})")
     print(f"wrote {out / 'summary.json'} and {out / 'history.csv'}")
     return 0
+
+
+SET_HELP = "override one config key, e.g. --set goal.alpha=0.7 (repeatable; checked as the file is)"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -362,6 +370,8 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("tune", help="tune TOML, e.g. sweeps/tune_alpha_hysteresis.toml")
     tu.add_argument("--out", required=True, help="output folder")
     tu.set_defaults(fn=cmd_tune)
+    for cmd in (info, t, c, t1, r, rec, sw, tu):  # every command that takes a config
+        cmd.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help=SET_HELP)
     return p
 
 

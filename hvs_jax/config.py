@@ -1,11 +1,20 @@
 """Configs: TOML files loaded into frozen dataclasses, checked key by key.
 
-Each term is declared once, here, with its default, unit, source and allowed range; the
-TOML files in `configs/` carry the same comments for the reader. Loading rejects unknown
-keys, wrong types and out-of-range values with one `ConfigError` naming the key.
+Each term is declared once, here, with its default, unit, source, allowed range and role;
+the TOML files in `configs/` carry the same comments for the reader. Loading rejects
+unknown keys, wrong types and out-of-range values with one `ConfigError` naming the key.
 
-Config values are host-side (Python floats, tuples, strings): they build the workcell
-and the static shapes. The loop turns the tunable ones into `jax.Array` parameters.
+The role says how the loop uses the key (docs/interface.md):
+
+  STATIC   shapes the compiled program: the model, rates, schedules, the experiment; a
+           sweep over it compiles once per value (`static_keys`).
+  TRACED   a jax array in `loop.LoopParams.values` (float32; an enum its choice's index),
+           derived from the config on the host; a sweep vmaps over it (`traced_keys`).
+  TUNABLE  traced, and its derivation also accepts a traced value, so `hvs tune` can take
+           its gradient within [lo, hi] (`tunable_keys`).
+
+Config values are host-side (Python floats, ints, tuples, strings): they build the
+workcell and the static shapes.
 """
 
 from __future__ import annotations
@@ -24,9 +33,15 @@ class ConfigError(ValueError):
     """A config that cannot be used; the message names the key and says why."""
 
 
-def param(default, unit: str, source: str, lo=None, hi=None, choices=None, length=None):
-    """A config term with its unit, source and bounds, kept in the field's metadata."""
-    meta = dict(unit=unit, source=source, lo=lo, hi=hi, choices=choices, length=length)
+STATIC, TRACED, TUNABLE = "static", "traced", "tunable"
+ROLES = (STATIC, TRACED, TUNABLE)
+
+
+def param(default, unit: str, source: str, lo=None, hi=None, choices=None, length=None, *, role: str):
+    """A config term with its unit, source, bounds and role (module docstring), kept in the field's metadata."""
+    if role not in ROLES:
+        raise ValueError(f"role must be one of {', '.join(ROLES)}, got {role!r}")
+    meta = dict(unit=unit, source=source, lo=lo, hi=hi, choices=choices, length=length, role=role)
     return field(default=default, metadata=meta)
 
 
@@ -38,17 +53,17 @@ def _vec(*xs) -> tuple[float, ...]:
 class WorkcellConfig:
     """Geometry of the cell (paper Sec. 2, Fig. 1 and 4)."""
 
-    mount_height_m: float = param(1.6, "m", "assumed (paper gives none; DESIGN.md)", 1.0, 2.5)
+    mount_height_m: float = param(1.6, "m", "assumed (paper gives none; docs/design.md)", 1.0, 2.5, role=STATIC)
     kinect_positions_m: tuple = param(
         ((1.2, 1.2, 1.8), (-1.2, 1.2, 1.8), (-1.2, -1.2, 1.8), (1.2, -1.2, 1.8)),
-        "m", "assumed: the four top corners of the cell frame (paper Fig. 1, 4)", -3.0, 3.0, length=(4, 3),
+        "m", "assumed: the four top corners of the cell frame (paper Fig. 1, 4)", -3.0, 3.0, length=(4, 3), role=STATIC
     )
     kinect_look_at_m: tuple = param(
-        _vec(0.0, 0.0, 0.5), "m", "assumed: the centre of the workspace box", -3.0, 3.0, length=3
+        _vec(0.0, 0.0, 0.5), "m", "assumed: the centre of the workspace box", -3.0, 3.0, length=3, role=STATIC
     )
     tool: str = param(
         "touch", "-", "paper Sec. 3: touch tip (3.2, 3.3), straw (3.4), gripper (3.5)",
-        choices=("touch", "straw", "gripper"),
+        choices=("touch", "straw", "gripper"), role=STATIC
     )
 
 
@@ -57,28 +72,28 @@ class ArmConfig:
     """The UR10 and its joint servos (UR10 datasheet, URScript manual)."""
 
     kp_nm_per_rad: tuple = param(
-        _vec(4000, 4000, 2000, 500, 500, 300), "N m/rad", "assumed: stiff position servo", 1.0, 1e5, length=6
+        _vec(4000, 4000, 2000, 500, 500, 300), "N m/rad", "assumed: stiff position servo", 1.0, 1e5, length=6, role=STATIC
     )
     kv_nms_per_rad: tuple = param(
-        _vec(250, 250, 120, 25, 25, 12), "N m s/rad", "assumed: about critical damping", 0.0, 1e4, length=6
+        _vec(250, 250, 120, 25, 25, 12), "N m s/rad", "assumed: about critical damping", 0.0, 1e4, length=6, role=STATIC
     )
     joint_min_rad: tuple = param(
         _vec(-2 * PI, -2 * PI, -PI, -2 * PI, -2 * PI, -2 * PI), "rad",
-        "UR10 datasheet +-360 deg; elbow +-180 deg as the ROS URDF", -2 * PI, 2 * PI, length=6,
+        "UR10 datasheet +-360 deg; elbow +-180 deg as the ROS URDF", -2 * PI, 2 * PI, length=6, role=STATIC
     )
     joint_max_rad: tuple = param(
-        _vec(2 * PI, 2 * PI, PI, 2 * PI, 2 * PI, 2 * PI), "rad", "as joint_min_rad", -2 * PI, 2 * PI, length=6
+        _vec(2 * PI, 2 * PI, PI, 2 * PI, 2 * PI, 2 * PI), "rad", "as joint_min_rad", -2 * PI, 2 * PI, length=6, role=STATIC
     )
     max_velocity_rad_s: tuple = param(
         _vec(*(math.radians(v) for v in (120, 120, 180, 180, 180, 180))), "rad/s",
-        "UR10 datasheet: 120 deg/s shoulders, 180 deg/s elbow and wrists", 0.01, 10.0, length=6,
+        "UR10 datasheet: 120 deg/s shoulders, 180 deg/s elbow and wrists", 0.01, 10.0, length=6, role=TRACED
     )
     max_acceleration_rad_s2: tuple = param(
-        _vec(1.4, 1.4, 1.4, 1.4, 1.4, 1.4), "rad/s^2", "URScript movej default (not published)", 0.01, 50.0, length=6,
+        _vec(1.4, 1.4, 1.4, 1.4, 1.4, 1.4), "rad/s^2", "URScript movej default (not published)", 0.01, 50.0, length=6, role=TRACED
     )
     home_q_rad: tuple = param(
         _vec(2.002, -2.915, 1.7771, -2.0037, -2.002, 3.1416), "rad",
-        "assumed: touch tip at (0, 0, 0.7) m pointing at the operator (+y), stereo above the tool, by IK", -2 * PI, 2 * PI, length=6,
+        "assumed: touch tip at (0, 0, 0.7) m pointing at the operator (+y), stereo above the tool, by IK", -2 * PI, 2 * PI, length=6, role=STATIC
     )
 
 
@@ -86,15 +101,15 @@ class ArmConfig:
 class SimConfig:
     """Physics and control timing."""
 
-    timestep_s: float = param(0.002, "s", "assumed: 500 Hz physics", 1e-4, 0.02)
+    timestep_s: float = param(0.002, "s", "assumed: 500 Hz physics", 1e-4, 0.02, role=STATIC)
     integrator: str = param(
         "implicitfast", "-", "MuJoCo: implicit in the actuators' kv damping",
-        choices=("euler", "implicitfast", "implicit", "rk4"),
+        choices=("euler", "implicitfast", "implicit", "rk4"), role=STATIC
     )
-    control_dt_s: float = param(0.008, "s", "UR CB3 servo rate, 125 Hz", 1e-3, 0.1)
+    control_dt_s: float = param(0.008, "s", "UR CB3 servo rate, 125 Hz", 1e-3, 0.1, role=STATIC)
     tick_s: float = param(
         0.1, "s", "the loop's tick: one EinH frame (paper Sec. 3: ~10 Hz); sensors, Master and planner act per tick",
-        0.01, 1.0,
+        0.01, 1.0, role=STATIC
     )
 
 
@@ -102,62 +117,62 @@ class SimConfig:
 class WorkspaceConfig:
     """Bounds on the planned end-effector goal (paper Sec. 2.3)."""
 
-    box_min_m: tuple = param(_vec(-0.9, -0.9, 0.2), "m", "paper Sec. 2.3", -3.0, 3.0, length=3)
-    box_max_m: tuple = param(_vec(0.9, 0.9, 1.2), "m", "paper Sec. 2.3", -3.0, 3.0, length=3)
-    yaw_limit_rad: float = param(PI / 4, "rad", "paper Sec. 2.3: |gamma*| <= pi/4", 0.0, PI)
+    box_min_m: tuple = param(_vec(-0.9, -0.9, 0.2), "m", "paper Sec. 2.3", -3.0, 3.0, length=3, role=TRACED)
+    box_max_m: tuple = param(_vec(0.9, 0.9, 1.2), "m", "paper Sec. 2.3", -3.0, 3.0, length=3, role=TRACED)
+    yaw_limit_rad: float = param(PI / 4, "rad", "paper Sec. 2.3: |gamma*| <= pi/4", 0.0, PI, role=TRACED)
 
 
 @dataclass(frozen=True)
 class KinectConfig:
     """Kinect v2 depth sensing (EtoH), paper Sec. 2.2 and 3; Kinect v2 datasheet."""
 
-    fov_h_deg: float = param(70.6, "deg", "Kinect v2 datasheet (depth camera)", 10.0, 120.0)
-    fov_v_deg: float = param(60.0, "deg", "Kinect v2 datasheet (depth camera)", 10.0, 120.0)
-    width_px: float = param(512.0, "px", "Kinect v2 datasheet", 16.0, 4096.0)
-    height_px: float = param(424.0, "px", "Kinect v2 datasheet", 16.0, 4096.0)
-    range_min_m: float = param(0.5, "m", "Kinect v2 datasheet", 0.0, 10.0)
-    range_max_m: float = param(4.5, "m", "Kinect v2 datasheet", 0.1, 10.0)
-    rate_hz: float = param(5.0, "Hz", "paper Sec. 3: EtoH detections at ~5 Hz", 0.1, 100.0)
-    latency_s: float = param(0.1, "s", "assumed: one detection pipeline stage", 0.0, 2.0)
-    min_pixels: float = param(40.0, "px", "assumed: segmentation threshold (morphological clean-up)", 0.0, 1e5)
+    fov_h_deg: float = param(70.6, "deg", "Kinect v2 datasheet (depth camera)", 10.0, 120.0, role=TRACED)
+    fov_v_deg: float = param(60.0, "deg", "Kinect v2 datasheet (depth camera)", 10.0, 120.0, role=TRACED)
+    width_px: float = param(512.0, "px", "Kinect v2 datasheet", 16.0, 4096.0, role=TRACED)
+    height_px: float = param(424.0, "px", "Kinect v2 datasheet", 16.0, 4096.0, role=TRACED)
+    range_min_m: float = param(0.5, "m", "Kinect v2 datasheet", 0.0, 10.0, role=TRACED)
+    range_max_m: float = param(4.5, "m", "Kinect v2 datasheet", 0.1, 10.0, role=TRACED)
+    rate_hz: float = param(5.0, "Hz", "paper Sec. 3: EtoH detections at ~5 Hz", 0.1, 100.0, role=STATIC)
+    latency_s: float = param(0.1, "s", "assumed: one detection pipeline stage", 0.0, 2.0, role=STATIC)
+    min_pixels: float = param(40.0, "px", "assumed: segmentation threshold (morphological clean-up)", 0.0, 1e5, role=TRACED)
     # Axial ToF noise sigma_z(z) = a0 + a1 z + a2 z^2 [mm], z in m: Fankhauser et al.,
     # "Kinect v2 for Mobile Robot Navigation: Evaluation and Modeling", ICAR 2015 (Fig. 7 fit).
-    depth_noise_mm: tuple = param(_vec(1.5, -0.5, 0.3), "mm, mm/m, mm/m^2", "Fankhauser et al. 2015", -10.0, 10.0, length=3)
-    edge_smear_m: float = param(0.02, "m", "assumed: over-smoothing pulls silhouette pixels back (paper Sec. 3.3)", 0.0, 0.2)
-    registration_trans_m: float = param(0.02928, "m", "fitted to paper Sec. 3.1 by `hvs calibrate --seed 2018` (optax)", 0.0, 0.2)
-    registration_rot_deg: float = param(1.9523, "deg", "fitted to paper Sec. 3.1 by `hvs calibrate --seed 2018` (optax)", 0.0, 10.0)
-    calibration_centre_m: tuple = param(_vec(0.0, 0.0, 0.5), "m", "assumed: registration is best at the cell centre", -3.0, 3.0, length=3)
+    depth_noise_mm: tuple = param(_vec(1.5, -0.5, 0.3), "mm, mm/m, mm/m^2", "Fankhauser et al. 2015", -10.0, 10.0, length=3, role=TRACED)
+    edge_smear_m: float = param(0.02, "m", "assumed: over-smoothing pulls silhouette pixels back (paper Sec. 3.3)", 0.0, 0.2, role=TRACED)
+    registration_trans_m: float = param(0.02928, "m", "fitted to paper Sec. 3.1 by `hvs calibrate --seed 2018` (optax)", 0.0, 0.2, role=TRACED)
+    registration_rot_deg: float = param(1.9523, "deg", "fitted to paper Sec. 3.1 by `hvs calibrate --seed 2018` (optax)", 0.0, 10.0, role=TRACED)
+    calibration_centre_m: tuple = param(_vec(0.0, 0.0, 0.5), "m", "assumed: registration is best at the cell centre", -3.0, 3.0, length=3, role=TRACED)
 
 
 @dataclass(frozen=True)
 class StereoConfig:
     """EinH stereo sensor on the bracket (paper Sec. 2; Honegger et al. 2017)."""
 
-    fov_h_deg: float = param(45.0, "deg", "paper Sec. 2: 45 deg wide frustum", 5.0, 120.0)
-    width_px: float = param(720.0, "px", "paper Sec. 2", 16.0, 4096.0)
-    height_px: float = param(480.0, "px", "paper Sec. 2", 16.0, 4096.0)
-    range_min_m: float = param(0.20, "m", "paper Sec. 2: frustum from 20 cm", 0.0, 2.0)
-    range_max_m: float = param(0.40, "m", "paper Sec. 2: frustum to 40 cm", 0.05, 5.0)
-    depth_planes: float = param(30.0, "-", "paper Sec. 2: 30 depth planes (~0.7 cm steps)", 2.0, 1000.0)
-    rate_hz: float = param(10.0, "Hz", "paper Sec. 3: EinH detections at ~10 Hz", 0.1, 100.0)
-    latency_s: float = param(0.1, "s", "assumed", 0.0, 2.0)
-    min_pixels: float = param(40.0, "px", "assumed: segmentation threshold", 0.0, 1e6)
-    point_noise_m: float = param(0.002, "m", "assumed: per-point stereo matching noise", 0.0, 0.1)
-    hand_eye_trans_m: float = param(0.00814, "m", "fitted to paper Sec. 3.1 by `hvs calibrate --seed 2018` (optax)", 0.0, 0.1)
-    hand_eye_rot_deg: float = param(1.3561, "deg", "fitted to paper Sec. 3.1 by `hvs calibrate --seed 2018` (optax)", 0.0, 10.0)
-    glossy_probability: float = param(0.1, "-", "assumed: paper Sec. 3.2 failures from glossy-ball depth", 0.0, 1.0)
-    glossy_depth_bias_m: float = param(0.015, "m", "assumed: depth read short on a glossy surface", 0.0, 0.2)
+    fov_h_deg: float = param(45.0, "deg", "paper Sec. 2: 45 deg wide frustum", 5.0, 120.0, role=TRACED)
+    width_px: float = param(720.0, "px", "paper Sec. 2", 16.0, 4096.0, role=TRACED)
+    height_px: float = param(480.0, "px", "paper Sec. 2", 16.0, 4096.0, role=TRACED)
+    range_min_m: float = param(0.20, "m", "paper Sec. 2: frustum from 20 cm", 0.0, 2.0, role=TRACED)
+    range_max_m: float = param(0.40, "m", "paper Sec. 2: frustum to 40 cm", 0.05, 5.0, role=TRACED)
+    depth_planes: float = param(30.0, "-", "paper Sec. 2: 30 depth planes (~0.7 cm steps)", 2.0, 1000.0, role=TRACED)
+    rate_hz: float = param(10.0, "Hz", "paper Sec. 3: EinH detections at ~10 Hz", 0.1, 100.0, role=STATIC)
+    latency_s: float = param(0.1, "s", "assumed", 0.0, 2.0, role=STATIC)
+    min_pixels: float = param(40.0, "px", "assumed: segmentation threshold", 0.0, 1e6, role=TRACED)
+    point_noise_m: float = param(0.002, "m", "assumed: per-point stereo matching noise", 0.0, 0.1, role=TRACED)
+    hand_eye_trans_m: float = param(0.00814, "m", "fitted to paper Sec. 3.1 by `hvs calibrate --seed 2018` (optax)", 0.0, 0.1, role=TRACED)
+    hand_eye_rot_deg: float = param(1.3561, "deg", "fitted to paper Sec. 3.1 by `hvs calibrate --seed 2018` (optax)", 0.0, 10.0, role=TRACED)
+    glossy_probability: float = param(0.1, "-", "assumed: paper Sec. 3.2 failures from glossy-ball depth", 0.0, 1.0, role=TRACED)
+    glossy_depth_bias_m: float = param(0.015, "m", "assumed: depth read short on a glossy surface", 0.0, 0.2, role=TRACED)
 
 
 @dataclass(frozen=True)
 class MasterConfig:
     """The Master's EtoH/EinH switching (paper Sec. 2.1)."""
 
-    mode: str = param("hybrid", "-", "paper Sec. 3: Hybrid or Kinect-only", choices=("hybrid", "kinect_only"))
-    hysteresis_m: float = param(0.05, "m", "paper Sec. 2.1: 5 cm EtoH -> EinH", 0.0, 0.5)
+    mode: str = param("hybrid", "-", "paper Sec. 3: Hybrid or Kinect-only", choices=("hybrid", "kinect_only"), role=TRACED)
+    hysteresis_m: float = param(0.05, "m", "paper Sec. 2.1: 5 cm EtoH -> EinH", 0.0, 0.5, role=TUNABLE)
     fusion: str = param(
         "closest2", "-", "paper Sec. 2.2: the two closest Kinects that see it, all four if that fails",
-        choices=("closest2", "all", "inverse_variance"),
+        choices=("closest2", "all", "inverse_variance"), role=STATIC
     )
 
 
@@ -165,10 +180,10 @@ class MasterConfig:
 class GoalConfig:
     """The goal update, Eq. 1 (paper Sec. 2.3)."""
 
-    alpha: float = param(0.8, "-", "paper Sec. 2.3: movement discount alpha", 0.01, 1.0)
-    near_m: float = param(0.02, "m", "paper Sec. 2.3: alpha = 1 when the target is closer than 2 cm", 0.0, 0.5)
+    alpha: float = param(0.8, "-", "paper Sec. 2.3: movement discount alpha", 0.01, 1.0, role=TUNABLE)
+    near_m: float = param(0.02, "m", "paper Sec. 2.3: alpha = 1 when the target is closer than 2 cm", 0.0, 0.5, role=TUNABLE)
     yaw_hold_m: float = param(
-        0.05, "m", "assumed: below this horizontal offset yaw(s - y) is noise, so a* keeps its yaw", 0.0, 1.0
+        0.05, "m", "assumed: below this horizontal offset yaw(s - y) is noise, so a* keeps its yaw", 0.0, 1.0, role=TUNABLE
     )
 
 
@@ -176,16 +191,16 @@ class GoalConfig:
 class PlannerConfig:
     """Eq. 2 weights and the execution scheme (paper Sec. 2.3-2.4, Fig. 3)."""
 
-    w1_m: float = param(1e-3, "m", "assumed (paper: empirically set): W1 = 1 / w1_m^2 on the tip position", 1e-5, 1.0)
-    w2_rad: float = param(1e-2, "rad", "assumed: W2 = 1 / w2_rad^2 on the approach axis", 1e-4, 10.0)
-    c_rad: float = param(1.0, "rad", "assumed: C = 1 / c_rad^2 on the joint change", 1e-3, 1e3)
+    w1_m: float = param(1e-3, "m", "assumed (paper: empirically set): W1 = 1 / w1_m^2 on the tip position", 1e-5, 1.0, role=TUNABLE)
+    w2_rad: float = param(1e-2, "rad", "assumed: W2 = 1 / w2_rad^2 on the approach axis", 1e-4, 10.0, role=TUNABLE)
+    c_rad: float = param(1.0, "rad", "assumed: C = 1 / c_rad^2 on the joint change", 1e-3, 1e3, role=TUNABLE)
     planning: str = param(
         "stop_and_go", "-",
         "paper Conclusions 3: the real arm stopped before each new plan (~1 Hz), which Table 1's times "
-        "reflect; 'parallel' is the design of Fig. 3", choices=("parallel", "stop_and_go"))
-    stop_and_go_pause_s: float = param(0.7, "s", "assumed: gives the ~1 Hz cycle of paper Conclusions 3", 0.0, 10.0)
+        "reflect; 'parallel' is the design of Fig. 3", choices=("parallel", "stop_and_go"), role=STATIC)
+    stop_and_go_pause_s: float = param(0.7, "s", "assumed: gives the ~1 Hz cycle of paper Conclusions 3", 0.0, 10.0, role=TRACED)
     execution: str = param("physics", "-", "MJX physics, or kinematic (the arm follows the reference exactly)",
-                           choices=("physics", "kinematic"))
+                           choices=("physics", "kinematic"), role=STATIC)
 
 
 @dataclass(frozen=True)
@@ -193,9 +208,9 @@ class ExperimentConfig:
     """Which experiment `hvs run` runs (paper Sec. 3.2-3.5)."""
 
     name: str = param("ball", "-", "paper Sec. 3.2 ball, 3.3 bullseye, 3.4 straw, 3.5 hand; free motion",
-                      choices=("ball", "bullseye", "straw", "hand", "free"))
-    repeats: float = param(1.0, "-", "rollouts per protocol case (each with its own noise draws)", 1.0, 1e4)
-    horizon_s: float = param(0.0, "s", "simulated time per rollout; 0 = the experiment's default", 0.0, 600.0)
+                      choices=("ball", "bullseye", "straw", "hand", "free"), role=STATIC)
+    repeats: int = param(1, "-", "rollouts per protocol case (each with its own noise draws)", 1, 10_000, role=STATIC)
+    horizon_s: float = param(0.0, "s", "simulated time per rollout; 0 = the experiment's default", 0.0, 600.0, role=STATIC)
 
 
 @dataclass(frozen=True)
@@ -231,6 +246,10 @@ class Config:
             raise ConfigError("sim.tick_s must be at least sim.control_dt_s")
         if self.sim.control_dt_s < self.sim.timestep_s:
             raise ConfigError("sim.control_dt_s must be at least sim.timestep_s")
+        for name, ratio in (("control_dt_s", self.sim.control_dt_s / self.sim.timestep_s),
+                            ("tick_s", self.sim.tick_s / self.sim.timestep_s)):
+            if abs(ratio - round(ratio)) > 1e-6:
+                raise ConfigError(f"sim.{name} must be a whole number of sim.timestep_s")
 
 
 def _is_number(x) -> bool:
@@ -245,6 +264,11 @@ def _check_value(key: str, value, default, meta: Mapping[str, Any]):
         if meta["choices"] and value not in meta["choices"]:
             raise ConfigError(f"config key '{key}' = {value!r} is not one of {', '.join(meta['choices'])}")
         return value
+    if isinstance(default, int):  # an integer key takes a TOML integer
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise ConfigError(f"config key '{key}' must be an integer, got {type(value).__name__}")
+        _check_range(key, value, meta)
+        return value
     length = meta["length"]
     if isinstance(default, tuple):
         shape = length if isinstance(length, tuple) else (length,)
@@ -254,6 +278,17 @@ def _check_value(key: str, value, default, meta: Mapping[str, Any]):
     value = float(value)
     _check_range(key, value, meta)
     return value
+
+
+def check_number(key: str, value, lo=None, hi=None, unit: str = "-") -> float:
+    """`value` as a float if it is a finite number in [lo, hi] (None: open), else ConfigError naming `key`.
+
+    The one number check for config files, sweep and tune files and `--set`.
+    """
+    if not _is_number(value):
+        raise ConfigError(f"config key '{key}' must be a number, got {type(value).__name__}")
+    _check_range(key, float(value), dict(lo=lo, hi=hi, unit=unit))
+    return float(value)
 
 
 def _check_range(key, value: float, meta) -> None:
@@ -382,3 +417,55 @@ def to_dict(cfg) -> dict:
 
 def _plain(v):
     return [_plain(x) for x in v] if isinstance(v, tuple) else v
+
+
+def _walk(cls, prefix=""):
+    for f in dataclasses.fields(cls):
+        dotted = f"{prefix}{f.name}"
+        if f.default_factory is not dataclasses.MISSING:
+            yield from _walk(type(f.default_factory()), dotted + ".")
+        else:
+            yield dotted, f
+
+
+def keys(*roles: str) -> tuple[str, ...]:
+    """Every dotted config key (in declaration order), or those of the given roles."""
+    return tuple(k for k, f in _walk(Config) if not roles or f.metadata["role"] in roles)
+
+
+def role(dotted: str) -> str:
+    """STATIC, TRACED or TUNABLE: how the loop uses the key (module docstring)."""
+    return _field(Config, dotted).metadata["role"]
+
+
+def static_keys() -> tuple[str, ...]:
+    """Keys that shape the compiled program (a sweep groups its rollouts by their values)."""
+    return keys(STATIC)
+
+
+def traced_keys() -> tuple[str, ...]:
+    """Keys that become jax arrays of `loop.LoopParams.values` (tunable ones included)."""
+    return keys(TRACED, TUNABLE)
+
+
+def tunable_keys() -> tuple[str, ...]:
+    """Traced keys whose derivation takes a traced value: `hvs tune` may optimise them."""
+    return keys(TUNABLE)
+
+
+def parse_set(item: str) -> tuple[str, Any]:
+    """'section.key=value' (as `--set` takes it) -> (dotted key, value); the value is read as a
+    TOML value (`0.5`, `[1, 2, 3]`, `"x"`), a bare word as a string (`master.mode=kinect_only`)."""
+    if "=" not in item:
+        raise ConfigError(f"--set {item}: expected section.key=value")
+    key, text = (x.strip() for x in item.split("=", 1))
+    try:
+        value = tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = text
+    return key, value
+
+
+def with_sets(cfg: Config, items) -> Config:
+    """`cfg` with each 'section.key=value' applied, checked exactly as a config file is."""
+    return replace(cfg, dict(parse_set(i) for i in items or ()))

@@ -17,24 +17,17 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from hvs_jax import config as config_lib
+from hvs_jax.vec import safe_norm
 
-ALPHA = 0.8  # movement discount, paper Sec. 2.3
-NEAR_M = 0.02  # below this distance the discount is 1.0, paper Sec. 2.3
 # A horizontal offset shorter than this has no defined yaw; it is taken as 0 (facing +y).
 YAW_MIN_OFFSET_M = 1e-6
 _TINY = 1e-12
-
-
-def _safe_norm(x: jax.Array) -> jax.Array:
-    """|x| over the last axis, with a finite (zero) gradient at x = 0 (double-where)."""
-    sq = jnp.sum(x * x, axis=-1)
-    ok = sq > _TINY
-    return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
 
 
 @jax.tree_util.register_dataclass
@@ -52,27 +45,26 @@ class GoalParams:
         return dataclasses.replace(self, **kw)
 
     @classmethod
-    def from_config(
-        cls, cfg: config_lib.Config | None = None, alpha: float = ALPHA, near_m: float = NEAR_M
-    ) -> "GoalParams":
-        """GoalParams from a Config's workspace section (default Config()), alpha and near_m."""
-        ws = (cfg if cfg is not None else config_lib.Config()).workspace
+    def from_config(cls, cfg: config_lib.Config | None = None) -> "GoalParams":
+        """GoalParams from a Config's goal and workspace sections (default: Config())."""
+        cfg = cfg if cfg is not None else config_lib.Config()
+        ws = cfg.workspace
         return cls(
-            alpha=jnp.asarray(alpha, jnp.float32),
-            near_m=jnp.asarray(near_m, jnp.float32),
+            alpha=jnp.asarray(cfg.goal.alpha, jnp.float32),
+            near_m=jnp.asarray(cfg.goal.near_m, jnp.float32),
             box_min_m=jnp.asarray(ws.box_min_m, jnp.float32),
             box_max_m=jnp.asarray(ws.box_max_m, jnp.float32),
             yaw_limit_rad=jnp.asarray(ws.yaw_limit_rad, jnp.float32),
         )
 
 
-def discount(distance_m, alpha, near_m=NEAR_M) -> jax.Array:
+def discount(distance_m, alpha, near_m) -> jax.Array:
     """The discount of Eq. 1: alpha, or 1.0 when the target is closer than near_m (Sec. 2.3)."""
     distance_m, alpha, near_m = (jnp.asarray(x, jnp.float32) for x in (distance_m, alpha, near_m))
     return jnp.where(distance_m < near_m, jnp.ones_like(alpha), alpha)
 
 
-def discount_soft(distance_m, alpha, near_m=NEAR_M, temperature_m=1e-3) -> jax.Array:
+def discount_soft(distance_m, alpha, near_m, temperature_m) -> jax.Array:
     """Sigmoid relaxation of `discount` (Sec. 2.3), -> the hard rule as temperature_m -> 0."""
     distance_m, alpha, near_m, temperature_m = (
         jnp.asarray(x, jnp.float32) for x in (distance_m, alpha, near_m, temperature_m)
@@ -82,7 +74,7 @@ def discount_soft(distance_m, alpha, near_m=NEAR_M, temperature_m=1e-3) -> jax.A
 
 
 def goal_position(
-    y_m, s_m, alpha, box_min_m, box_max_m, near_m=NEAR_M, temperature_m=None
+    y_m, s_m, alpha, box_min_m, box_max_m, near_m, temperature_m=None
 ) -> jax.Array:
     """y* = y + alpha (s - y), alpha -> 1 within near_m, clipped to the box (Eq. 1, Sec. 2.3).
 
@@ -90,7 +82,7 @@ def goal_position(
     """
     y_m, s_m = jnp.asarray(y_m, jnp.float32), jnp.asarray(s_m, jnp.float32)
     d = s_m - y_m
-    dist = _safe_norm(d)
+    dist = safe_norm(d)
     if temperature_m is None:
         a = discount(dist, alpha, near_m)
     else:
@@ -115,10 +107,36 @@ def approach_axis(gamma_rad) -> jax.Array:
     return jnp.stack([jnp.sin(g), jnp.cos(g), jnp.zeros_like(g)], axis=-1)
 
 
-def goal(y_m, s_m, params: GoalParams, temperature_m=None):
-    """(y*, a*, gamma*) of segment k from y = y_k(t0) and s = s_{k-1} (Eq. 1, Sec. 2.3)."""
-    y_star = goal_position(
-        y_m, s_m, params.alpha, params.box_min_m, params.box_max_m, params.near_m, temperature_m
-    )
-    gamma = goal_yaw(y_m, s_m, params.yaw_limit_rad)
-    return y_star, approach_axis(gamma), gamma
+class Goal(NamedTuple):
+    """The outcome of the goal update for one segment (Sec. 2.3)."""
+
+    y_m: jax.Array  # (..., 3) m, world: y*, the planned tip position
+    a: jax.Array  # (..., 3) unit, world: a*, the planned approach axis
+    gamma_rad: jax.Array  # (...) rad: gamma* = yaw(s - y) clipped (0 for approach 'down')
+    yaw_held: jax.Array  # (...) bool: a* kept a_prev (s - y shorter than yaw_hold_m horizontally)
+
+
+def goal(y_m, s_m, params: GoalParams, temperature_m=None, *, a_prev=None, yaw_hold_m=0.0, standoff_m: float = 0.0,
+         approach: str = "operator") -> Goal:
+    """The goal of segment k from y = y_k(t0) and s = s_{k-1} (Eq. 1 and its constraints, Sec. 2.3).
+
+    approach 'operator': a* = [sin gamma*, cos gamma*, 0] (Sec. 2.3), or a_prev when s - y is
+    shorter than yaw_hold_m horizontally (its yaw is noise there; assumed, the paper does not
+    say); 'down': a* = -z (delivery, Sec. 3.5). The tip aims at s - standoff_m a* (the surface
+    facing the tool, or the release height), y* = y + alpha (aim - y) in the workspace box.
+    temperature_m: None for the hard 2 cm rule, else its sigmoid (`discount_soft`).
+    """
+    if approach == "down":
+        gamma = jnp.zeros(jnp.shape(y_m)[:-1], jnp.float32)
+        a_star, held = jnp.array([0.0, 0.0, -1.0]), jnp.array(False)
+    else:
+        gamma = goal_yaw(y_m, s_m, params.yaw_limit_rad)
+        a_star = approach_axis(gamma)
+        if a_prev is not None:
+            held = jnp.linalg.norm((s_m - y_m)[..., :2], axis=-1) < yaw_hold_m
+            a_star = jnp.where(held[..., None], a_prev, a_star)
+        else:
+            held = jnp.zeros(jnp.shape(gamma), bool)
+    aim = s_m - standoff_m * a_star
+    y_star = goal_position(y_m, aim, params.alpha, params.box_min_m, params.box_max_m, params.near_m, temperature_m)
+    return Goal(y_star, a_star, gamma, held)

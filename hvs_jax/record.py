@@ -29,11 +29,11 @@ one row per `sim.tick_s`, the scene at the tick's start). Entities (world frame,
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import sys
 from pathlib import Path
 
+import jax
 import mujoco
 import numpy as np
 import rerun as rr
@@ -44,6 +44,7 @@ from hvs_jax.experiments import servo
 from hvs_jax.experiments.servo import Experiment
 from hvs_jax.planner import trajectory
 from hvs_jax.sensing import master
+from hvs_jax.vec import quat_to_mat
 from hvs_jax.workcell import PARK_Z_M, TARGET_GEOM_GROUP, TOOL_GEOM_GROUP, Workcell
 
 APP_ID = "hvs_jax"
@@ -87,12 +88,6 @@ def planned_tip_path_m(wc: Workcell, segment: trajectory.Segment, samples: int =
         _set_scene(wc, d, qi)
         tips.append(d.site_xpos[wc.ids.tip_site].copy())
     return np.stack(tips)
-
-
-def _quat_to_mat(quat_wxyz) -> np.ndarray:
-    R = np.zeros(9)
-    mujoco.mju_quat2Mat(R, np.asarray(quat_wxyz, float))
-    return R.reshape(3, 3)
 
 
 def _geom_shape(m: mujoco.MjModel, g: int):
@@ -151,7 +146,7 @@ def log_workcell(rec: rr.RecordingStream, task: loop.Task, t_s, poses: dict) -> 
         for g in (g for g in geoms if m.geom_bodyid[g] == b):
             shape = _geom_shape(m, g)
             if shape is not None:
-                pose = rr.Transform3D(translation=m.geom_pos[g], mat3x3=_quat_to_mat(m.geom_quat[g]))
+                pose = rr.Transform3D(translation=m.geom_pos[g], mat3x3=quat_to_mat(m.geom_quat[g]))
                 rec.log(f"{parent}/{m.geom(g).name}", pose, shape, static=True)
 
 
@@ -177,44 +172,44 @@ def _log_points(rec: rr.RecordingStream, path: str, t_s, pos_m, ok, color) -> No
     rec.send_columns(path, indexes=[_times(t_s)], columns=cols.partition(ok.astype(np.int32)))
 
 
-def log_estimates(rec: rr.RecordingStream, task: loop.Task, t_s, tr: dict) -> None:
+def log_estimates(rec: rr.RecordingStream, task: loop.Task, t_s, tr: loop.Trace) -> None:
     """The true target, the tip, y*, and every estimate (per-Kinect, fused EtoH, EinH, s) per tick."""
     c = COLORS
-    _log_points(rec, "world/target", t_s, tr["target_m"], True, c["target"])
-    _log_points(rec, "world/tip", t_s, tr["tip_m"], True, c["tip"])
-    _log_points(rec, "world/goal", t_s, tr["y_goal_m"], True, c["goal"])
-    _log_points(rec, "world/estimate/fused", t_s, tr["s_m"], True, c["fused"])
-    _log_points(rec, "world/estimate/etoh", t_s, tr["etoh_m"], tr["etoh_ok"], c["etoh"])
-    _log_points(rec, "world/estimate/einh", t_s, tr["einh_m"], tr["einh_ok"], c["einh"])
-    sampled = np.arange(len(t_s)) % task.kinect_every == 0  # the Kinects' own rate
+    _log_points(rec, "world/target", t_s, tr.target_m, True, c["target"])
+    _log_points(rec, "world/tip", t_s, tr.tip_m, True, c["tip"])
+    _log_points(rec, "world/goal", t_s, tr.y_goal_m, True, c["goal"])
+    _log_points(rec, "world/estimate/fused", t_s, tr.s_m, True, c["fused"])
+    _log_points(rec, "world/estimate/etoh", t_s, tr.etoh_m, tr.etoh_ok, c["etoh"])
+    _log_points(rec, "world/estimate/einh", t_s, tr.einh_m, tr.einh_ok, c["einh"])
+    sampled = np.arange(len(t_s)) % task.schedule.kinect_every == 0  # the Kinects' own rate
     for k, cam in enumerate(task.sensing.kinect_cams):
-        _log_points(rec, f"world/estimate/{task.wc.mj_model.cam(cam).name}", t_s[sampled], tr["kinect_m"][sampled, k],
-                    tr["kinect_ok"][sampled, k], c["kinect"])
+        _log_points(rec, f"world/estimate/{task.wc.mj_model.cam(cam).name}", t_s[sampled], tr.kinect_m[sampled, k],
+                    tr.kinect_ok[sampled, k], c["kinect"])
 
 
-def _segment_at(tr: dict, i: int) -> trajectory.Segment:
-    """The segment running at tick i, from the trace's flat "segment.<field>" arrays."""
-    return trajectory.Segment(**{f.name: tr[f"segment.{f.name}"][i] for f in dataclasses.fields(trajectory.Segment)})
+def _segment_at(tr: loop.Trace, i: int) -> trajectory.Segment:
+    """The segment running at tick i."""
+    return jax.tree.map(lambda x: x[i], tr.segment)
 
 
-def log_loop(rec: rr.RecordingStream, wc: Workcell, t_s, tr: dict) -> None:
+def log_loop(rec: rr.RecordingStream, wc: Workcell, t_s, tr: loop.Trace) -> None:
     """Distance, mode and segment count as plots; switches and boundaries as text; the plan at each boundary."""
     times = [_times(t_s)]
-    segments = np.cumsum(tr["boundary"])
-    rec.send_columns("plots/distance_m", indexes=times, columns=rr.Scalars.columns(scalars=tr["distance_m"]))
-    rec.send_columns("plots/mode", indexes=times, columns=rr.Scalars.columns(scalars=tr["mode"]))
+    segments = np.cumsum(tr.boundary)
+    rec.send_columns("plots/distance_m", indexes=times, columns=rr.Scalars.columns(scalars=tr.distance_m))
+    rec.send_columns("plots/mode", indexes=times, columns=rr.Scalars.columns(scalars=tr.mode))
     rec.send_columns("plots/segments", indexes=times, columns=rr.Scalars.columns(scalars=segments))
     for i, t in enumerate(t_s):
-        switched = i > 0 and tr["mode"][i] != tr["mode"][i - 1]
-        if not (i == 0 or switched or tr["boundary"][i]):
+        switched = i > 0 and tr.mode[i] != tr.mode[i - 1]
+        if not (i == 0 or switched or tr.boundary[i]):
             continue
         rec.set_time(TIMELINE, duration=float(t))
         if i == 0 or switched:
-            rec.log("events", rr.TextLog(f"Master: {MODE_NAMES[int(tr['mode'][i])]}", level="INFO"))
-        if i == 0 or tr["boundary"][i]:
+            rec.log("events", rr.TextLog(f"Master: {MODE_NAMES[int(tr.mode[i])]}", level="INFO"))
+        if i == 0 or tr.boundary[i]:
             seg = _segment_at(tr, i)
-            if tr["boundary"][i]:
-                y = ", ".join(f"{v:.3f}" for v in tr["y_goal_m"][i])
+            if tr.boundary[i]:
+                y = ", ".join(f"{v:.3f}" for v in tr.y_goal_m[i])
                 rec.log("events", rr.TextLog(f"segment {segments[i]} starts: y* = ({y}) m, "
                                              f"{float(seg.duration_s):.2f} s", level="DEBUG"))
             rec.log("world/plan", rr.LineStrips3D([planned_tip_path_m(wc, seg)], colors=[COLORS["plan"]],
@@ -252,7 +247,7 @@ def record(exp: Experiment, index: int, mode: str, path: str | Path, *, seed: in
     p = params or loop.default_params(wc.config)
     metrics, tr = servo.trace_rollout(exp, index, mode, p)
     t_s = np.arange(exp.task.n_ticks) * wc.config.sim.tick_s
-    poses = scene_poses(wc, tr["qpos"], tr["mocap_pos_m"], tr["mocap_quat"])
+    poses = scene_poses(wc, tr.qpos, tr.mocap_pos_m, tr.mocap_quat)
 
     rec = rr.RecordingStream(APP_ID)
     if spawn:

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import itertools
 import json
 import time
 from pathlib import Path
@@ -22,14 +21,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from hvs_jax import config as config_lib
+from hvs_jax import spec as spec_lib
 from hvs_jax import loop
 from hvs_jax.config import ConfigError
-from hvs_jax.experiments import servo, table1
+from hvs_jax import stats
+from hvs_jax.experiments import servo
 
-# Keys that change the compiled task (shapes, schedules, the model): a new group each.
-STATIC_PREFIXES = ("workcell.", "sim.", "arm.kp", "arm.kv", "arm.joint_", "arm.home", "kinect.rate_hz",
-                   "kinect.latency_s", "stereo.rate_hz", "stereo.latency_s", "master.fusion", "planner.planning",
-                   "planner.execution", "experiment.")
 METRIC_OF = {"ball": "success_rate", "bullseye": "accuracy_mm", "straw": "success_rate", "hand": "success_rate",
              "free": "success_rate"}
 COLUMNS = ["chunk", "experiment", "setting", "mode", "seed", "case", "success", "failed", "time_to_goal_s",
@@ -47,59 +44,30 @@ class SweepSpec:
 
 
 def _is_static(key: str) -> bool:
-    return key.startswith(STATIC_PREFIXES)
+    """Keys that change the compiled task (shapes, schedules, the model): a group each (config roles)."""
+    return config_lib.role(key) == config_lib.STATIC
 
 
-def check_table(table, name: str, allowed=None) -> dict:
-    """A spec file's section `name` as a dict, its keys all in `allowed` (None: any); else ConfigError."""
-    if not isinstance(table, dict):
-        raise ConfigError(f"'{name}' must be a table ([{name}])")
-    for k in table:
-        if allowed is not None and k not in allowed:
-            raise ConfigError(f"unknown key '{name}.{k}' (known: {', '.join(sorted(allowed))})")
-    return table
-
-
-def grid_settings(grid: dict) -> list[dict]:
-    """Every combination of a [grid] section's values (dotted key -> list), in file order."""
-    keys = list(grid)
-    for k in keys:
-        if not isinstance(grid[k], list) or not grid[k]:
-            raise ConfigError(f"grid.{k} must be a non-empty list of values")
-    return [dict(zip(keys, vals)) for vals in itertools.product(*(grid[k] for k in keys))]
-
-
-def load_spec(path: str | Path) -> SweepSpec:
-    """Read and check a sweep file; ConfigError names what is wrong."""
+def load_spec(path: str | Path, sets=()) -> SweepSpec:
+    """Read and check a sweep file (`sets`: --set items on its base config); ConfigError names what is wrong."""
     path = Path(path)
-    t = config_lib.read_toml(path, "sweep")
-    known = {"sweep", "grid", "random"}
-    for k in t:
-        if k not in known:
-            raise ConfigError(f"unknown sweep section '{k}' (known: {', '.join(sorted(known))})")
-    s = check_table(t.get("sweep", {}), "sweep",
-                    {"experiments", "modes", "seeds", "chunk", "config", "samples", "sample_seed"})
-    experiments = tuple(s.get("experiments", ["ball"]))
-    for e in experiments:
-        if e not in servo.EXPERIMENTS:
-            raise ConfigError(f"sweep.experiments: unknown experiment {e!r} (known: {', '.join(servo.EXPERIMENTS)})")
-    modes = tuple(s.get("modes", ["hybrid"]))
-    for m in modes:
-        if m not in servo.MODES:
-            raise ConfigError(f"sweep.modes: unknown mode {m!r} (known: {', '.join(servo.MODES)})")
-    seeds = tuple(int(x) for x in s.get("seeds", [0]))
-    chunk = int(s.get("chunk", 256))
-    if chunk < 1:
-        raise ConfigError("sweep.chunk must be at least 1")
-    base = config_lib.load_named(s.get("config"), path)
-    grid, rnd = check_table(t.get("grid", {}), "grid"), check_table(t.get("random", {}), "random")
+    t = spec_lib.read(path, "sweep", {"sweep", "grid", "random"})
+    s = spec_lib.check_table(t.get("sweep", {}), "sweep",
+                             {"experiments", "modes", "seeds", "chunk", "config", "samples", "sample_seed"})
+    experiments = spec_lib.choices(s, "experiments", ["ball"], servo.EXPERIMENTS, "sweep", "experiment")
+    modes = spec_lib.choices(s, "modes", ["hybrid"], servo.MODES, "sweep", "mode")
+    seeds = spec_lib.integers(s, "seeds", [0], 0, spec_lib.SEED_MAX, "seeds", "sweep")
+    chunk = spec_lib.integer(s, "chunk", 256, 1, 1 << 20, "sweep")
+    base = spec_lib.base_config(s, path, sets)
+    grid = spec_lib.check_table(t.get("grid", {}), "grid")
+    rnd = spec_lib.check_table(t.get("random", {}), "random")
     if grid and rnd:
         raise ConfigError("a sweep has either [grid] or [random], not both")
     if grid:
-        settings = grid_settings(grid)
+        settings = spec_lib.grid_settings(grid)
     elif rnd:
-        n = int(s.get("samples", 16))
-        rng = np.random.default_rng(int(s.get("sample_seed", 0)))
+        n = spec_lib.integer(s, "samples", 16, 1, 1 << 20, "sweep")
+        rng = np.random.default_rng(spec_lib.integer(s, "sample_seed", 0, 0, spec_lib.SEED_MAX - 1, "sweep"))
         for k, v in rnd.items():
             if not (isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) for x in v) and v[0] <= v[1]):
                 raise ConfigError(f"random.{k} must be [low, high]")
@@ -159,7 +127,7 @@ def run(spec: SweepSpec, out: Path, progress=None, max_chunks: int | None = None
         ps, scs = [], []
         for si, mode, seed, c in rows:
             cfg = config_lib.replace(cfg_static, spec.settings[si])
-            ps.append(loop.default_params(cfg).replace(kinect_only=jnp.asarray(mode == "kinect_only")))
+            ps.append(loop.with_mode(loop.default_params(cfg), mode))
             scs.append(jax.tree.map(lambda x: x[c], builds[seed].scenarios))
         n = len(rows)
         stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)
@@ -203,15 +171,14 @@ def summarise(spec: SweepSpec, results: Path) -> dict:
             ok = np.array([int(r["success"]) and not int(r["failed"]) for r in sel], bool)
             if metric == "success_rate":
                 val = float(ok.mean())
-                lo, hi = table1.wilson(int(ok.sum()), len(ok))
+                lo, hi = stats.wilson(int(ok.sum()), len(ok))
             else:  # accuracy: median over successes, bootstrap 95% interval
                 acc = np.array([float(r["accuracy_mm"]) for r, o in zip(sel, ok) if o])
                 if acc.size == 0:
                     val, lo, hi = None, None, None
                 else:
                     val = float(np.median(acc))
-                    b = np.random.default_rng(0).choice(acc, (1000, acc.size)).astype(float)
-                    lo, hi = (float(x) for x in np.percentile(np.median(b, axis=1), [2.5, 97.5]))
+                    lo, hi = stats.bootstrap_median(acc)
             per.append({"setting": si, "params": st, metric: val, "ci95": [lo, hi], "rollouts": len(sel)})
         valid = [p for p in per if p[metric] is not None]
         best = None

@@ -28,7 +28,6 @@ import csv
 import dataclasses
 import json
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import jax
@@ -37,37 +36,22 @@ import numpy as np
 import optax
 
 from hvs_jax import config as config_lib
-from hvs_jax import loop, parallel, sweep
+from hvs_jax import loop, parallel
+from hvs_jax import spec as spec_lib
 from hvs_jax.config import ConfigError
-from hvs_jax.experiments import servo, table1
+from hvs_jax import stats
+from hvs_jax.experiments import servo
 
 
-def _set_goal(field):
-    return lambda p, v: p.replace(goal=p.goal.replace(**{field: v}))
-
-
-def _set_weight(field, n):
-    # The config gives a scale; the loop's weight is its inverse square (ik.default_weights).
-    return lambda p, v: p.replace(weights=p.weights.replace(**{field: jnp.broadcast_to(1.0 / v**2, (n,))}))
-
-
-# Dotted config key -> how its (traced) value enters LoopParams; the same as
-# loop.default_params(config_lib.replace(cfg, {key: value})) (tests/test_tune.py).
-TUNABLE: dict[str, Callable[[loop.LoopParams, jax.Array], loop.LoopParams]] = {
-    "goal.alpha": _set_goal("alpha"),
-    "goal.near_m": _set_goal("near_m"),
-    "goal.yaw_hold_m": lambda p, v: p.replace(yaw_hold_m=v),
-    "master.hysteresis_m": lambda p, v: p.replace(hysteresis_m=v),
-    "planner.w1_m": _set_weight("w1", 3),
-    "planner.w2_rad": _set_weight("w2", 3),
-    "planner.c_rad": _set_weight("c", 6),
-}
+# The keys config.py declares TUNABLE: traced, with a derivation that takes a traced value
+# (loop.default_params(cfg, overrides)).
+TUNABLE = config_lib.tunable_keys()
 # Experiments whose surrogate matches the hard criterion: touching, success iff the distance to
-# the ball's surface comes within the tolerance (loop._criterion). The others' criteria (aim,
+# the ball's surface comes within the tolerance (metrics.criterion). The others' criteria (aim,
 # mouth, deliver) are not a distance against a tolerance.
 SUCCESS_EXPERIMENTS = ("ball", "free")
 LOG_SCALE_DECADES = 2.0  # a range wider than this (hi / lo > 100) is optimised in log(theta)
-SEED_MAX = 2**32  # seeds are numpy / jax PRNG seeds: 0 <= seed < 2^32
+SEED_MAX = spec_lib.SEED_MAX
 GRAD_CHECK_RTOL = 0.1  # |autodiff - central FD| / max(|FD|, |autodiff|, floor), per parameter (gradient_check)
 GRAD_CHECK_FLOOR = 1e-3  # dJ/du below this (J over a parameter's whole range) counts as zero
 FD_STEP = 3e-5  # central-difference step in units of the range: most rollouts keep their discrete path
@@ -101,46 +85,11 @@ def bounds(key: str) -> tuple[float, float]:
     return float(meta["lo"]), float(meta["hi"])
 
 
-def _float(table, key, default, lo=None, hi=None, section="tune"):
-    v = table.get(key, default)
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise ConfigError(f"{section}.{key} must be a number")
-    v = float(v)
-    if (lo is not None and v < lo) or (hi is not None and v > hi) or not np.isfinite(v):
-        raise ConfigError(f"{section}.{key} = {v} is out of range [{lo}, {hi}]")
-    return v
-
-
-def _flag(table, key, section="tune") -> bool:
-    v = table[key]
-    if not isinstance(v, bool):
-        raise ConfigError(f"{section}.{key} must be true or false")
-    return v
-
-
-def _ints(table, key, default, lo: int, hi: int, what: str) -> tuple:
-    v = table.get(key, default)
-    if (not isinstance(v, list) or not v
-            or not all(isinstance(x, int) and not isinstance(x, bool) and lo <= x < hi for x in v)):
-        raise ConfigError(f"tune.{key} must be a non-empty list of {what} in [{lo}, {hi})")
-    return tuple(v)
-
-
-def _int(table, key, default, lo: int, hi: int) -> int:
-    v = table.get(key, default)
-    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
-        raise ConfigError(f"tune.{key} must be an integer in [{lo}, {hi}]")
-    return v
-
-
-def load_spec(path: str | Path) -> TuneSpec:
-    """Read and check a tune file; ConfigError names what is wrong."""
+def load_spec(path: str | Path, sets=()) -> TuneSpec:
+    """Read and check a tune file (`sets`: --set items on its base config); ConfigError names what is wrong."""
     path = Path(path)
-    t = config_lib.read_toml(path, "tune")
-    for k in t:
-        if k not in ("tune", "relax", "grid"):
-            raise ConfigError(f"unknown tune section '{k}' (known: grid, relax, tune)")
-    s = sweep.check_table(t.get("tune", {}), "tune", {
+    t = spec_lib.read(path, "tune", {"tune", "relax", "grid"})
+    s = spec_lib.check_table(t.get("tune", {}), "tune", {
         "experiment", "mode", "params", "train_seeds", "heldout_seeds", "cases", "steps", "learning_rate",
         "horizon_s", "time_weight", "fd_step", "config"})
     exp = s.get("experiment", "ball")
@@ -157,25 +106,25 @@ def load_spec(path: str | Path) -> TuneSpec:
             raise ConfigError(f"tune.params: {k!r} cannot be tuned (tunable: {', '.join(TUNABLE)})")
     if len(set(params)) != len(params):
         raise ConfigError("tune.params names a key twice")
-    train = _ints(s, "train_seeds", [0], 0, SEED_MAX, "seeds")
-    held = _ints(s, "heldout_seeds", [1, 2, 3], 0, SEED_MAX, "seeds")
+    train = spec_lib.integers(s, "train_seeds", [0], 0, SEED_MAX, "seeds")
+    held = spec_lib.integers(s, "heldout_seeds", [1, 2, 3], 0, SEED_MAX, "seeds")
     if set(train) & set(held):
         raise ConfigError("tune.train_seeds and tune.heldout_seeds must not overlap")
-    cases = None if s.get("cases") is None else _ints(s, "cases", None, 0, 10_000, "rollout indices")
+    cases = None if s.get("cases") is None else spec_lib.integers(s, "cases", None, 0, 10_000, "rollout indices")
     horizon = s.get("horizon_s")
-    horizon = None if horizon is None else _float(s, "horizon_s", None, 0.5, 600.0)
-    r = sweep.check_table(t.get("relax", {}), "relax", {f.name for f in dataclasses.fields(loop.Relaxation)})
-    relax = loop.Relaxation(**{k: _flag(r, k, "relax") if isinstance(getattr(loop.Relaxation, k), bool)
-                               else _float(r, k, None, 1e-5, 1.0, "relax") for k in r})
-    base = config_lib.load_named(s.get("config"), path)
-    grid = sweep.check_table(t.get("grid", {}), "grid", params)
-    for setting in sweep.grid_settings(grid):
+    horizon = None if horizon is None else spec_lib.number(s, "horizon_s", None, 0.5, 600.0)
+    r = spec_lib.check_table(t.get("relax", {}), "relax", {f.name for f in dataclasses.fields(loop.Relaxation)})
+    relax = loop.Relaxation(**{k: spec_lib.flag(r, k, "relax") if isinstance(getattr(loop.Relaxation, k), bool)
+                               else spec_lib.number(r, k, None, 1e-5, 1.0, "relax") for k in r})
+    base = spec_lib.base_config(s, path, sets)
+    grid = spec_lib.check_table(t.get("grid", {}), "grid", params)
+    for setting in spec_lib.grid_settings(grid):
         config_lib.replace(base, setting)  # checks type and range
     spec = TuneSpec(
         experiment=exp, mode=mode, params=tuple(params), train_seeds=train, heldout_seeds=held,
-        cases=cases, steps=_int(s, "steps", 30, 0, 10_000),
-        learning_rate=_float(s, "learning_rate", 0.05, 1e-6, 1.0), horizon_s=horizon,
-        time_weight=_float(s, "time_weight", 0.5, 0.0, 100.0), fd_step=_float(s, "fd_step", FD_STEP, 1e-6, 0.5),
+        cases=cases, steps=spec_lib.integer(s, "steps", 30, 0, 10_000),
+        learning_rate=spec_lib.number(s, "learning_rate", 0.05, 1e-6, 1.0), horizon_s=horizon,
+        time_weight=spec_lib.number(s, "time_weight", 0.5, 0.0, 100.0), fd_step=spec_lib.number(s, "fd_step", FD_STEP, 1e-6, 0.5),
         relax=relax, grid=dict(grid), base=base,
     )
     n = len(servo.build(exp, base, seed=train[0], horizon_s=horizon).labels)
@@ -208,11 +157,10 @@ def _scenarios(spec: TuneSpec, seeds, relaxed: bool):
     return exps[0].task, jax.tree.map(lambda *x: jnp.concatenate(x), *(e.scenarios for e in exps))
 
 
-def with_values(p: loop.LoopParams, keys, values) -> loop.LoopParams:
-    """LoopParams with each dotted key set to its (traced) value, as the config would set it."""
-    for k, v in zip(keys, values):
-        p = TUNABLE[k](p, jnp.asarray(v, jnp.float32))
-    return p
+def with_values(cfg: config_lib.Config, mode: str, keys, values) -> loop.LoopParams:
+    """LoopParams of `cfg` in `mode` with each tunable dotted key set to its (traced) value."""
+    overrides = {k: jnp.asarray(v, jnp.float32) for k, v in zip(keys, values)}
+    return loop.with_mode(loop.default_params(cfg, overrides), mode)
 
 
 def surrogate(metrics: loop.Metrics, horizon_s: float, time_weight: float) -> jax.Array:
@@ -268,14 +216,13 @@ class Objective:
         self.spec, self.scale = spec, Scale.of(spec.params)
         n = jax.tree.leaves(sc)[0].shape[0]
         size = parallel.padded_size(n)
-        base = loop.default_params(spec.base).replace(kinect_only=jnp.asarray(spec.mode == "kinect_only"))
         weight = jnp.arange(size) < n  # padding rollouts (repeats of the last) do not count
         self._args = parallel.shard_batch(parallel.pad_batch((sc, weight.astype(jnp.float32)), size))
         horizon_s = task.n_ticks * spec.base.sim.tick_s
 
         def j(u, sc, w):
             """The weighted mean of the rollouts' terms; aux: each term and its discrete-path checksum."""
-            p = with_values(base, spec.params, self.scale.traced_values(u))
+            p = with_values(spec.base, spec.mode, spec.params, self.scale.traced_values(u))
             metrics = jax.vmap(lambda s: loop.rollout(task, p, s))(sc)
             terms = surrogate(metrics, horizon_s, spec.time_weight)
             return jnp.sum(terms * w) / jnp.sum(w), (terms, metrics.events)
@@ -378,13 +325,12 @@ def hard_success(spec: TuneSpec, task: loop.Task, scenarios: loop.Scenario, sett
     """The hard success rate (the paper's rules, the configured execution) of each setting (dotted
     key -> value) on `scenarios`, as one batch through `task`'s one compiled function."""
     n = jax.tree.leaves(scenarios)[0].shape[0]
-    ps = [loop.default_params(config_lib.replace(spec.base, st)).replace(
-        kinect_only=jnp.asarray(spec.mode == "kinect_only")) for st in settings]
+    ps = [loop.with_mode(loop.default_params(config_lib.replace(spec.base, st)), spec.mode) for st in settings]
     m = loop.run_batch(task, *loop.cross(ps, scenarios))
     ok = (m["success"] & ~m["failed"]).reshape(len(settings), n)
     out = []
     for st, o in zip(settings, ok):
-        lo, hi = table1.wilson(int(o.sum()), o.size)
+        lo, hi = stats.wilson(int(o.sum()), o.size)
         out.append({"params": st, "success_rate": float(o.mean()), "ci95_lo": lo, "ci95_hi": hi,
                     "rollouts": int(o.size)})
     return out
@@ -418,7 +364,7 @@ def run(spec: TuneSpec, out: Path, progress=None) -> dict:
 
     hard_task, train_sc = _scenarios(spec, spec.train_seeds, relaxed=False)
     grid_best = None
-    grid = sweep.grid_settings(spec.grid) if spec.grid else []
+    grid = spec_lib.grid_settings(spec.grid) if spec.grid else []
     if grid:
         say(f"grid: {len(grid)} settings, hard metric on training seeds {list(spec.train_seeds)}")
         scored = hard_success(spec, hard_task, train_sc, [{**defaults, **g} for g in grid])

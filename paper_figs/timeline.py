@@ -45,7 +45,7 @@ def simulate(waypoint: int, mode: str, seed: int, horizon_s: float | None) -> di
         raise SystemExit(f"--waypoint must be in [0, {len(exp.labels)}), got {waypoint}")
     print(f"simulating ball {exp.labels[waypoint]}, {mode}, {exp.task.n_ticks} ticks", file=sys.stderr, flush=True)
     metrics, tr = servo.trace_rollout(exp, waypoint, mode)
-    out = {k: tr[k] for k in TRACE_KEYS}
+    out = {k: getattr(tr, k) for k in TRACE_KEYS}
     out.update(
         tick_s=cfg.sim.tick_s, alpha=cfg.goal.alpha, near_m=cfg.goal.near_m, planning=exp.task.planning,
         goal_tick=int(exp.scenarios.goal_tick[waypoint]), success=bool(metrics["success"]),

@@ -8,6 +8,7 @@ import pytest
 
 from hvs_jax import cli
 from hvs_jax import config as C
+from hvs_jax import stats
 from hvs_jax.experiments import servo, table1
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -43,9 +44,9 @@ def test_every_experiment_config_builds(name):
 
 
 def test_wilson_interval():
-    lo, hi = table1.wilson(19, 20)
+    lo, hi = stats.wilson(19, 20)
     assert lo < 0.95 < hi and 0.7 < lo < 0.8
-    assert table1.wilson(0, 10)[0] == 0.0 and table1.wilson(10, 10)[1] == 1.0
+    assert stats.wilson(0, 10)[0] == 0.0 and stats.wilson(10, 10)[1] == 1.0
 
 
 def test_rows_put_the_paper_beside_ours():

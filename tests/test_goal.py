@@ -34,7 +34,7 @@ def test_from_config_is_the_paper():
 def test_discount_hard_rule():
     # "less than 2 cm": exactly 2 cm still uses alpha.
     d = jnp.array([0.0, 0.0199, 0.02, 0.021, 1.0])
-    np.testing.assert_array_equal(G.discount(d, 0.8), np.float32([1.0, 1.0, 0.8, 0.8, 0.8]))
+    np.testing.assert_array_equal(G.discount(d, 0.8, 0.02), np.float32([1.0, 1.0, 0.8, 0.8, 0.8]))
 
 
 def _run_static_target(y0, s, params, steps):
@@ -118,7 +118,7 @@ def test_box_clipping():
 def test_yaw_values_and_clip(dxy, gamma):
     y = jnp.array([0.2, -0.1, 0.6])
     s = y + jnp.array([dxy[0], dxy[1], 0.3])
-    _, a_star, g = G.goal(y, s, PARAMS)
+    _, a_star, g, _ = G.goal(y, s, PARAMS)
     np.testing.assert_allclose(g, gamma, atol=1e-6)
     np.testing.assert_allclose(a_star, [math.sin(gamma), math.cos(gamma), 0.0], atol=1e-6)
 
@@ -128,7 +128,7 @@ def test_yaw_values_and_clip(dxy, gamma):
 def test_approach_axis_unit_and_towards_target(dx, dy, dz):
     y = jnp.array([0.0, 0.0, 0.7])
     s = y + jnp.array([dx, dy, dz], jnp.float32)
-    _, a_star, g = G.goal(y, s, PARAMS)
+    _, a_star, g, _ = G.goal(y, s, PARAMS)
     assert abs(float(g)) <= math.pi / 4 + 1e-6
     np.testing.assert_allclose(np.linalg.norm(a_star), 1.0, atol=1e-6)
     assert a_star[2] == 0.0
@@ -139,7 +139,7 @@ def test_approach_axis_unit_and_towards_target(dx, dy, dz):
 
 def _scalar_goal(y, s, alpha, temperature_m=None):
     params = PARAMS.replace(alpha=alpha)
-    y_star, a_star, g = G.goal(y, s, params, temperature_m)
+    y_star, a_star, g, _ = G.goal(y, s, params, temperature_m)
     return jnp.sum(y_star) + jnp.sum(a_star) + g
 
 
@@ -175,7 +175,7 @@ def test_batch_shapes(batch):
     rng = np.random.default_rng(0)
     y = jnp.asarray(rng.uniform(-0.5, 0.5, batch + (3,)) + [0, 0, 0.7], jnp.float32)
     s = jnp.asarray(rng.uniform(-0.5, 0.5, batch + (3,)) + [0, 0, 0.7], jnp.float32)
-    y_star, a_star, g = goal_jit(y, s, PARAMS)
+    y_star, a_star, g, _ = goal_jit(y, s, PARAMS)
     assert y_star.shape == batch + (3,) and a_star.shape == batch + (3,) and g.shape == batch
     # Batched against elementwise.
     flat = [G.goal(yi, si, PARAMS) for yi, si in zip(y.reshape(-1, 3), s.reshape(-1, 3))]
@@ -183,10 +183,10 @@ def test_batch_shapes(batch):
     np.testing.assert_allclose(g.reshape(-1), np.stack([f[2] for f in flat]), atol=1e-6)
     # Per-element parameters broadcast as well.
     params = PARAMS.replace(alpha=jnp.full(batch, 0.5), yaw_limit_rad=jnp.full(batch, 0.1))
-    y_star, _, g = G.goal(y, s, params)
+    y_star, _, g, _ = G.goal(y, s, params)
     assert y_star.shape == batch + (3,) and g.shape == batch
     assert bool(jnp.all(jnp.abs(g) <= 0.1 + 1e-7))
-    assert G.discount(jnp.zeros(batch), 0.8).shape == batch
+    assert G.discount(jnp.zeros(batch), 0.8, 0.02).shape == batch
 
 
 def test_vmap_over_params_no_recompile():
@@ -203,7 +203,7 @@ def test_vmap_over_params_no_recompile():
 
 def test_discount_soft_tends_to_hard():
     d = jnp.concatenate([jnp.linspace(0.0, 0.019, 20), jnp.linspace(0.021, 0.5, 20)])
-    hard = G.discount(d, 0.8)
+    hard = G.discount(d, 0.8, 0.02)
     errors = [float(jnp.max(jnp.abs(G.discount_soft(d, 0.8, 0.02, t) - hard))) for t in (1e-2, 1e-3, 1e-4, 1e-6)]
     assert all(a > b for a, b in zip(errors, errors[1:]))
     assert errors[-1] < 1e-6

@@ -40,7 +40,7 @@ def perfect_params(p: loop.LoopParams) -> loop.LoopParams:
                               depth_noise_mm=jnp.zeros(3, jnp.float32), edge_smear_m=_f32(0.0))
     st = dataclasses.replace(p.stereo, hand_eye_trans_m=_f32(0.0), hand_eye_rot_rad=_f32(0.0),
                              point_noise_m=_f32(0.0), glossy_probability=_f32(0.0))
-    return p.replace(kinect=kin, stereo=st, kinect_only=jnp.asarray(True))
+    return loop.with_mode(p.replace(kinect=kin, stereo=st), "kinect_only")
 
 
 def with_alpha(p: loop.LoopParams, alpha: float) -> loop.LoopParams:
@@ -108,9 +108,9 @@ def law_checks(tr, i, home_tip):
     that tick: the law then holds to float precision, and no tolerance for the ~1-2 mm
     tick-to-tick jitter of s (ToF noise floor, rotating ray pattern) is needed.
     """
-    b = np.flatnonzero(tr["boundary"][i])
-    y, s = tr["y_goal_m"][i], tr["s_m"][i]
-    ok = np.flatnonzero(tr["etoh_ok"][i])
+    b = np.flatnonzero(tr.boundary[i])
+    y, s = tr.y_goal_m[i], tr.s_m[i]
+    ok = np.flatnonzero(tr.etoh_ok[i])
     rows = []
     for k, bk in enumerate(b):
         y_prev, t_plan = (home_tip, ok[0]) if k == 0 else (y[b[k - 1]], b[k - 1] + 1)
@@ -147,10 +147,10 @@ def test_the_tip_reaches_its_goals(kin, setup):
     m = to_np(kin["metrics"])
     for i in (PERFECT_08, PERFECT_05):
         assert m.ik_failures[i] == 0
-        b = np.flatnonzero(tr["boundary"][i])
+        b = np.flatnonzero(tr.boundary[i])
         for bk, nxt in zip(b[:-1], b[1:]):
             # tip_m is read at a tick's start, so at the next boundary the segment has ended.
-            assert np.linalg.norm(tr["tip_m"][i, nxt] - tr["y_goal_m"][i, bk]) < 1e-3
+            assert np.linalg.norm(tr.tip_m[i, nxt] - tr.y_goal_m[i, bk]) < 1e-3
         assert m.success[i]
 
 
@@ -169,8 +169,8 @@ def test_same_seed_same_numbers(wc, kin, setup):
     # ... and another seed other numbers (the noisy rollout), so the check above has teeth.
     reseeded = dataclasses.replace(rebuilt, key=rebuilt.key.at[NOISY_BALL].set(jax.random.PRNGKey(7)))
     _, tr = to_np(f(setup["params"], reseeded))
-    assert not np.array_equal(tr["s_m"][NOISY_BALL], first[1]["s_m"][NOISY_BALL])
-    np.testing.assert_array_equal(tr["s_m"][PERFECT_08], first[1]["s_m"][PERFECT_08])
+    assert not np.array_equal(tr.s_m[NOISY_BALL], first[1].s_m[NOISY_BALL])
+    np.testing.assert_array_equal(tr.s_m[PERFECT_08], first[1].s_m[PERFECT_08])
 
 
 # --- 3. parameter values are traced: no recompile ------------------------------------------
@@ -179,8 +179,9 @@ def test_same_seed_same_numbers(wc, kin, setup):
 def test_new_parameter_values_do_not_recompile(kin, setup):
     f = kin["f"]
     base, perfect = setup["base"], setup["perfect"]
-    variant = lambda p, a: with_alpha(p, a).replace(  # noqa: E731
-        hysteresis_m=_f32(0.03), pause_s=_f32(0.4), yaw_hold_m=_f32(0.02), kinect_only=~p.kinect_only)
+    variant = lambda p, a: loop.replace_values(with_alpha(p, a), {  # noqa: E731
+        "master.hysteresis_m": 0.03, "planner.stop_and_go_pause_s": 0.4, "goal.yaw_hold_m": 0.02,
+        "master.mode": "hybrid" if bool(p.kinect_only) else "kinect_only"})
     params = _stack(variant(perfect, 0.7), variant(perfect, ALPHA_SLOW), variant(base, 0.9), variant(base, 0.8))
     params = params.replace(kinect=dataclasses.replace(params.kinect, edge_smear_m=params.kinect.edge_smear_m * 2))
     scs = dataclasses.replace(setup["scs"], key=jax.random.split(jax.random.PRNGKey(11), 4))
@@ -223,8 +224,8 @@ PHYS_END_DEV_M = 0.004
 def test_physics_tracks_kinematic(wc, setup, kin, single_inputs):
     _, f = compiled(wc, setup["sensing"], "physics", "parallel")
     m, tr = to_np(f(*single_inputs))
-    tip_p = tr["tip_m"][0]
-    tip_k = np.asarray(kin["trace"]["tip_m"])[PERFECT_08]
+    tip_p = tr.tip_m[0]
+    tip_k = np.asarray(kin["trace"].tip_m)[PERFECT_08]
     dev = np.linalg.norm(tip_p - tip_k, axis=1)
     print(f"physics - kinematic tip: max {dev.max() * 1e3:.2f} mm, last 2 s {dev[-20:].max() * 1e3:.2f} mm")
     assert np.all(np.isfinite(tip_p))
@@ -244,20 +245,20 @@ def test_parked_target_gives_finite_metrics_and_no_motion(kin, setup, wc):
     i = NOISY_PARKED
     for name, v in dataclasses.asdict(m).items():
         assert np.all(np.isfinite(v[i])), name
-    for name, v in tr.items():
-        assert np.all(np.isfinite(v[i])), name
+    for path, v in jax.tree_util.tree_flatten_with_path(tr)[0]:
+        assert np.all(np.isfinite(v[i])), jax.tree_util.keystr(path)
     assert not m.success[i] and not m.failed[i]
     # No tick ever had an estimate: every tick is lost, nothing was planned.
     assert m.lost_ticks[i] == N_TICKS
-    assert not tr["etoh_ok"][i].any() and not tr["einh_ok"][i].any()
-    assert not tr["boundary"][i].any()
+    assert not tr.etoh_ok[i].any() and not tr.einh_ok[i].any()
+    assert not tr.boundary[i].any()
     assert m.iterations[i] == 0 and m.ik_failures[i] == 0 and m.einh_ticks[i] == 0
     assert m.time_to_goal_s[i] == pytest.approx(N_TICKS * wc.config.sim.tick_s)
     # The arm holds q0 exactly (kinematic execution) and the goal stays the start tip.
-    np.testing.assert_array_equal(tr["qpos"][i], np.broadcast_to(wc.home_q, (N_TICKS, 6)))
-    np.testing.assert_allclose(tr["y_goal_m"][i], np.broadcast_to(setup["home_tip"], (N_TICKS, 3)), atol=1e-6)
+    np.testing.assert_array_equal(tr.qpos[i], np.broadcast_to(wc.home_q, (N_TICKS, 6)))
+    np.testing.assert_allclose(tr.y_goal_m[i], np.broadcast_to(setup["home_tip"], (N_TICKS, 3)), atol=1e-6)
     # The visible noisy ball of the same batch, by contrast, is found on the first Kinect frame.
-    assert m.lost_ticks[NOISY_BALL] <= 1 + kin["task"].kinect_delay
+    assert m.lost_ticks[NOISY_BALL] <= 1 + kin["task"].schedule.kinect_delay
 
 
 # --- 6. stop-and-go ------------------------------------------------------------------------
@@ -267,9 +268,9 @@ def test_stop_and_go_pauses_between_segments(wc, setup, kin, single_inputs):
     _, f = compiled(wc, setup["sensing"], "kinematic", "stop_and_go")
     m, tr = to_np(f(*single_inputs))
     tick_s = wc.config.sim.tick_s
-    pause_ticks = float(setup["perfect"].pause_s) / tick_s
-    b_sg = np.flatnonzero(tr["boundary"][0])
-    b_par = np.flatnonzero(np.asarray(kin["trace"]["boundary"])[PERFECT_08])
+    pause_ticks = float(setup["perfect"].values.planner.stop_and_go_pause_s) / tick_s
+    b_sg = np.flatnonzero(tr.boundary[0])
+    b_par = np.flatnonzero(np.asarray(kin["trace"].boundary)[PERFECT_08])
     assert len(b_sg) >= 3
     assert len(b_sg) < len(b_par)
     gaps = np.diff(b_sg)
@@ -279,14 +280,14 @@ def test_stop_and_go_pauses_between_segments(wc, setup, kin, single_inputs):
     # tick starts and the arm arrives inside a tick, so n still intervals between samples
     # mean a rest in [n, n + 1) ticks. The loop tests the pause left before decrementing it,
     # so the arm rests at least pause_s: n >= pause_ticks still intervals.
-    tip = tr["tip_m"][0]
+    tip = tr.tip_m[0]
     n = int(round(pause_ticks))
     for bk in b_sg[1:]:
         still = tip[bk - n: bk + 1]
         assert np.abs(still - still[0]).max() < 1e-6, bk
         assert np.abs(tip[bk - n - 2] - still[0]).max() > 1e-6, bk  # ... and not longer than pause_s + 1 tick
     # Eq. 1 holds in stop-and-go too: there the plan is made on the boundary tick itself.
-    y, s = tr["y_goal_m"][0], tr["s_m"][0]
+    y, s = tr.y_goal_m[0], tr.s_m[0]
     for bk, prev in zip(b_sg[1:], b_sg[:-1]):
         d_prev = np.linalg.norm(s[bk] - y[prev])
         a = 1.0 if d_prev < NEAR_M else ALPHA_FAST

@@ -7,7 +7,7 @@ import jax
 import numpy as np
 import pytest
 
-from hvs_jax import config, loop
+from hvs_jax import config, loop, metrics
 from hvs_jax.experiments import servo
 
 TOL_M = loop.SUCCESS_TOL_M
@@ -16,7 +16,7 @@ TINY_M = 1e-6  # a temperature at which every sigmoid of a metre-scale margin is
 
 
 def _run_soft(distances_m, counts, relax):
-    m, t = np.float32(loop.NO_DISTANCE_M), np.float32(0.0)
+    m, t = np.float32(metrics.NO_DISTANCE_M), np.float32(0.0)
     oks = []
     for d, c in zip(distances_m, counts):
         m, ok, t = loop.soft_progress(m, t, np.float32(d), c, TOL_M, TICK_S, relax)
@@ -47,8 +47,8 @@ def test_hovering_outside_the_tolerance_is_not_a_success():
 
 
 def test_event_code_sets_one_bit_per_flag():
-    assert int(loop._event_code(True, False, True)) == 0b101
-    assert int(loop._event_code(False, False, False, True)) == 0b1000
+    assert int(metrics.event_code(True, False, True)) == 0b101
+    assert int(metrics.event_code(False, False, False, True)) == 0b1000
 
 
 def test_relaxed_at_vanishing_temperatures_is_the_hard_loop():
@@ -68,5 +68,5 @@ def test_relaxed_at_vanishing_temperatures_is_the_hard_loop():
         if f.name in ("events", "soft_min_distance_m", "soft_success", "soft_time_s"):
             continue  # the soft metrics' temperatures differ by design
         np.testing.assert_array_equal(getattr(m_hard, f.name), getattr(m_soft, f.name), err_msg=f.name)
-    np.testing.assert_allclose(tr_hard["s_m"], tr_soft["s_m"], atol=1e-6)
-    np.testing.assert_array_equal(tr_hard["mode"], tr_soft["mode"])
+    np.testing.assert_allclose(tr_hard.s_m, tr_soft.s_m, atol=1e-6)
+    np.testing.assert_array_equal(tr_hard.mode, tr_soft.mode)

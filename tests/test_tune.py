@@ -25,10 +25,10 @@ def test_every_tunable_key_is_covered_here():
 
 @pytest.mark.parametrize("key", sorted(TUNED_VALUES))
 def test_traced_mapping_matches_the_config(key):
-    """with_values(default_params(cfg), key=v) == default_params(cfg with key = v), leaf by leaf."""
+    """with_values(cfg, key=v), traced, == default_params(cfg with key = v), leaf by leaf."""
     cfg = config_lib.Config()
     v = TUNED_VALUES[key]
-    got = tune.with_values(loop.default_params(cfg), [key], [jnp.float32(v)])
+    got = jax.jit(lambda x: tune.with_values(cfg, "hybrid", [key], [x]))(jnp.float32(v))
     want = loop.default_params(config_lib.replace(cfg, {key: v}))
     assert jax.tree.structure(got) == jax.tree.structure(want)
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):

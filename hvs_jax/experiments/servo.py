@@ -235,11 +235,17 @@ def build(name: str, cfg: config_lib.Config | None = None, repeats: int = 1, see
     return Experiment(name=name, task=task, scenarios=sc, labels=labels)
 
 
+def from_config(cfg: config_lib.Config, seed: int = 0) -> Experiment:
+    """The experiment a config's [experiment] section names (name, repeats, horizon_s), built for `seed`."""
+    e = cfg.experiment
+    return build(e.name, cfg, repeats=e.repeats, seed=seed)
+
+
 def run(exp: Experiment, params: loop.LoopParams | None = None, modes=MODES) -> dict:
     """Run every scenario in every mode in one jitted call; metrics as numpy, (mode, rollout)."""
     base = params or loop.default_params(exp.task.wc.config)
     n = len(exp.labels)
-    ps = [base.replace(kinect_only=jnp.asarray(m == "kinect_only")) for m in modes]
+    ps = [loop.with_mode(base, m) for m in modes]
     metrics = loop.run_batch(exp.task, *loop.cross(ps, exp.scenarios))
     return {k: v.reshape(len(modes), n) for k, v in metrics.items()}
 
@@ -258,7 +264,7 @@ def trace_rollout(exp: Experiment, index: int, mode: str, params: loop.LoopParam
     if mode not in MODES:
         raise ValueError(f"mode {mode!r} is not one of {', '.join(MODES)}")
     base = params or loop.default_params(exp.task.wc.config)
-    p = base.replace(kinect_only=jnp.asarray(mode == "kinect_only"))
+    p = loop.with_mode(base, mode)
     sc = jax.tree.map(lambda x: x[index], exp.scenarios)
     metrics, tr = _traced_rollout(exp.task)(p, sc)
     return {k: np.asarray(v) for k, v in dataclasses.asdict(metrics).items()}, jax.tree.map(np.asarray, tr)

@@ -7,12 +7,12 @@ paper reports medians (Sec. 3.2); success rates with Wilson 95% intervals.
 from __future__ import annotations
 
 import csv
-import math
 from pathlib import Path
 
 import numpy as np
 
 from hvs_jax import config as config_lib
+from hvs_jax import stats
 from hvs_jax.experiments import servo
 
 # Rollouts per protocol case by default: bulls-eye "repeated twice" (Sec. 3.3); the hand
@@ -21,17 +21,6 @@ DEFAULT_REPEATS = {"ball": 1, "bullseye": 2, "straw": 1, "hand": 2, "free": 1}
 METRICS = ("success_rate", "time_to_goal_s", "iterations", "accuracy_mm")
 FIELDS = ["scenario", "mode", "rollouts", "success_rate", "success_ci95_lo", "success_ci95_hi", "time_to_goal_s",
           "iterations", "accuracy_mm"] + [f"paper_{m}" for m in METRICS] + [f"diff_{m}" for m in METRICS]
-
-
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """Wilson score interval of a success rate k/n."""
-    if n == 0:
-        return 0.0, 1.0
-    p = k / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def _median(x) -> float | None:
@@ -45,7 +34,7 @@ def rows_for(name: str, metrics: dict, modes=servo.MODES) -> list[dict]:
     for i, mode in enumerate(modes):
         ok = metrics["success"][i] & ~metrics["failed"][i]
         n = int(ok.size)
-        lo, hi = wilson(int(ok.sum()), n)
+        lo, hi = stats.wilson(int(ok.sum()), n)
         row = {
             "scenario": name, "mode": mode, "rollouts": n,
             "success_rate": float(ok.mean()), "success_ci95_lo": lo, "success_ci95_hi": hi,

@@ -29,6 +29,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from hvs_jax.vec import quat_to_mat
+
 from hvs_jax.workcell import Workcell
 
 _SNAP = 1e-12  # host constants this close to 0 or +-1 are taken as exactly that
@@ -63,12 +65,6 @@ class Chain:
 # ------------------------------------------------------------------------ host side
 
 
-def _quat2mat(quat) -> np.ndarray:
-    mat = np.zeros(9)
-    mujoco.mju_quat2Mat(mat, np.asarray(quat, np.float64))
-    return mat.reshape(3, 3)
-
-
 def _snap(x: np.ndarray) -> np.ndarray:
     x = np.array(x, np.float64)
     for v in (0.0, 1.0, -1.0):
@@ -92,7 +88,7 @@ def _compose(m: mujoco.MjModel, bodies) -> tuple[np.ndarray, np.ndarray]:
         if m.body_jntnum[b] != 0 or m.body_mocapid[b] >= 0:
             raise ValueError(f"body {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b)!r} is not fixed")
         pos = pos + rot @ m.body_pos[b]
-        rot = rot @ _quat2mat(m.body_quat[b])
+        rot = rot @ quat_to_mat(m.body_quat[b])
     return pos, rot
 
 
@@ -125,7 +121,7 @@ def chain_from_model(m: mujoco.MjModel, arm_qpos, sites) -> Chain:
         k = path.index(b)
         pos, rot = _compose(m, path[prev + 1:k])  # jointless bodies in between
         link_pos.append(pos + rot @ m.body_pos[b])
-        link_rot.append(rot @ _quat2mat(m.body_quat[b]))
+        link_rot.append(rot @ quat_to_mat(m.body_quat[b]))
         prev = k
     joints = [int(m.body_jntadr[b]) for b in hinge_bodies]
     qposadr = np.array([m.jnt_qposadr[j] for j in joints], np.int32)
@@ -145,7 +141,7 @@ def chain_from_model(m: mujoco.MjModel, arm_qpos, sites) -> Chain:
         pos, rot = _compose(m, sub[sub.index(last) + 1:])
         site_link[s] = len(hinge_bodies) - 1
         site_pos[s] = _snap(pos + rot @ m.site_pos[s])
-        site_rot[s] = _snap(rot @ _quat2mat(m.site_quat[s]))
+        site_rot[s] = _snap(rot @ quat_to_mat(m.site_quat[s]))
 
     return Chain(
         root_pos=_snap(root_pos), root_rot=_snap(root_rot),

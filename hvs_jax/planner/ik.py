@@ -28,7 +28,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hvs_jax import config as config_lib
 from hvs_jax.planner import chain as chain_lib
+from hvs_jax.vec import safe_norm
 from hvs_jax.workcell import Workcell
 
 STATUS_CONVERGED = 0  # within pos_tol_m and ang_tol_rad of the goal
@@ -68,8 +70,8 @@ class IKWeights:
         return dataclasses.replace(self, **kw)
 
 
-def default_weights(w1_m: float = 1e-3, w2_rad: float = 1e-2, c_rad: float = 1.0) -> IKWeights:
-    """W1, W2, C of Eq. 2 as 1/scale^2; assumed, the paper only says "empirically set".
+def weights_from_scales(w1_m, w2_rad, c_rad) -> IKWeights:
+    """W1, W2, C of Eq. 2 as 1/scale^2 (planner.w1_m, w2_rad, c_rad; floats or traced arrays).
 
     Each term costs 1 at its scale: 1 mm of tip error, 0.01 rad (0.57 deg) of approach
     axis error (|a* - a| is the angle for small angles), 1 rad away from q_ref. So C only
@@ -82,6 +84,14 @@ def default_weights(w1_m: float = 1e-3, w2_rad: float = 1e-2, c_rad: float = 1.0
     )
 
 
+def default_weights(cfg=None, **scales) -> IKWeights:
+    """The weights of a Config's planner section (default Config()), with any scale
+    (w1_m, w2_rad, c_rad) given in `scales` instead; the paper only says "empirically set"."""
+    pl = (cfg if cfg is not None else config_lib.Config()).planner
+    s = {"w1_m": pl.w1_m, "w2_rad": pl.w2_rad, "c_rad": pl.c_rad, **scales}
+    return weights_from_scales(s["w1_m"], s["w2_rad"], s["c_rad"])
+
+
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class IKResult:
@@ -92,12 +102,6 @@ class IKResult:
     ang_err_rad: jax.Array  # angle between a* and a(q); 0 when a* is degenerate (zero)
     converged: jax.Array  # bool: pos_err_m <= pos_tol_m and ang_err_rad <= ang_tol_rad
     status: jax.Array  # int32: STATUS_CONVERGED, STATUS_NOT_CONVERGED or STATUS_STALLED
-
-
-def _safe_norm(x, axis=-1):
-    sq = jnp.sum(x * x, axis=axis)
-    ok = sq > _EPS
-    return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
 
 
 def _solve_spd(A: jax.Array, b: jax.Array) -> jax.Array:
@@ -196,7 +200,7 @@ def solve_one(
     q_init = jnp.clip(q_init, lo, hi)
 
     # a* is a direction: normalise it; a zero (degenerate) a* drops the orientation term.
-    a_norm = _safe_norm(a_goal)
+    a_norm = safe_norm(a_goal)
     a_ok = a_norm > 1e-6
     a_hat = jnp.where(a_ok, a_goal / jnp.where(a_ok, a_norm, 1.0), 0.0)
     sw1 = jnp.sqrt(jnp.maximum(w1, 0.0))
@@ -243,8 +247,8 @@ def solve_one(
     carry = (q_init, f, H, g, task, ya, jnp.float32(_LAM_INIT), jnp.where(window_start < 0, task, jnp.inf))
     q, f, H, g, task, (y, a), lam, task_window = jax.lax.fori_loop(0, iterations, step, carry)
 
-    pos_err = _safe_norm(y - y_goal)
-    ang_err = jnp.where(a_ok, jnp.arctan2(_safe_norm(jnp.cross(a, a_hat)), jnp.dot(a, a_hat)), 0.0)
+    pos_err = safe_norm(y - y_goal)
+    ang_err = jnp.where(a_ok, jnp.arctan2(safe_norm(jnp.cross(a, a_hat)), jnp.dot(a, a_hat)), 0.0)
     pos_ok = (pos_err <= pos_tol_m) | jnp.all(sw1 <= 0.0)
     ang_ok = (ang_err <= ang_tol_rad) | jnp.all(sw2 <= 0.0)
     ok = inputs_ok & jnp.isfinite(f) & jnp.all(jnp.isfinite(q))
@@ -258,7 +262,7 @@ def solve_one(
     windows_needed = jnp.where(need > 0, need / jnp.maximum(rate, 1e-30), 0.0)
     # |J^T r| / (|r| |J|_F), from the carried g = J^T r, f = |r|^2 and trace(H) = |J|_F^2.
     r_norm = jnp.where(jnp.isfinite(f) & (f > _EPS), jnp.sqrt(jnp.where(jnp.isfinite(f), f, 1.0)), 0.0)
-    cos_gr = _safe_norm(g) / (r_norm * jnp.sqrt(jnp.maximum(jnp.trace(H), 0.0)) + _EPS)
+    cos_gr = safe_norm(g) / (r_norm * jnp.sqrt(jnp.maximum(jnp.trace(H), 0.0)) + _EPS)
     stalled = ((windows_needed > _STALL_WINDOWS) | (cos_gr < _STATIONARY_COS) | (lam >= 0.5 * _LAM_MAX)
                | ~ok)
     status = jnp.where(converged, STATUS_CONVERGED, jnp.where(stalled, STATUS_STALLED, STATUS_NOT_CONVERGED))

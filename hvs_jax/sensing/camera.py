@@ -6,9 +6,10 @@ along the optical axis.
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
+
+from hvs_jax.vec import safe_normalize
 
 
 def sunflower(n: int) -> np.ndarray:
@@ -19,11 +20,6 @@ def sunflower(n: int) -> np.ndarray:
     return np.stack([r * np.cos(theta), r * np.sin(theta)], axis=1).astype(np.float32)
 
 
-def safe_normalize(v: jax.Array, eps: float = 1e-9) -> jax.Array:
-    """v / |v| along the last axis; a zero vector stays zero (no NaN, finite gradient)."""
-    n2 = jnp.sum(v * v, axis=-1, keepdims=True)
-    safe = jnp.where(n2 > eps * eps, n2, 1.0)
-    return jnp.where(n2 > eps * eps, v / jnp.sqrt(safe), 0.0)
 
 
 def bundle_dirs(cam_pos, aim_m, radius_m, pattern, angle_rad):

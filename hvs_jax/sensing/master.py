@@ -8,8 +8,11 @@ gradients, that tends to the hard rule as the temperature falls.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import jax
 import jax.numpy as jnp
+from jax.tree_util import register_dataclass
 
 ETOH = 0
 EINH = 1
@@ -34,3 +37,48 @@ def switch_soft(p_einh, etoh_margin_m, einh_detect_prob, einh_margin_m, hysteres
     enter = jax.nn.sigmoid((etoh_margin_m - hysteresis_m) / t)
     stay = einh_detect_prob * jax.nn.sigmoid(einh_margin_m / t)
     return (1.0 - p_einh) * enter + p_einh * stay
+
+
+# ------------------------------------------------------------------ the switch stage
+
+
+@register_dataclass
+@dataclass(frozen=True)
+class MasterState:
+    """The Master's memory between ticks."""
+
+    mode: jax.Array  # int32: ETOH or EINH
+    p_einh: jax.Array  # probability of EinH (relaxed Master); = mode in the hard loop
+    s_m: jax.Array  # (3,) world: the target estimate in use
+    s_ok: jax.Array  # bool: an estimate has been obtained
+
+    @classmethod
+    def init(cls, s0_m) -> "MasterState":
+        return cls(mode=jnp.asarray(ETOH, jnp.int32), p_einh=jnp.asarray(0.0), s_m=s0_m, s_ok=jnp.array(False))
+
+
+def master_step(st: MasterState, etoh_m, etoh_ok, etoh_margin_m, einh_m, einh_ok, einh_margin_m, hysteresis_m,
+                kinect_only, temperature_m=None) -> tuple[MasterState, jax.Array]:
+    """The switch stage (Sec. 2.1): the source for this tick and the estimate s it gives.
+
+    temperature_m None: the hard rule (`switch`); a value: the relaxation, EinH with
+    probability p_einh (`switch_soft`) and s the blend of the two estimates. Without an
+    EtoH estimate the last s is kept. Returns (state, have: a valid estimate this tick).
+    """
+    etoh_margin_m = jnp.where(etoh_ok, etoh_margin_m, -1.0)
+    s_etoh = jnp.where(etoh_ok, etoh_m, st.s_m)  # the last estimate when EtoH has none
+    if temperature_m is None:
+        mode = switch(st.mode, etoh_margin_m, einh_ok, einh_margin_m, hysteresis_m, kinect_only)
+        p_einh = mode.astype(jnp.float32)
+        use_einh = (mode == EINH) & einh_ok
+        s_new = jnp.where(use_einh, einh_m, s_etoh)
+    else:
+        p_einh = switch_soft(st.p_einh, etoh_margin_m, einh_ok.astype(jnp.float32), einh_margin_m, hysteresis_m,
+                             temperature_m)
+        p_einh = jnp.where(kinect_only, 0.0, p_einh)
+        mode = jnp.where(p_einh > 0.5, EINH, ETOH).astype(jnp.int32)
+        use_einh = (mode == EINH) & einh_ok
+        w_einh = jnp.where(einh_ok, p_einh, 0.0)
+        s_new = w_einh * einh_m + (1.0 - w_einh) * s_etoh
+    have = use_einh | etoh_ok
+    return MasterState(mode=mode, p_einh=p_einh, s_m=s_new, s_ok=st.s_ok | have), have

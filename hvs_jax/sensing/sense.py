@@ -1,4 +1,6 @@
-"""All five cameras on one scene state: ray bundles, detections, fusion (paper Sec. 2.2).
+"""All five cameras on one scene state: ray bundles, detections, fusion (paper Sec. 2.2, 3).
+
+`sense` is the loop's sense stage: rates, latencies (delay lines) and fusion.
 
 `SensingSetup` holds what is static for an experiment (the target, the ray pattern, the
 geoms the rays can hit); `sense_kinects` and `sense_stereo` read the geom and camera poses
@@ -12,9 +14,10 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.tree_util import register_dataclass
 from mujoco import mjx
 
-from hvs_jax.sensing import camera, kinect, raycast, stereo
+from hvs_jax.sensing import camera, fusion, kinect, raycast, stereo
 from hvs_jax.sensing.detection import Detection
 from hvs_jax.sensing.targets import TargetSpec, target_spec
 from hvs_jax.workcell import OPERATOR_GEOM_GROUP, TARGET_GEOM_GROUP, Workcell
@@ -98,3 +101,93 @@ def einh_margin_m(p: stereo.StereoParams, d: mjx.Data, s: SensingSetup, point_wo
     """How far inside the EinH frustum `point_world` lies, for the Master (Sec. 2.1)."""
     cam_pos, cam_rot = d.cam_xpos[s.einh_cam], d.cam_xmat[s.einh_cam].reshape(3, 3)
     return stereo.frustum_margin_m(p, cam_pos, cam_rot, point_world)
+
+
+# ------------------------------------------------------------------ the sense stage (Sec. 3)
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """Sensor rates and latencies in ticks (static): a detection every `*_every` ticks reaches
+    the Master `*_delay` ticks later (paper Sec. 3: EtoH ~5 Hz, EinH ~10 Hz)."""
+
+    kinect_every: int
+    stereo_every: int
+    kinect_delay: int
+    stereo_delay: int
+
+    @classmethod
+    def from_config(cls, cfg) -> "Schedule":
+        tick = cfg.sim.tick_s
+        every = lambda rate_hz: max(1, int(round(1.0 / (rate_hz * tick))))  # noqa: E731
+        return cls(kinect_every=every(cfg.kinect.rate_hz), stereo_every=every(cfg.stereo.rate_hz),
+                   kinect_delay=int(round(cfg.kinect.latency_s / tick)),
+                   stereo_delay=int(round(cfg.stereo.latency_s / tick)))
+
+
+@register_dataclass
+@dataclass(frozen=True)
+class SenseState:
+    """Delay lines of detections in flight, oldest first: rows [x, y, z, ok] (world, m)."""
+
+    kinect_buf: jax.Array  # (kinect_delay + 1, 4): EtoH fused estimates
+    stereo_buf: jax.Array  # (stereo_delay + 1, 4): EinH estimates
+
+    @classmethod
+    def init(cls, schedule: Schedule) -> "SenseState":
+        return cls(kinect_buf=jnp.zeros((schedule.kinect_delay + 1, 4)),
+                   stereo_buf=jnp.zeros((schedule.stereo_delay + 1, 4)))
+
+
+@register_dataclass
+@dataclass(frozen=True)
+class Sensed:
+    """What reaches the Master this tick, and this tick's raw detections."""
+
+    etoh_m: jax.Array  # (3,) world: the fused EtoH estimate, after rate and latency
+    etoh_ok: jax.Array  # bool
+    einh_m: jax.Array  # (3,) world: the EinH estimate, after rate and latency
+    einh_ok: jax.Array  # bool
+    etoh_margin_m: jax.Array  # how far inside the EinH frustum etoh_m lies (Sec. 2.1)
+    einh_margin_m: jax.Array  # how far inside it einh_m lies
+    kinects: Detection  # (4, ...) each Kinect's detection as sensed this tick
+    kinect_fresh: jax.Array  # bool: the Kinects fired this tick
+    stereo_rays: jax.Array  # int: the stereo's kept rays this tick (0 when it did not fire)
+
+
+def push(buf, value):
+    """Delay line: append value, return (oldest, new buffer)."""
+    buf = jnp.concatenate([buf[1:], value[None]], axis=0)
+    return buf[0], buf
+
+
+def sense(s: SensingSetup, schedule: Schedule, pk: kinect.KinectParams,
+          ps: stereo.StereoParams, reg: kinect.Registration, he: stereo.HandEye, st: SenseState, d: mjx.Data,
+          tick, key, dither: bool = False) -> tuple[SenseState, Sensed]:
+    """The sense stage: all five cameras on scene `d`, each at its rate, through its latency.
+
+    Kinects fire every kinect_every ticks (their four detections fused, Sec. 2.2), the stereo
+    every stereo_every; between firings the last estimate is held. Pure: (state, inputs) -> (state, Sensed).
+    """
+    k_kin, k_st = jax.random.split(key)
+    kin_det = sense_kinects(s, pk, reg, d, k_kin)
+    # inverse_variance: each Kinect weighted by its axial ToF noise at its range (Sec. 2.2)
+    sigma_m = kinect.depth_sigma_m(pk, kin_det.range_m) if s.fusion == "inverse_variance" else None
+    etoh_now, etoh_ok_now = fusion.fuse(kin_det, s.fusion, sigma_m)
+    fresh = (tick % schedule.kinect_every) == 0
+    kin_entry = jnp.where(fresh, jnp.append(etoh_now, etoh_ok_now.astype(jnp.float32)), st.kinect_buf[-1])
+    etoh, kinect_buf = push(st.kinect_buf, kin_entry)
+    st_det = sense_stereo(s, ps, he, d, k_st, dither=dither)
+    st_entry = jnp.append(st_det.position_m, st_det.detected.astype(jnp.float32))
+    stereo_rays = st_det.rays
+    if schedule.stereo_every > 1:
+        st_fresh = (tick % schedule.stereo_every) == 0
+        st_entry = jnp.where(st_fresh, st_entry, st.stereo_buf[-1])
+        stereo_rays = jnp.where(st_fresh, stereo_rays, 0)
+    einh, stereo_buf = push(st.stereo_buf, st_entry)
+    out = Sensed(
+        etoh_m=etoh[:3], etoh_ok=etoh[3] > 0.5, einh_m=einh[:3], einh_ok=einh[3] > 0.5,
+        etoh_margin_m=einh_margin_m(ps, d, s, etoh[:3]), einh_margin_m=einh_margin_m(ps, d, s, einh[:3]),
+        kinects=kin_det, kinect_fresh=fresh, stereo_rays=stereo_rays,
+    )
+    return SenseState(kinect_buf=kinect_buf, stereo_buf=stereo_buf), out

@@ -1,0 +1,184 @@
+"""The measure stage: each experiment's success criterion and the rollout metrics (paper Sec. 3.2-3.5).
+
+Per tick the true scene (not the estimate) is scored: `criterion` gives (success, failed,
+distance, accuracy) for touching the ball (Sec. 3.2), aiming at the bulls-eye (3.3),
+reaching the mouth with the straw (3.4) or releasing over the palm (3.5); `measure`
+accumulates them into `Metrics` with the time to goal, the iterations and the smooth
+surrogates that `hvs tune` differentiates. The target geometry the criteria use (ball
+radius, disc radius, face and mouth extents) is read from the compiled model once, on the
+host (`Geometry.of`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+from jax.tree_util import register_dataclass
+
+from hvs_jax.sensing import master
+from hvs_jax.workcell import Workcell
+
+SUCCESS_TOL_M = 0.005  # paper Sec. 3.2-3.3: within 5 mm of the target's surface
+DELIVER_RADIUS_M = 0.03  # assumed: the released item's centre within 3 cm of the palm centre
+DELIVER_HEIGHT_M = (0.03, 0.18)  # assumed: the gripper 3-18 cm above the palm at release (5 cm cube)
+NO_DISTANCE_M = 1e3  # the soft minimum before any counted tick: far beyond any criterion
+INTERNAL_METRICS = ("events",)  # Metrics fields for checks (hvs tune), not for reports
+CRITERIA = ("touch", "aim", "mouth", "deliver")
+EVENT_HASH = 1_000_003  # a prime: events = events * EVENT_HASH ^ this tick's code (order-sensitive)
+# Odd multipliers that spread each sensor's kept-ray count over the uint32 (four Kinects, then the stereo)
+RAY_MIX = (1, 131, 17_161, 2_248_091, 4_256_249, 7_368_787, 9_999_991)
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """Target extents for the criteria, from the model (m; target frame relative to its aim site)."""
+
+    ball_radius_m: float  # geom 'ball'
+    disc_radius_m: float  # geom 'bullseye' (the disc's x / z semi-axis)
+    face_half_x_m: float  # geom 'face_box' half width
+    face_z_m: tuple  # (low, high): the face box's vertical extent about the mouth site
+    mouth_half_m: tuple  # (x, z) semi-axes of geom 'mouth'
+
+    @classmethod
+    def of(cls, wc: Workcell) -> "Geometry":
+        m = wc.mj_model
+        box, mouth_site = m.geom("face_box"), m.site("mouth")
+        box_z = float(box.pos[2]) - float(mouth_site.pos[2])
+        half = m.geom("mouth").size
+        return cls(
+            ball_radius_m=float(m.geom("ball").size[0]), disc_radius_m=float(m.geom("bullseye").size[0]),
+            face_half_x_m=float(box.size[0]),
+            face_z_m=(box_z - float(box.size[2]), box_z + float(box.size[2])),
+            mouth_half_m=(float(half[0]), float(half[2])),
+        )
+
+
+@register_dataclass
+@dataclass(frozen=True)
+class Metrics:
+    """Summary of one rollout, accumulated tick by tick."""
+
+    success: jax.Array  # bool: the task criterion held at some tick
+    failed: jax.Array  # bool: a wrong contact ended the attempt (mouth: outside the mouth)
+    time_to_goal_s: jax.Array  # first success time (n_ticks * tick_s if never)
+    iterations: jax.Array  # segments planned up to success
+    accuracy_m: jax.Array  # aim criterion: tip to target centre at success
+    final_distance_m: jax.Array  # tip to aim point at the last tick
+    min_distance_m: jax.Array
+    einh_ticks: jax.Array  # ticks spent in EinH
+    lost_ticks: jax.Array  # ticks with no valid estimate from the active source
+    ik_failures: jax.Array  # plans whose IK did not converge
+    # Smooth surrogates (`hvs tune`, `soft_progress`): the soft minimum of the criterion's
+    # distance over the counted ticks so far, soft success = sigmoid((tol - it) / T) and the
+    # soft time to goal, the sum of tick_s * (1 - soft success) over the ticks.
+    soft_min_distance_m: jax.Array
+    soft_success: jax.Array
+    soft_time_s: jax.Array
+    # A checksum of the rollout's discrete path, tick by tick: segment boundaries, plans, the
+    # yaw hold, detections, each sensor's count of rays kept on the target (their estimates
+    # are means over those rays) and, in the hard loop, the Master's choice (relaxed, it only
+    # blends). Equal checksums = the same piece of the piecewise-smooth rollout, where finite
+    # differences may be compared with autodiff.
+    events: jax.Array
+
+
+def init_metrics(horizon_s: float) -> Metrics:
+    """Metrics before the first tick (time to goal = the horizon: never)."""
+    return Metrics(
+        success=jnp.array(False), failed=jnp.array(False), time_to_goal_s=jnp.asarray(horizon_s, jnp.float32),
+        iterations=jnp.asarray(0, jnp.int32), accuracy_m=jnp.asarray(1.0), final_distance_m=jnp.asarray(1.0),
+        min_distance_m=jnp.asarray(10.0), einh_ticks=jnp.asarray(0, jnp.int32),
+        lost_ticks=jnp.asarray(0, jnp.int32), ik_failures=jnp.asarray(0, jnp.int32),
+        soft_min_distance_m=jnp.asarray(NO_DISTANCE_M), soft_success=jnp.asarray(0.0),
+        soft_time_s=jnp.asarray(0.0), events=jnp.asarray(0, jnp.uint32),
+    )
+
+
+def criterion(kind: str, geo: Geometry, tol_m: float, tip_m, aim_m, target_pos_m, target_rot):
+    """(success, failed, distance to the aim point, accuracy) at this tick, from the true scene.
+
+    tip_m, aim_m, target_pos_m (3,) world [m]; target_rot (3, 3) world <- target body.
+    """
+    dist = jnp.linalg.norm(tip_m - aim_m)
+    if kind == "touch":  # within tol of the ball's surface (Sec. 3.2)
+        r = geo.ball_radius_m
+        ok = jnp.linalg.norm(tip_m - target_pos_m) <= r + tol_m
+        return ok, jnp.array(False), jnp.maximum(jnp.linalg.norm(tip_m - target_pos_m) - r, 0.0), dist
+    local = target_rot.T @ (tip_m - aim_m)  # target frame: the disc / face front is at local y = 0, facing -y
+    if kind == "aim":  # reached the disc (< tol); accuracy = distance to the centre (Sec. 3.3)
+        ok = (local[1] >= -tol_m) & (jnp.linalg.norm(local[jnp.array([0, 2])]) < geo.disc_radius_m)
+        return ok, jnp.array(False), dist, jnp.linalg.norm(local[jnp.array([0, 2])])
+    if kind == "mouth":  # contact with the face; success if inside the mouth (Sec. 3.4)
+        (z_lo, z_hi), (hx, hz) = geo.face_z_m, geo.mouth_half_m
+        contact = (local[1] >= -tol_m) & (jnp.abs(local[0]) < geo.face_half_x_m) & (local[2] > z_lo) & (local[2] < z_hi)
+        inside = (local[0] / hx) ** 2 + (local[2] / hz) ** 2 <= 1.0
+        return contact & inside, contact & ~inside, dist, dist
+    if kind != "deliver":
+        raise ValueError(f"unknown criterion {kind!r} (known: {', '.join(CRITERIA)})")
+    # deliver: the item released over the palm: the gripper within DELIVER_RADIUS_M of the palm
+    # centre horizontally (the 5 cm cube then lands on the ~9 x 11 cm palm) and DELIVER_HEIGHT_M above it (Sec. 3.5).
+    above = tip_m - aim_m
+    lo, hi = DELIVER_HEIGHT_M
+    ok = (jnp.linalg.norm(above[:2]) < DELIVER_RADIUS_M) & (above[2] > lo) & (above[2] < hi)
+    return ok, jnp.array(False), jnp.linalg.norm(above[:2]), jnp.linalg.norm(above[:2])
+
+
+def soft_progress(soft_min_m, soft_time_s, distance_m, counts, tol_m: float, tick_s: float, relax):
+    """One tick of the smooth success and time-to-goal surrogates (Metrics.soft_*).
+
+        m_i = -T_min log(exp(-m_{i-1} / T_min) + exp(-d_i / T_min))  (counted ticks; else m_{i-1})
+        success_i = sigmoid((tol - m_i) / T_success),   time_i = time_{i-1} + tick_s (1 - success_i)
+
+    m is a soft minimum of the criterion's distance, below the hard minimum by at most
+    T_min log(ticks); success_i rises towards 1 once the tip has come within tol and stays
+    there (a hard success is min d <= tol), so hovering near but outside the tolerance does
+    not add up to a success. `relax` has softmin_temperature_m and success_temperature_m.
+    Returns (m_i, success_i, time_i).
+    """
+    t = relax.softmin_temperature_m
+    m = -t * jnp.logaddexp(-soft_min_m / t, -distance_m / t)
+    m = jnp.where(counts, m, soft_min_m)
+    ok = jax.nn.sigmoid((tol_m - m) / relax.success_temperature_m)
+    return m, ok, soft_time_s + tick_s * (1.0 - ok)
+
+
+def event_code(*flags) -> jax.Array:
+    """The tick's discrete outcomes as the bits of one uint32."""
+    return sum((jnp.asarray(f).astype(jnp.uint32) << k) for k, f in enumerate(flags)).astype(jnp.uint32)
+
+
+def ray_code(*counts) -> jax.Array:
+    """The sensors' kept-ray counts (the discrete part of each estimate) mixed into one uint32."""
+    flat = jnp.concatenate([jnp.atleast_1d(c) for c in counts]).astype(jnp.uint32)
+    mix = jnp.asarray(RAY_MIX[:flat.shape[0]], jnp.uint32)
+    return jnp.sum(flat * mix, dtype=jnp.uint32)
+
+
+def measure(m: Metrics, *, ok, bad, dist_m, acc_m, counts, t_s, n_segments, mode, have, ik_failed, soft, events):
+    """The measure stage: Metrics after one tick.
+
+    ok / bad / dist_m / acc_m: this tick's `criterion`; counts: the tick is at or after the
+    scenario's goal tick; t_s: its time; n_segments: segments started before it; mode: the
+    Master's source; have: a valid estimate; ik_failed: a plan this tick whose IK did not
+    converge; soft: (soft min, soft success, soft time) from `soft_progress`; events: this
+    tick's code (`event_code`, `ray_code`).
+    """
+    ok, bad = ok & counts, bad & counts
+    first = ok & ~m.success & ~m.failed
+    soft_min, soft_ok, soft_time = soft
+    return Metrics(
+        success=m.success | first,
+        failed=m.failed | (bad & ~m.success),
+        time_to_goal_s=jnp.where(first, t_s, m.time_to_goal_s),
+        iterations=jnp.where(first, n_segments, m.iterations),
+        accuracy_m=jnp.where(first, acc_m, m.accuracy_m),
+        final_distance_m=dist_m,
+        min_distance_m=jnp.minimum(m.min_distance_m, dist_m),
+        einh_ticks=m.einh_ticks + (mode == master.EINH).astype(jnp.int32),
+        lost_ticks=m.lost_ticks + (~have).astype(jnp.int32),
+        ik_failures=m.ik_failures + ik_failed.astype(jnp.int32),
+        soft_min_distance_m=soft_min, soft_success=soft_ok, soft_time_s=soft_time,
+        events=m.events * jnp.uint32(EVENT_HASH) ^ events,
+    )

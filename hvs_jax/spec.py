@@ -1,0 +1,97 @@
+"""Sweep and tune files: the one parser of their sections and values (`hvs sweep`, `hvs tune`).
+
+A spec file is TOML: named sections of known keys, a `config` key naming the base config
+(relative to the file's folder) and a [grid] of dotted config keys -> lists of values.
+Every check raises one `ConfigError` naming the key; values of config keys are checked by
+`config.replace`, exactly as a config file's.
+"""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+from hvs_jax import config as config_lib
+from hvs_jax.config import ConfigError
+
+SEED_MAX = 2**32  # seeds are numpy / jax PRNG seeds: 0 <= seed < 2^32
+
+
+def read(path: str | Path, what: str, sections) -> dict:
+    """The spec file as a dict; a section not in `sections` is a ConfigError."""
+    t = config_lib.read_toml(path, what)
+    for k in t:
+        if k not in sections:
+            raise ConfigError(f"unknown {what} section '{k}' (known: {', '.join(sorted(sections))})")
+    return t
+
+
+def check_table(table, name: str, allowed=None) -> dict:
+    """A spec file's section `name` as a dict, its keys all in `allowed` (None: any); else ConfigError."""
+    if not isinstance(table, dict):
+        raise ConfigError(f"'{name}' must be a table ([{name}])")
+    for k in table:
+        if allowed is not None and k not in allowed:
+            raise ConfigError(f"unknown key '{name}.{k}' (known: {', '.join(sorted(allowed))})")
+    return table
+
+
+def base_config(table: dict, spec_path: str | Path, sets=()) -> config_lib.Config:
+    """The config a spec's `config` key names (None: the defaults), with `--set` items applied."""
+    return config_lib.with_sets(config_lib.load_named(table.get("config"), spec_path), sets)
+
+
+def grid_settings(grid: dict) -> list[dict]:
+    """Every combination of a [grid] section's values (dotted key -> list), in file order."""
+    keys = list(grid)
+    for k in keys:
+        if not isinstance(grid[k], list) or not grid[k]:
+            raise ConfigError(f"grid.{k} must be a non-empty list of values")
+    return [dict(zip(keys, vals)) for vals in itertools.product(*(grid[k] for k in keys))]
+
+
+def number(table, key, default, lo=None, hi=None, section="tune") -> float:
+    """table[key] (or default) as a float in [lo, hi]."""
+    v = table.get(key, default)
+    try:
+        return config_lib.check_number(f"{section}.{key}", v, lo, hi)
+    except ConfigError as e:  # spec keys are not config keys: name them plainly
+        raise ConfigError(str(e).replace("config key ", "", 1).replace("'", "", 2)) from None
+
+
+def flag(table, key, section="tune") -> bool:
+    v = table[key]
+    if not isinstance(v, bool):
+        raise ConfigError(f"{section}.{key} must be true or false")
+    return v
+
+
+def _is_int(x) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def integer(table, key, default, lo: int, hi: int, section="tune") -> int:
+    """table[key] (or default) as an integer in [lo, hi]."""
+    v = table.get(key, default)
+    if not _is_int(v) or not lo <= v <= hi:
+        raise ConfigError(f"{section}.{key} must be an integer in [{lo}, {hi}]")
+    return v
+
+
+def integers(table, key, default, lo: int, hi: int, what: str, section="tune") -> tuple:
+    """table[key] (or default) as a non-empty tuple of integers in [lo, hi)."""
+    v = table.get(key, default)
+    if not isinstance(v, list) or not v or not all(_is_int(x) and lo <= x < hi for x in v):
+        raise ConfigError(f"{section}.{key} must be a non-empty list of {what} in [{lo}, {hi})")
+    return tuple(v)
+
+
+def choices(table, key, default, allowed, section: str, what: str = "value") -> tuple:
+    """table[key] (or default): a list of names, each one of `allowed`."""
+    v = table.get(key, default)
+    if not isinstance(v, list) or not v:
+        raise ConfigError(f"{section}.{key} must be a non-empty list")
+    for x in v:
+        if x not in allowed:
+            raise ConfigError(f"{section}.{key}: unknown {what} {x!r} (known: {', '.join(allowed)})")
+    return tuple(v)

@@ -1,0 +1,152 @@
+"""Every config key is read by the code its role says (config.py: STATIC / TRACED / TUNABLE).
+
+STATIC: changing it changes the compiled workcell model, the loop's Task (timing, rates,
+latencies, planning, execution, fusion) or the experiment built from the config.
+TRACED: the rollout's outputs depend on it, read from `LoopParams.values` or through a
+structure derived from it (goal, IK weights, sensor models): found by dead-code
+elimination of the rollout's jaxpr, so it is exact, not a numerical accident.
+TUNABLE: additionally, a traced value of it gives the same LoopParams as the config does.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax._src.interpreters import partial_eval as pe
+
+from hvs_jax import config as C
+from hvs_jax import loop, workcell
+from hvs_jax.experiments import servo
+from hvs_jax.sensing import sense
+
+# Perturbations that keep the config valid and move its discretised use (ticks, rates).
+SPECIAL = {
+    "sim.timestep_s": 0.001, "sim.control_dt_s": 0.004, "sim.tick_s": 0.2,
+    "kinect.rate_hz": 2.5, "kinect.latency_s": 0.2, "stereo.rate_hz": 5.0, "stereo.latency_s": 0.2,
+    "experiment.horizon_s": 3.0, "experiment.repeats": 2,
+}
+
+
+def other_value(key: str):
+    """A valid value of `key` other than its default."""
+    if key in SPECIAL:
+        return SPECIAL[key]
+    meta, v = C.field_meta(key), C.get(C.Config(), key)
+    if meta["choices"]:
+        return next(c for c in meta["choices"] if c != v)
+    lo, hi = meta["lo"], meta["hi"]
+
+    def move(x):
+        y = x * 0.9 if x != 0 else lo + 0.1 * (hi - lo)
+        return y if lo <= y <= hi else x * 1.05
+
+    return jax.tree.map(move, v) if isinstance(v, tuple) else move(v)
+
+
+def test_every_key_has_a_role_and_sweeps_and_tune_derive_from_it():
+    keys = C.keys()
+    assert set(keys) == set(C.static_keys()) | set(C.traced_keys())
+    assert not set(C.static_keys()) & set(C.traced_keys())
+    assert set(C.tunable_keys()) <= set(C.traced_keys())
+    for k in C.tunable_keys():  # a tunable key has a range to optimise in
+        assert C.field_meta(k)["lo"] is not None and C.field_meta(k)["hi"] is not None
+    from hvs_jax import sweep, tune
+
+    assert tuple(tune.TUNABLE) == C.tunable_keys()
+    assert all(sweep._is_static(k) == (C.role(k) == C.STATIC) for k in keys)
+
+
+def _model_digest(m) -> str:
+    h = hashlib.sha256()
+    for name in ("body_pos", "body_quat", "cam_pos", "cam_quat", "geom_size", "jnt_range", "actuator_gainprm",
+                 "actuator_biasprm", "qpos0", "geom_group", "geom_contype"):
+        h.update(np.ascontiguousarray(getattr(m, name)).tobytes())
+    h.update(np.asarray([m.opt.timestep, m.opt.integrator]).tobytes())
+    return h.hexdigest()
+
+
+def _static_fingerprint(cfg: C.Config, monkeypatch) -> tuple:
+    """What static keys may change: the model, the loop's Task, the experiment built from the config."""
+    wc = workcell.load(cfg)
+    s = sense.sensing_setup(wc, "ball")
+    task = loop.Task(wc=wc, sensing=s, n_ticks=1)
+    # The experiment, without its start-pose IK (a compile per workcell; not what is checked here).
+    monkeypatch.setattr(servo, "_ik_starts", lambda wc_, tips, axes, q: np.tile(wc_.home_q, (len(tips), 1)))
+    exp = servo.from_config(cfg)
+    return (_model_digest(wc.mj_model), tuple(np.round(wc.home_q, 9)), wc.ids.tip_site, wc.ids.tool_geom_group,
+            task.steps_per_tick, task.control_every,
+            task.schedule, task.planning, task.execution, s.fusion, exp.name, len(exp.labels), exp.task.n_ticks)
+
+
+NOT_YET_READ = {"sim.control_dt_s"}  # the 125 Hz servo reference comes in the next commit
+
+
+@pytest.mark.parametrize("key", [pytest.param(k, marks=pytest.mark.xfail(strict=True)) if k in NOT_YET_READ else k
+                                 for k in C.static_keys()])
+def test_static_key_is_read_by_the_static_code(key, monkeypatch):
+    base = _static_fingerprint(C.Config(), monkeypatch)
+    other = _static_fingerprint(C.replace(C.Config(), {key: other_value(key)}), monkeypatch)
+    assert base != other, f"static key {key} changes neither the model, the Task nor the experiment"
+
+
+@pytest.fixture(scope="module")
+def used_leaves():
+    """LoopParams leaf paths the ball rollout's metrics depend on (jaxpr dead-code elimination)."""
+    exp = servo.build("ball", C.Config(), horizon_s=0.3)
+    p = loop.default_params(exp.task.wc.config)
+    sc = jax.tree.map(lambda x: x[0], exp.scenarios)
+    closed = jax.make_jaxpr(lambda p_: loop.rollout(exp.task, p_, sc))(p)
+    _, used = pe.dce_jaxpr(closed.jaxpr, [True] * len(closed.jaxpr.outvars))
+    paths = [jax.tree_util.keystr(k) for k, _ in jax.tree_util.tree_flatten_with_path(p)[0]]
+    return {path for path, u in zip(paths, used) if u}, paths
+
+
+def _changed_leaves(key) -> set:
+    a = loop.default_params(C.Config())
+    b = loop.default_params(C.replace(C.Config(), {key: other_value(key)}))
+    flat_a, flat_b = (jax.tree_util.tree_flatten_with_path(x)[0] for x in (a, b))
+    return {jax.tree_util.keystr(k) for (k, x), (_, y) in zip(flat_a, flat_b)
+            if not np.array_equal(np.asarray(x), np.asarray(y))}
+
+
+@pytest.mark.parametrize("key", C.traced_keys())
+def test_traced_key_is_read_by_the_rollout(key, used_leaves):
+    used, _ = used_leaves
+    changed = _changed_leaves(key)
+    assert changed, f"traced key {key} does not change LoopParams"
+    assert changed & used, f"traced key {key}: the rollout reads none of {sorted(changed)}"
+
+
+@pytest.mark.parametrize("key", C.tunable_keys())
+def test_tunable_key_takes_a_traced_value(key):
+    v = other_value(key)
+    got = jax.jit(lambda x: loop.default_params(C.Config(), {key: x}))(jnp.float32(v))
+    want = loop.default_params(C.replace(C.Config(), {key: v}))
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6)
+
+
+def test_a_traced_override_of_a_non_tunable_key_is_refused():
+    with pytest.raises(C.ConfigError, match="is not tunable"):
+        loop.default_params(C.Config(), {"kinect.fov_h_deg": jnp.float32(60.0)})
+
+
+def test_set_items_are_checked_like_the_file():
+    cfg = C.with_sets(C.Config(), ["goal.alpha=0.7", "master.mode=kinect_only", "arm.home_q_rad=[0,0,0,0,0,0]"])
+    assert cfg.goal.alpha == 0.7 and cfg.master.mode == "kinect_only" and cfg.arm.home_q_rad == (0.0,) * 6
+    for item, fragment in [("goal.alfa=0.7", "unknown config key 'goal.alfa'"), ("goal.alpha=2", "out of range"),
+                           ("goal.alpha=high", "must be a number"), ("goal.alpha", "expected section.key=value"),
+                           ("experiment.repeats=1.5", "must be an integer")]:
+        with pytest.raises(C.ConfigError, match=fragment):
+            C.with_sets(C.Config(), [item])
+
+
+def test_loop_params_values_mirror_the_traced_keys():
+    p = loop.default_params(C.Config())
+    names = [f"{s.name}.{f.name}" for s in dataclasses.fields(p.values) for f in dataclasses.fields(getattr(p.values, s.name))]
+    assert tuple(names) == C.traced_keys()
