@@ -211,6 +211,20 @@ def compile_times(batch: int, steps: int) -> tuple[float, float]:
     return out[0], out[1]
 
 
+def pk_reference():
+    """benchmarks/pk_reference.py of this checkout (the pytorch-kinematics rows); ImportError
+    when the checkout's benchmarks/ is absent (an installed wheel) -- those rows are then skipped."""
+    import importlib
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    if not (root / "benchmarks" / "pk_reference.py").is_file():
+        raise ImportError("benchmarks/ not found: run `hvs bench` from a checkout (pip install -e .)")
+    if str(root) not in sys.path:
+        sys.path.append(str(root))
+    return importlib.import_module("benchmarks.pk_reference")
+
+
 def run(out_dir: Path, seed: int = 0, batch: int = 1024, steps: int = 200, progress=print) -> dict:
     """Run every benchmark and write out_dir/summary.json; returns the summary."""
     wc = workcell_lib.load()
@@ -230,9 +244,7 @@ def run(out_dir: Path, seed: int = 0, batch: int = 1024, steps: int = 200, progr
     progress(f"kinematics + Jacobian: MJX vs pytorch-kinematics, batch {kin_batch}")
     mjx_kps = mjx_kinematics_per_s(wc, kin_batch, seed)
     try:
-        from hvs_jax import oracles
-
-        pk_kps = oracles.pk_throughput(wc, batch=kin_batch)
+        pk_kps = pk_reference().pk_throughput(wc, batch=kin_batch)
     except ImportError as e:
         progress(f"  pytorch-kinematics unavailable ({e}); ratio not measured")
         pk_kps = None
@@ -240,9 +252,7 @@ def run(out_dir: Path, seed: int = 0, batch: int = 1024, steps: int = 200, progr
 
     progress("IK (Eq. 2) against pytorch-kinematics's batched IK, same problems and accuracy")
     try:
-        from hvs_jax import oracles
-
-        ik_stats = oracles.ik_throughput(wc, batch=parallel.padded_size(1024), seed=seed, repeats=30)
+        ik_stats = pk_reference().ik_throughput(wc, batch=parallel.padded_size(1024), seed=seed, repeats=30)
         progress(f"  ours {ik_stats['jax_solves_per_s']:,.0f} /s, pytorch-kinematics {ik_stats['pk_solves_per_s']:,.0f} /s")
     except ImportError as e:
         progress(f"  pytorch-kinematics unavailable ({e}); ratio not measured")

@@ -1,7 +1,12 @@
 """Shared fixtures. hvs_jax is imported first: it sets XLA_FLAGS before jax starts."""
 
+import sys
+from pathlib import Path
+
 import hvs_jax  # noqa: F401  (must precede any jax import)
 import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the checkout: benchmarks/ for the references
 
 from hvs_jax import workcell
 

@@ -18,7 +18,7 @@ import pytest
 
 from hvs_jax import config as config_lib
 from hvs_jax import kinematics as kin
-from hvs_jax import oracles
+import oracles
 from hvs_jax import workcell
 from hvs_jax.planner import chain as chain_lib
 from hvs_jax.planner import ik

@@ -1,4 +1,4 @@
-"""Smoke test of the IK throughput benchmark (hvs_jax.oracles.ik_throughput) on a tiny batch.
+"""Smoke test of the IK throughput benchmark (benchmarks.pk_reference.ik_throughput) on a tiny batch.
 
 Only that it runs end to end on both solvers and that both solve these easy warm-started
 problems; the throughput numbers themselves are `hvs bench`'s business.
@@ -10,7 +10,7 @@ import math
 
 import pytest
 
-from hvs_jax import oracles
+import oracles
 
 KEYS = ("jax_solves_per_s", "pk_solves_per_s", "ratio", "jax_converged_fraction",
         "pk_converged_fraction", "jax_iterations", "pk_iterations")

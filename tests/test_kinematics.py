@@ -1,7 +1,7 @@
 """MJX kinematics of the arm against independent references.
 
 References: MuJoCo C (mj_kinematics / mj_jacSite, float64, same model), the published
-UR10 DH model (hvs_jax.oracles, numpy float64; checks zero pose and joint signs against
+UR10 DH model (tests/oracles.py, numpy float64; checks zero pose and joint signs against
 the UR controller), pytorch-kinematics on a URDF written from the compiled model (float64,
 an independent FK/Jacobian engine), and finite differences of flange_pose itself.
 
@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from hvs_jax import kinematics as kin
-from hvs_jax import oracles
+import oracles
 
 POS_TOL_M = 1e-5  # MJX float32 vs a float64 reference, position
 ROT_TOL = 1e-5  # max |element| difference of rotation matrices (~rad for small errors)

@@ -4,7 +4,7 @@
 scalar function; a camera casts R rays from one centre, so here the origin goes into each
 geom frame once and the directions once per (ray, geom), and each primitive type is tested
 as one (G_type, R) array expression (~8x faster than mjx.ray on the default workcell's 34
-camera-visible geoms; `python -m hvs_jax.sensing.raycast_bench`).
+camera-visible geoms; `python -m benchmarks.raycast` from a checkout).
 
 Semantics are mjx.ray's (mujoco-mjx 3.17, `mjx/_src/ray.py`): `dist` is the ray parameter
 t >= 0 of the nearest hit, at origin + t * dir (the distance in m when `dir` is a unit

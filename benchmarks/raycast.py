@@ -1,6 +1,6 @@
 """Timing of `raycast.cast` against `mujoco.mjx.ray`, side by side in one run.
 
-    python -m hvs_jax.sensing.raycast_bench [--batch 1024] [--rays 8 16 32] [--repeats 20]
+    python -m benchmarks.raycast [--batch 1024] [--rays 8 16 32] [--repeats 20]
 
 Both cast the same R-ray bundle per rollout from a camera centre towards the target, over
 a batch of rollouts (random arm poses, targets and operator), sharded over every device

@@ -1,18 +1,13 @@
-"""Independent references for the arm's kinematics, for the tests and `hvs bench`.
+"""pytorch-kinematics as an independent reference, for the tests and `hvs bench` (not the product).
 
-Two oracles, neither of which shares code with MJX:
-
-- `ur10_dh_fk` / `dh_flange_world`: the published UR10 standard Denavit-Hartenberg model
-  (Universal Robots' "DH parameters for calculations of kinematics and dynamics"), in
-  numpy float64. It knows nothing of the MJCF but the world pose of body `ur10_base`
-  (DH frame 0), so it checks the model's link numbers, its zero pose and its joint signs
-  against the UR controller's convention.
 - `pk_chain` / `pk_fk_and_jacobian`: pytorch-kinematics evaluating a URDF written from the
   compiled MjModel (body poses relative to their parents, joint axes, the flange site as a
   fixed child link). The numbers are the model's, the FK and Jacobian engine is not.
+- `pk_throughput`, `ik_throughput`: FK + Jacobian and batched IK rates against hvs_jax's,
+  the `kinematics_vs_pytorch_kinematics` and `ik_vs_pytorch_kinematics` rows of `hvs bench`.
 
 torch and pytorch_kinematics are imported inside the functions that need them, so this
-module imports without them (they are the `[test]` extra).
+module imports without them (they are the `[test]` extra): `hvs bench` then skips those rows.
 """
 
 from __future__ import annotations
@@ -21,16 +16,15 @@ import json
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import mujoco
 import numpy as np
 
 from hvs_jax import _env
+from hvs_jax.vec import quat_to_mat
 
-# UR10 (CB3) standard DH, m and rad (Universal Robots' published table).
-UR10_DH_D = (0.1273, 0.0, 0.0, 0.163941, 0.1157, 0.0922)
-UR10_DH_A = (0.0, -0.612, -0.5723, 0.0, 0.0, 0.0)
-UR10_DH_ALPHA = (np.pi / 2, 0.0, 0.0, np.pi / 2, -np.pi / 2, 0.0)
+REPO_ROOT = Path(__file__).resolve().parents[1]
 
 _PK_MISSING = (
     "pytorch_kinematics (and torch) are needed for this oracle: install the test extra, "
@@ -38,91 +32,13 @@ _PK_MISSING = (
 )
 
 
-# --------------------------------------------------------------------------- DH oracle
-
-
-def mujoco_site_pose_jacobian(m: mujoco.MjModel, qs, site: int, arm_qpos=tuple(range(6))):
-    """float64 MuJoCo C pose and mj_jacSite of `site` (arm columns), one row per joint vector.
-
-    qs (N, 6) go to qpos[arm_qpos]; the rest of qpos stays at qpos0. Returns positions
-    (N, 3), rotations (N, 3, 3) and Jacobians (N, 6, 6) with rows [v; w], world frame.
-    """
-    d = mujoco.MjData(m)
-    dof = [int(m.jnt_dofadr[np.flatnonzero(m.jnt_qposadr == a)[0]]) for a in arm_qpos]
-    pos, rot, jac = [], [], []
-    for q in np.asarray(qs, np.float64):
-        d.qpos[:] = m.qpos0
-        d.qpos[list(arm_qpos)] = q
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_comPos(m, d)
-        jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-        mujoco.mj_jacSite(m, d, jp, jr, site)
-        pos.append(d.site_xpos[site].copy())
-        rot.append(d.site_xmat[site].reshape(3, 3).copy())
-        jac.append(np.vstack([jp, jr])[:, dof])
-    return np.array(pos), np.array(rot), np.array(jac)
-
-
-def ur10_dh_fk(q) -> np.ndarray:
-    """4x4 pose(s) of DH frame 6 (the tool flange) in DH frame 0, for joints q (..., 6).
-
-    Standard DH: A_i = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i), theta_i = q_i (UR controller
-    angles, no offsets). Returns (..., 4, 4) float64.
-    """
-    q = np.asarray(q, dtype=np.float64)
-    if q.ndim < 1 or q.shape[-1] != 6:
-        raise ValueError(f"joint vectors must have shape (..., 6), got {q.shape}")
-    T = np.broadcast_to(np.eye(4), q.shape[:-1] + (4, 4)).copy()
-    for i in range(6):
-        ct, st = np.cos(q[..., i]), np.sin(q[..., i])
-        ca, sa = np.cos(UR10_DH_ALPHA[i]), np.sin(UR10_DH_ALPHA[i])
-        a, d = UR10_DH_A[i], UR10_DH_D[i]
-        zero, one = np.zeros_like(ct), np.ones_like(ct)
-        A = np.stack(
-            [
-                np.stack([ct, -st * ca, st * sa, a * ct], -1),
-                np.stack([st, ct * ca, -ct * sa, a * st], -1),
-                np.stack([zero, zero + sa, zero + ca, zero + d], -1),
-                np.stack([zero, zero, zero, one], -1),
-            ],
-            -2,
-        )
-        T = T @ A
-    return T
-
-
-def body_world_pose(wc, body: str) -> np.ndarray:
-    """4x4 world pose of a body at the model's qpos0 (via mujoco.mj_kinematics, float64)."""
-    m = wc.mj_model
-    d = mujoco.MjData(m)
-    mujoco.mj_kinematics(m, d)
-    b = m.body(body).id
-    T = np.eye(4)
-    T[:3, :3] = d.xmat[b].reshape(3, 3)
-    T[:3, 3] = d.xpos[b]
-    return T
-
-
-def dh_flange_world(wc, q) -> tuple[np.ndarray, np.ndarray]:
-    """World pose (pos (..., 3), rot (..., 3, 3)) of DH frame 6, the DH model composed with
-    the world pose of body `ur10_base` (DH frame 0; it sits above every arm joint)."""
-    T = body_world_pose(wc, "ur10_base") @ ur10_dh_fk(q)
-    return T[..., :3, 3], T[..., :3, :3]
-
-
 # ------------------------------------------------------------------- URDF from MjModel
-
-
-def _quat_to_mat(quat) -> np.ndarray:
-    R = np.zeros(9)
-    mujoco.mju_quat2Mat(R, np.asarray(quat, dtype=np.float64))
-    return R.reshape(3, 3)
 
 
 def _axis_angle_to_mat(axis, angle) -> np.ndarray:
     quat = np.zeros(4)
     mujoco.mju_axisAngle2Quat(quat, np.asarray(axis, np.float64), float(angle))
-    return _quat_to_mat(quat)
+    return quat_to_mat(quat)
 
 
 def _mat_to_rpy(R: np.ndarray) -> tuple[float, float, float]:
@@ -191,7 +107,7 @@ def arm_urdf(wc, end: str = "flange") -> tuple[str, str]:
     joints = []
     for b in path:
         parent = "world" if m.body_parentid[b] == 0 else name(m.body_parentid[b])
-        T_pb = _transform(m.body_pos[b], _quat_to_mat(m.body_quat[b]))
+        T_pb = _transform(m.body_pos[b], quat_to_mat(m.body_quat[b]))
         nj = int(m.body_jntnum[b])
         if nj == 0:
             joints.append(f'<joint name="{name(b)}_fixed" type="fixed"><parent link="{parent}"/>'
@@ -218,7 +134,7 @@ def arm_urdf(wc, end: str = "flange") -> tuple[str, str]:
             links.append(name(b))
     end_link = name(end_body)
     if site_id >= 0:
-        T_s = _transform(m.site_pos[site_id], _quat_to_mat(m.site_quat[site_id]))
+        T_s = _transform(m.site_pos[site_id], quat_to_mat(m.site_quat[site_id]))
         joints.append(f'<joint name="{end}_fixed" type="fixed"><parent link="{end_link}"/>'
                       f'<child link="{end}"/>{_origin(T_s)}</joint>')
         links.append(end)
@@ -457,8 +373,9 @@ def ik_throughput(wc, batch: int = 1024, seed: int = 0, repeats: int = 3, tool: 
     spec = {"config": config_lib.to_dict(wc.config),
             "args": dict(batch=batch, seed=seed, tool=tool, repeats=repeats, pk_compile=pk_compile,
                          min_converged=min_converged)}
-    r = subprocess.run([sys.executable, "-c", "import sys; from hvs_jax import oracles; "
-                        "oracles._pk_ik_main(sys.argv[1])", json.dumps(spec)],
+    code = ("import sys; sys.path.insert(0, sys.argv[2]); from benchmarks import pk_reference; "
+            "pk_reference._pk_ik_main(sys.argv[1])")
+    r = subprocess.run([sys.executable, "-c", code, json.dumps(spec), str(REPO_ROOT)],
                        capture_output=True, text=True, timeout=1800)
     if r.returncode != 0:
         raise RuntimeError(f"the pytorch-kinematics IK process failed: {r.stderr[-2000:]}")

@@ -1,0 +1,1 @@
+"""Benchmarks and their references, outside the product package (`hvs bench` imports them from a checkout)."""
