@@ -1,7 +1,7 @@
 """Process set-up that must happen before JAX initialises its CPU backend.
 
-XLA:CPU's fusion emitters (jax >= 0.7) make MJX 100-500x slower on CPU (DESIGN.md,
-"Facts measured"): the flag below restores the old emitters. It only takes effect if it is
+XLA:CPU's fusion emitters (jax >= 0.7) make MJX 100-500x slower on CPU (docs/design.md,
+"Measured facts"): the flag below restores the old emitters. It only takes effect if it is
 in XLA_FLAGS when the backend starts, so `import hvs_jax` sets it when jax has not yet
 been imported, and every entry point (CLI, sweeps/, paper_figs/, tests) imports hvs_jax
 first. A user who names the flag themselves in XLA_FLAGS keeps their own value.

@@ -38,9 +38,7 @@ from hvs_jax.metrics import INTERNAL_METRICS, SUCCESS_TOL_M, Metrics, soft_progr
 from hvs_jax.params import LoopParams, default_params, replace_values, with_mode  # noqa: F401  (loop API)
 from hvs_jax.planner import segments, trajectory
 from hvs_jax.sensing import kinect, master, sense, stereo
-from hvs_jax.workcell import PARK_Z_M, Workcell
-
-IDENTITY_QUAT = (1.0, 0.0, 0.0, 0.0)  # MuJoCo (w, x, y, z)
+from hvs_jax.workcell import IDENTITY_QUAT, PARK_Z_M, Workcell
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,6 @@ spec, then puts it on the device for MJX. Jitted code only ever sees the integer
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -37,6 +36,9 @@ TARGETS = {  # mocap body -> the site the task aims at
 OPERATOR_BODIES = ("operator_torso", "operator_upper_arm", "operator_forearm")
 KINECT_HOUSING_BEHIND_M = 0.06  # housing centre behind the depth camera's centre (assumed)
 PARK_Z_M = -3.0  # where unused targets wait, below the floor and out of every frustum
+TOWARD_OPERATOR = (0.0, 1.0, 0.0)  # world +y: the side the operator stands on; a* at gamma = 0 (Sec. 2.3)
+DOWN = (0.0, 0.0, -1.0)  # world -z: the delivery approach (Sec. 3.5)
+IDENTITY_QUAT = (1.0, 0.0, 0.0, 0.0)  # MuJoCo (w, x, y, z)
 
 
 def xml_path() -> Path:
@@ -44,7 +46,7 @@ def xml_path() -> Path:
     return Path(str(resources.files("hvs_jax") / "assets" / "workcell.xml"))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Ids:
     """Integer ids of everything the loop addresses, resolved once on the host."""
 
@@ -61,9 +63,6 @@ class Ids:
     target_sites: dict  # target body name -> aim site id
     operator_mocap: tuple
     tool_geom_group: int
-
-    def __hash__(self):  # dict fields: hash by identity (a workcell is built once)
-        return id(self)
 
 
 @dataclass(frozen=True, eq=False)
@@ -194,8 +193,3 @@ def load(config: config_lib.Config | str | Path | None = None) -> Workcell:
     # under jax.distributed (a constant no other host could read).
     mjx_model = mjx.put_model(mj_model, device=jax.local_devices()[0])
     return Workcell(config=cfg, mj_model=mj_model, mjx_model=mjx_model, ids=ids)
-
-
-def with_config(wc: Workcell, **sections) -> Workcell:
-    """A new workcell whose config has the given sections replaced."""
-    return load(dataclasses.replace(wc.config, **sections))

@@ -21,6 +21,8 @@ import mujoco
 import numpy as np
 
 import _common as C
+
+from hvs_jax import workcell as wc_lib
 from _common import plt
 
 NAME = "workcell"
@@ -32,7 +34,7 @@ KINECT_DRAW_M = 2.4  # Kinect frustums drawn to this depth (their range runs to 
 # The render's viewpoint: from behind the arm (-x, -y), above, looking towards the operator.
 VIEW = dict(lookat=(0.0, 0.05, 0.6), distance=4.4, azimuth=30.0, elevation=-22.0)
 BACKGROUND = (248, 248, 248)  # where nothing opaque was drawn (no skybox); every added geom is opaque
-VISIBLE_GROUPS = (0, 1, 4, 5)  # cell and arm, the touch tip, targets, the operator (workcell.py)
+VISIBLE_GROUPS = (0, wc_lib.TOOL_GEOM_GROUP["touch"], wc_lib.TARGET_GEOM_GROUP, wc_lib.OPERATOR_GEOM_GROUP)
 
 
 def scene():

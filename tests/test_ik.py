@@ -2,7 +2,7 @@
 
 References: MuJoCo C (float64 FK and mj_jacSite of the same model) for the goals and the
 Jacobian, and a closed-form UR10 reachability condition worked from the DH numbers of
-DESIGN.md (`analytic_reachable` below) for the reachability mask. Every jitted function is
+docs/design.md (`analytic_reachable` below) for the reachability mask. Every jitted function is
 a module fixture, so each compiles once (a few s each on 2 cores).
 """
 
@@ -221,7 +221,7 @@ def test_weights_are_a_pytree():
 
 # ------------------------------------------------------------------------ reachability
 
-# UR10 numbers (DESIGN.md DH and URDF offsets) for the closed-form reachability condition.
+# UR10 numbers (docs/design.md DH and URDF offsets) for the closed-form reachability condition.
 D4 = 0.163941  # joints 2-4 axes' offset from the base axis, along those axes
 D5 = 0.1157  # wrist_2 -> wrist_3 along the wrist_2 axis
 D6 = 0.0922  # wrist_3 axis point -> flange along the tool axis

@@ -74,7 +74,7 @@ def test_look_at_quat_is_a_rotation():
 
 
 def test_no_cylinders_and_a_material(wc):
-    """mjx.ray skips cylinders and needs a material (DESIGN.md)."""
+    """mjx.ray skips cylinders and needs a material (docs/design.md, "Measured facts")."""
     m = wc.mj_model
     assert mujoco.mjtGeom.mjGEOM_CYLINDER not in set(m.geom_type)
     assert m.nmat >= 1 and np.all(m.geom_rgba[:, 3] > 0)

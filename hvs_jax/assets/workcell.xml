@@ -75,7 +75,7 @@
     <geom name="kinect_3_body" type="box" pos="1.233680 -1.233680 1.836487" quat="0.828436 0.408959 0.169396 0.343149" size="0.125 0.033 0.04" material="black" group="0"/>
 
     <!-- Inverted UR10 (CB3). DH frame 0 at the mount, z pointing down (rotation pi about x).
-         Mount height 1.6 m above the work surface (assumed; DESIGN.md). -->
+         Mount height 1.6 m above the work surface (assumed; docs/design.md, "The workcell"). -->
     <body name="ur10_base" pos="0 0 1.6" quat="0 1 0 0">
       <geom name="mount_plate" type="box" pos="0 0 -0.015" size="0.12 0.12 0.015" material="black" group="0"/>
       <body name="base_link" quat="0 0 0 1">

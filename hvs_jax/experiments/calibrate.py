@@ -1,6 +1,6 @@
 """Fit the sensors' error sizes to paper Sec. 3.1 by gradient, with optax.
 
-Only Sec. 3.1 is a fitting target (DESIGN.md, "The loop", 7). Each sensor gets one scale
+Only Sec. 3.1 is a fitting target (docs/design.md, "The loop": calibration). Each sensor gets one scale
 k on its calibration error sigmas (Kinect registration translation and rotation together;
 stereo hand-eye translation and rotation together), so the configured ratio between the
 two is kept. The error draws are reparameterised (sigma * eps with eps fixed: common

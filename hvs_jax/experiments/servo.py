@@ -24,10 +24,10 @@ from hvs_jax.planner import ik
 from hvs_jax.sensing import sense
 
 MODES = ("hybrid", "kinect_only")
-TOWARD_OPERATOR = np.array([0.0, 1.0, 0.0], np.float32)
-DOWN = np.array([0.0, 0.0, -1.0], np.float32)
+TOWARD_OPERATOR = np.array(workcell_lib.TOWARD_OPERATOR, np.float32)
+DOWN = np.array(workcell_lib.DOWN, np.float32)
 MOVE_SPEED_M_S = 0.10  # the demonstrator moves targets at ~10 cm/s (paper Sec. 3.1; assumed elsewhere)
-IDENTITY_QUAT = np.array([1.0, 0.0, 0.0, 0.0], np.float32)
+IDENTITY_QUAT = np.array(workcell_lib.IDENTITY_QUAT, np.float32)
 
 # Paper Table 1 and Sec. 3.4-3.5 (None: not reported).
 PAPER = {

@@ -19,12 +19,13 @@ import numpy as np
 from hvs_jax import kinematics
 from hvs_jax.planner import ik
 from hvs_jax.sensing import fusion, kinect, sense, stereo
+from hvs_jax import workcell
 from hvs_jax.workcell import PARK_Z_M, Workcell
 
 PAPER_ETOH_MEDIAN_MM = 38.0  # paper Sec. 3.1
 PAPER_EINH_MEDIAN_MM = 18.0  # paper Sec. 3.1
 BALL_SPEED_M_S = 0.10  # paper Sec. 3.1: ~10 cm/s
-TOWARD_OPERATOR = np.array([0.0, 1.0, 0.0], np.float32)
+TOWARD_OPERATOR = np.array(workcell.TOWARD_OPERATOR, np.float32)
 # The EtoH path: a rectangle in the x-z plane at y = 0.1 m, tool pointing at +y (assumed).
 PATH_CORNERS_M = np.array([[-0.4, 0.1, 0.5], [0.4, 0.1, 0.5], [0.4, 0.1, 0.9], [-0.4, 0.1, 0.9]], np.float32)
 # Bulls-eye placements (assumed; the paper gives "known reference positions"), facing -y.

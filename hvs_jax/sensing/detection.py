@@ -9,6 +9,8 @@ from dataclasses import dataclass
 
 from hvs_jax.sensing import camera
 
+NOT_SEEN_RANGE_M = 1e3  # range of a failed detection: finite, so gradients stay finite
+
 
 @register_dataclass
 @dataclass(frozen=True)

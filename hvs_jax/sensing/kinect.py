@@ -22,7 +22,6 @@ from hvs_jax.config import Config
 from hvs_jax.sensing import camera, detection
 
 N_KINECTS = 4
-NOT_SEEN_RANGE_M = 1e3  # range of a failed detection: finite, so gradients stay finite
 
 
 @register_dataclass
@@ -107,6 +106,6 @@ def detect(p: KinectParams, cam_pos, R_world_cam, dirs, dist_m, hit_geom, target
     detected = (pixels >= p.min_pixels) & (n > 0)
     return detection.Detection(
         position_m=jnp.where(detected, reported, 0.0), detected=detected, pixels=pixels,
-        range_m=jnp.where(detected, jnp.linalg.norm(reported - cam_pos), NOT_SEEN_RANGE_M),
+        range_m=jnp.where(detected, jnp.linalg.norm(reported - cam_pos), detection.NOT_SEEN_RANGE_M),
         rays=n.astype(jnp.int32),
     )

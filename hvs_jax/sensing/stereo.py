@@ -119,6 +119,6 @@ def detect(p: StereoParams, cam_pos, R_world_cam, dirs, dist_m, hit_geom, target
     detected = (pixels >= p.min_pixels) & (n > 0)
     return detection.Detection(
         position_m=jnp.where(detected, reported, 0.0), detected=detected, pixels=pixels,
-        range_m=jnp.where(detected, jnp.linalg.norm(reported - cam_pos), 1e3),
+        range_m=jnp.where(detected, jnp.linalg.norm(reported - cam_pos), detection.NOT_SEEN_RANGE_M),
         rays=n.astype(jnp.int32),
     )
