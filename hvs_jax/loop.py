@@ -92,8 +92,9 @@ class Task:
 
     @property
     def control_every(self) -> int:
-        """Physics steps per servo reference update (sim.control_dt_s)."""
-        return 1  # TEMPORARY: the reference changes every physics step (as before)
+        """Physics steps per servo reference update (sim.control_dt_s: 125 Hz, the UR CB3's rate)."""
+        sim = self.wc.config.sim
+        return int(round(sim.control_dt_s / sim.timestep_s))
 
     @functools.cached_property
     def schedule(self) -> sense.Schedule:

@@ -83,11 +83,7 @@ def _static_fingerprint(cfg: C.Config, monkeypatch) -> tuple:
             task.schedule, task.planning, task.execution, s.fusion, exp.name, len(exp.labels), exp.task.n_ticks)
 
 
-NOT_YET_READ = {"sim.control_dt_s"}  # the 125 Hz servo reference comes in the next commit
-
-
-@pytest.mark.parametrize("key", [pytest.param(k, marks=pytest.mark.xfail(strict=True)) if k in NOT_YET_READ else k
-                                 for k in C.static_keys()])
+@pytest.mark.parametrize("key", C.static_keys())
 def test_static_key_is_read_by_the_static_code(key, monkeypatch):
     base = _static_fingerprint(C.Config(), monkeypatch)
     other = _static_fingerprint(C.replace(C.Config(), {key: other_value(key)}), monkeypatch)

@@ -53,3 +53,24 @@ def test_pad_and_shard_round_trip():
     np.testing.assert_array_equal(padded[3:], jnp.broadcast_to(x[-1], (n - 3, 2)))
     sharded = parallel.shard_batch(padded)
     assert len(sharded.sharding.device_set) == parallel.n_devices()
+
+
+def test_execute_holds_the_reference_on_the_125_hz_grid(wc):
+    """physics.execute against a step-by-step servo that latches a new reference every
+    control period (the CB3's 125 Hz: every 4 physics steps of 2 ms) on the rollout's grid."""
+    from hvs_jax.planner import trajectory
+
+    q0 = jnp.asarray(wc.home_q, jnp.float32)
+    seg = trajectory.plan_segment(q0, q0 + 0.2, jnp.full(6, 2.0), jnp.full(6, 1.4))
+    k, dt, steps, step0, t0 = 4, wc.config.sim.timestep_s, 10, 50, 0.3
+    got = jax.jit(lambda: physics.execute(wc, seg, t0, q0, jnp.zeros(6), steps, k, step0))()
+    qpos, qvel, q_ref = q0, jnp.zeros(6), None
+    for j in range(steps):
+        n = step0 + j
+        if q_ref is None or n % k == 0:  # a control instant: latch the reference of the period's end
+            period_end = (n // k + 1) * k
+            q_ref = trajectory.sample(seg, t0 + (period_end - step0) * dt)[0]
+        qpos, qvel = physics.step(wc, qpos, qvel, q_ref)
+    np.testing.assert_allclose(np.asarray(got[0]), np.asarray(qpos), atol=1e-6)
+    every_step = jax.jit(lambda: physics.execute(wc, seg, t0, q0, jnp.zeros(6), steps, 1, step0))()
+    assert not np.allclose(np.asarray(got[0]), np.asarray(every_step[0]), atol=1e-7, rtol=0)
