@@ -238,7 +238,12 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
 
 
 def rollout(task: Task, p: LoopParams, sc: Scenario, trace: bool = False):
-    """One rollout: final Metrics (and the per-tick trace if asked). Pure; vmap over (p, sc)."""
+    """One rollout of the loop (Sec. 2.1-2.4): its final Metrics, and (trace=True) a Trace per tick.
+
+    p: LoopParams (scalar leaves, SI units); sc: Scenario (q0 (6,) rad, target_pos_m
+    (task.n_ticks, 3) world, target_quat (4,), key, goal_tick ()). Pure: vmap over (p, sc)
+    for a batch (`batched_rollout`, `run_batch`); the same key gives the same numbers.
+    """
     k_reg, k_he, k_ticks = jax.random.split(sc.key, 3)
     reg = kinect.registration(p.kinect, *kinect.registration_noise(k_reg))
     he = stereo.hand_eye(p.stereo, *stereo.hand_eye_noise(k_he))

@@ -42,6 +42,10 @@ def fusion_weights(dets: Detection, method: str = "closest2", sigma_m=None) -> j
 
 
 def fuse(dets: Detection, method: str = "closest2", sigma_m=None) -> tuple[jax.Array, jax.Array]:
-    """The fused EtoH estimate (3,) and whether any Kinect detected the target."""
+    """The fused EtoH estimate (3,) world [m] and whether any Kinect detected the target (Sec. 2.2).
+
+    dets: the four Kinects' detections (fields (4, ...): position_m (4, 3) world, detected (4,),
+    range_m (4,)); method: closest2 | all | inverse_variance (which needs sigma_m (4,) [m]).
+    """
     w = fusion_weights(dets, method, sigma_m)
     return jnp.sum(w[:, None] * dets.position_m, axis=0), jnp.any(dets.detected)
