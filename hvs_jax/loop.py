@@ -202,7 +202,8 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
                                  dither=relax is not None and relax.dither_depth)
     master_st, have = master.master_step(
         st.master, seen.etoh_m, seen.etoh_ok, seen.etoh_margin_m, seen.einh_m, seen.einh_ok, seen.einh_margin_m,
-        v.master.hysteresis_m, p.kinect_only, None if relax is None else relax.switch_temperature_m)
+        v.master.hysteresis_m, p.kinect_only, None if relax is None else relax.switch_temperature_m,
+        v.master.exit_margin_m)
     plan_st, planned = segments.plan_step(
         wc, task.planning, task.approach, task.standoff_m, None if relax is None else relax.discount_temperature_m,
         st.plan, master_st.s_m, master_st.s_ok, p.goal, p.weights, v.goal.yaw_hold_m,

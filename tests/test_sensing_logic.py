@@ -128,3 +128,10 @@ def test_soft_switch_tends_to_the_hard_rule(p_einh):
         soft = np.asarray(master.switch_soft(p_einh, a, b.astype(float), c, 0.05, t))
         errs.append(np.abs(soft - hard).mean())
     assert errs[0] > errs[1] > errs[2] and errs[2] < 1e-3
+
+
+def test_exit_margin_leaves_einh_earlier():
+    """master.exit_margin_m: EinH is left once the target is less than the margin inside the frustum."""
+    stay = master.switch(master.EINH, 0.2, True, 0.03, 0.05, False, 0.0)
+    leave = master.switch(master.EINH, 0.2, True, 0.03, 0.05, False, 0.04)
+    assert int(stay) == master.EINH and int(leave) == master.ETOH

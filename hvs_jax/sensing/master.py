@@ -1,7 +1,8 @@
 """The Master: EtoH/EinH source switching with hysteresis (paper Sec. 2.1).
 
 EtoH -> EinH once the target is inside the EinH frustum by the hysteresis margin (5 cm);
-EinH -> EtoH at once when the target leaves the frustum or is lost (no hysteresis back).
+EinH -> EtoH at once when the target leaves the frustum (by master.exit_margin_m, 0 in the
+paper: no hysteresis back) or is lost.
 A Kinect-only mode never switches. `switch_soft` is a relaxation with a temperature, for
 gradients, that tends to the hard rule as the temperature falls.
 """
@@ -18,7 +19,7 @@ ETOH = 0
 EINH = 1
 
 
-def switch(mode, etoh_margin_m, einh_detected, einh_margin_m, hysteresis_m, kinect_only=False):
+def switch(mode, etoh_margin_m, einh_detected, einh_margin_m, hysteresis_m, kinect_only=False, exit_margin_m=0.0):
     """Next source (ETOH or EINH).
 
     etoh_margin_m: how far inside the EinH frustum the EtoH estimate of the target is [m];
@@ -26,16 +27,17 @@ def switch(mode, etoh_margin_m, einh_detected, einh_margin_m, hysteresis_m, kine
     inside its frustum its own estimate lies.
     """
     to_einh = etoh_margin_m >= hysteresis_m
-    stay_einh = einh_detected & (einh_margin_m > 0.0)
+    stay_einh = einh_detected & (einh_margin_m > exit_margin_m)
     nxt = jnp.where(mode == EINH, jnp.where(stay_einh, EINH, ETOH), jnp.where(to_einh, EINH, ETOH))
     return jnp.where(kinect_only, ETOH, nxt).astype(jnp.int32)
 
 
-def switch_soft(p_einh, etoh_margin_m, einh_detect_prob, einh_margin_m, hysteresis_m, temperature_m):
+def switch_soft(p_einh, etoh_margin_m, einh_detect_prob, einh_margin_m, hysteresis_m, temperature_m,
+                exit_margin_m=0.0):
     """Probability of EinH next, given probability p_einh now; -> `switch` as temperature -> 0."""
     t = jnp.maximum(temperature_m, 1e-6)
     enter = jax.nn.sigmoid((etoh_margin_m - hysteresis_m) / t)
-    stay = einh_detect_prob * jax.nn.sigmoid(einh_margin_m / t)
+    stay = einh_detect_prob * jax.nn.sigmoid((einh_margin_m - exit_margin_m) / t)
     return (1.0 - p_einh) * enter + p_einh * stay
 
 
@@ -58,7 +60,7 @@ class MasterState:
 
 
 def master_step(st: MasterState, etoh_m, etoh_ok, etoh_margin_m, einh_m, einh_ok, einh_margin_m, hysteresis_m,
-                kinect_only, temperature_m=None) -> tuple[MasterState, jax.Array]:
+                kinect_only, temperature_m=None, exit_margin_m=0.0) -> tuple[MasterState, jax.Array]:
     """The switch stage (Sec. 2.1): the source for this tick and the estimate s it gives.
 
     temperature_m None: the hard rule (`switch`); a value: the relaxation, EinH with
@@ -68,13 +70,13 @@ def master_step(st: MasterState, etoh_m, etoh_ok, etoh_margin_m, einh_m, einh_ok
     etoh_margin_m = jnp.where(etoh_ok, etoh_margin_m, -1.0)
     s_etoh = jnp.where(etoh_ok, etoh_m, st.s_m)  # the last estimate when EtoH has none
     if temperature_m is None:
-        mode = switch(st.mode, etoh_margin_m, einh_ok, einh_margin_m, hysteresis_m, kinect_only)
+        mode = switch(st.mode, etoh_margin_m, einh_ok, einh_margin_m, hysteresis_m, kinect_only, exit_margin_m)
         p_einh = mode.astype(jnp.float32)
         use_einh = (mode == EINH) & einh_ok
         s_new = jnp.where(use_einh, einh_m, s_etoh)
     else:
         p_einh = switch_soft(st.p_einh, etoh_margin_m, einh_ok.astype(jnp.float32), einh_margin_m, hysteresis_m,
-                             temperature_m)
+                             temperature_m, exit_margin_m)
         p_einh = jnp.where(kinect_only, 0.0, p_einh)
         mode = jnp.where(p_einh > 0.5, EINH, ETOH).astype(jnp.int32)
         use_einh = (mode == EINH) & einh_ok
