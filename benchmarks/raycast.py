@@ -11,8 +11,6 @@ when other jobs share the cores). Agreement of the two on the same rays is print
 
 from __future__ import annotations
 
-import hvs_jax  # noqa: F401  (must precede any jax import)
-
 import argparse
 import json
 import time
@@ -22,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
+import hvs_jax  # noqa: F401  (must precede any jax import)
 from hvs_jax import parallel
 from hvs_jax import workcell as workcell_lib
 from hvs_jax.sensing import raycast

@@ -7,9 +7,9 @@ import json
 import sys
 from pathlib import Path
 
-import hvs_jax  # noqa: F401  (sets XLA flags before jax starts)
 import numpy as np
 
+import hvs_jax  # noqa: F401  (sets XLA flags before jax starts)
 from hvs_jax.config import ConfigError
 
 EXIT_USAGE = 2

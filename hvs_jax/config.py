@@ -22,9 +22,10 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 PI = math.pi
 
@@ -171,7 +172,7 @@ class MasterConfig:
     mode: str = param("hybrid", "-", "paper Sec. 3: Hybrid or Kinect-only", choices=("hybrid", "kinect_only"), role=TRACED)
     hysteresis_m: float = param(0.05, "m", "paper Sec. 2.1: 5 cm EtoH -> EinH", 0.0, 0.5, role=TUNABLE)
     exit_margin_m: float = param(
-        0.0, "m", "paper Sec. 2.1: EinH -> EtoH once the target is no longer this far inside the frustum (0: on leaving)",
+        0.0, "m", "paper Sec. 2.1: EinH -> EtoH once the target is less than this inside the frustum (0: on leaving)",
         -0.1, 0.2, role=TRACED)
     fusion: str = param(
         "closest2", "-", "paper Sec. 2.2: the two closest Kinects that see it, all four if that fails",

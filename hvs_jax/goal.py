@@ -41,11 +41,11 @@ class GoalParams:
     box_max_m: jax.Array  # (..., 3) m, workspace box upper corner, paper (0.9, 0.9, 1.2)
     yaw_limit_rad: jax.Array  # (...) rad, |gamma*| bound, paper pi/4
 
-    def replace(self, **kw) -> "GoalParams":
+    def replace(self, **kw) -> GoalParams:
         return dataclasses.replace(self, **kw)
 
     @classmethod
-    def from_config(cls, cfg: config_lib.Config | None = None) -> "GoalParams":
+    def from_config(cls, cfg: config_lib.Config | None = None) -> GoalParams:
         """GoalParams from a Config's goal and workspace sections (default: Config())."""
         cfg = cfg if cfg is not None else config_lib.Config()
         ws = cfg.workspace

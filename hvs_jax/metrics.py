@@ -42,7 +42,7 @@ class Geometry:
     mouth_half_m: tuple  # (x, z) semi-axes of geom 'mouth'
 
     @classmethod
-    def of(cls, wc: Workcell) -> "Geometry":
+    def of(cls, wc: Workcell) -> Geometry:
         m = wc.mj_model
         box, mouth_site = m.geom("face_box"), m.site("mouth")
         box_z = float(box.pos[2]) - float(mouth_site.pos[2])

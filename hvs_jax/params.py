@@ -79,7 +79,7 @@ class LoopParams:
     kinect: kinect.KinectParams  # from kinect.*
     stereo: stereo.StereoParams  # from stereo.*
 
-    def replace(self, **kw) -> "LoopParams":
+    def replace(self, **kw) -> LoopParams:
         return dataclasses.replace(self, **kw)
 
     @property

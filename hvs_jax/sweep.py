@@ -21,10 +21,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from hvs_jax import config as config_lib
+from hvs_jax import loop, stats
 from hvs_jax import spec as spec_lib
-from hvs_jax import loop
 from hvs_jax.config import ConfigError
-from hvs_jax import stats
 from hvs_jax.experiments import servo
 
 METRIC_OF = {"ball": "success_rate", "bullseye": "accuracy_mm", "straw": "success_rate", "hand": "success_rate",
@@ -128,7 +127,7 @@ def run(spec: SweepSpec, out: Path, progress=None, max_chunks: int | None = None
         for si, mode, seed, c in rows:
             cfg = config_lib.replace(cfg_static, spec.settings[si])
             ps.append(loop.with_mode(loop.default_params(cfg), mode))
-            scs.append(jax.tree.map(lambda x: x[c], builds[seed].scenarios))
+            scs.append(jax.tree.map(lambda x, c=c: x[c], builds[seed].scenarios))
         n = len(rows)
         stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)
         m = loop.run_batch(task, stack(ps), stack(scs), pad_to=spec.chunk)

@@ -36,12 +36,10 @@ import numpy as np
 import optax
 
 from hvs_jax import config as config_lib
-from hvs_jax import loop, parallel
+from hvs_jax import loop, parallel, stats
 from hvs_jax import spec as spec_lib
 from hvs_jax.config import ConfigError
-from hvs_jax import stats
 from hvs_jax.experiments import servo
-
 
 # The keys config.py declares TUNABLE: traced, with a derivation that takes a traced value
 # (loop.default_params(cfg, overrides)).
@@ -178,7 +176,7 @@ class Scale:
     log: np.ndarray  # (k,) bool
 
     @classmethod
-    def of(cls, keys) -> "Scale":
+    def of(cls, keys) -> Scale:
         lo, hi = (np.array(x, np.float64) for x in zip(*(bounds(k) for k in keys)))
         with np.errstate(divide="ignore"):
             log = (lo > 0) & (np.log10(hi / np.where(lo > 0, lo, 1.0)) > LOG_SCALE_DECADES)

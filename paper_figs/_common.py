@@ -8,8 +8,9 @@ import json
 import sys
 from pathlib import Path
 
-import hvs_jax  # noqa: F401  (sets XLA_FLAGS before anything imports jax)
 import matplotlib
+
+import hvs_jax  # noqa: F401  (sets XLA_FLAGS before anything imports jax)
 
 matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt  # noqa: E402

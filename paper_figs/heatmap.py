@@ -11,15 +11,15 @@ the metric against the second parameter at the paper's and the best first parame
 
 from __future__ import annotations
 
-import hvs_jax  # noqa: F401  (must precede any jax import)
 import csv
 import sys
 from pathlib import Path
 
-import numpy as np
-
 import _common as C
+import numpy as np
 from _common import plt
+
+import hvs_jax  # noqa: F401  (must precede any jax import)
 
 NAME = "heatmap"
 DEFAULT_SWEEP = C.SWEEPS / "alpha_hysteresis.toml"

@@ -10,12 +10,13 @@ and skipped; the exit status is 1 if any failed. From empty runs/, the inputs ta
 
 from __future__ import annotations
 
-import hvs_jax  # noqa: F401  (must precede any jax import)
 import importlib
 import sys
 import time
 
 import _common as C
+
+import hvs_jax  # noqa: F401  (must precede any jax import)
 
 FIGURES = ("workcell", "tracking", "table1", "timeline", "heatmap", "tuning")
 

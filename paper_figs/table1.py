@@ -9,14 +9,14 @@ the medians of time to goal and iterations, each beside the paper's number where
 
 from __future__ import annotations
 
-import hvs_jax  # noqa: F401  (must precede any jax import)
 import sys
 from pathlib import Path
 
-import numpy as np
-
 import _common as C
+import numpy as np
 from _common import plt
+
+import hvs_jax  # noqa: F401  (must precede any jax import)
 
 NAME = "table1"
 WIDTH = 0.2  # bar width, in scenario slots

@@ -12,14 +12,14 @@ Eq. 1 (hvs_jax.goal.discount), alpha, or 1 when |s - y| < near_m, at every plan.
 
 from __future__ import annotations
 
-import hvs_jax  # noqa: F401  (must precede any jax import)
 import sys
 from pathlib import Path
 
-import numpy as np
-
 import _common as C
+import numpy as np
 from _common import plt
+
+import hvs_jax  # noqa: F401  (must precede any jax import)
 
 NAME = "timeline"
 DEFAULT_WAYPOINT = 15  # seed 0, Hybrid: EinH, EtoH, EinH from 6.6 s; alpha -> 1 at 8.9 s; touch at 9.1 s

@@ -9,15 +9,15 @@ of the per-detection error, with the paper's medians (EtoH 38 mm, EinH 18 mm) an
 
 from __future__ import annotations
 
-import hvs_jax  # noqa: F401  (must precede any jax import)
 import csv
 import sys
 from pathlib import Path
 
-import numpy as np
-
 import _common as C
+import numpy as np
 from _common import plt
+
+import hvs_jax  # noqa: F401  (must precede any jax import)
 
 NAME = "tracking"
 SENSORS = {"etoh": ("EtoH", "4 Kinects, ball on the moving tooltip", C.ETOH),

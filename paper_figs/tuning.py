@@ -15,15 +15,15 @@ held_out ([{setting, success_rate, ci95_lo, ci95_hi, rollouts}]).
 
 from __future__ import annotations
 
-import hvs_jax  # noqa: F401  (must precede any jax import)
 import csv
 import sys
 from pathlib import Path
 
-import numpy as np
-
 import _common as C
+import numpy as np
 from _common import plt
+
+import hvs_jax  # noqa: F401  (must precede any jax import)
 
 NAME = "tuning"
 DEFAULT_TUNE = C.SWEEPS / "tune_alpha_hysteresis.toml"

@@ -12,18 +12,17 @@ centre and the 22 ball waypoints of Sec. 3.2.
 
 from __future__ import annotations
 
-import hvs_jax  # noqa: F401  (must precede any jax import)
 import itertools
 import sys
 from pathlib import Path
 
+import _common as C
 import mujoco
 import numpy as np
-
-import _common as C
-
-from hvs_jax import workcell as wc_lib
 from _common import plt
+
+import hvs_jax  # noqa: F401  (must precede any jax import)
+from hvs_jax import workcell as wc_lib
 
 NAME = "workcell"
 KINECT_COLORS = ("#9467bd", "#8c564b", "#e377c2", "#17becf")

@@ -3,8 +3,9 @@
 import sys
 from pathlib import Path
 
-import hvs_jax  # noqa: F401  (must precede any jax import)
 import pytest
+
+import hvs_jax  # noqa: F401  (must precede any jax import)
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the checkout: benchmarks/ for the references
 

@@ -7,18 +7,17 @@ another mount height; and MuJoCo C on a model whose hinges were given a tilted a
 off-origin anchor and a nonzero qpos0, for the general branches the UR10 does not use.
 """
 
-import hvs_jax  # noqa: F401  (must precede any jax import)
-
 import copy
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import oracles
 import pytest
 
+import hvs_jax  # noqa: F401  (must precede any jax import)
 from hvs_jax import config as config_lib
 from hvs_jax import kinematics as kin
-import oracles
 from hvs_jax import workcell
 from hvs_jax.planner import chain as chain_lib
 from hvs_jax.planner import ik

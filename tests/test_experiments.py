@@ -6,9 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hvs_jax import cli
+from hvs_jax import cli, stats
 from hvs_jax import config as C
-from hvs_jax import stats
 from hvs_jax.experiments import servo, table1
 
 ROOT = Path(__file__).resolve().parents[1]

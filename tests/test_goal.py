@@ -1,15 +1,15 @@
 """The goal update of Eq. 1 (Sec. 2.3): the closed-loop law, the box, the yaw, gradients, batches."""
 
-import hvs_jax  # noqa: F401  (must precede any jax import)
-
 import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
+import hvs_jax  # noqa: F401  (must precede any jax import)
 from hvs_jax import config as config_lib
 from hvs_jax import goal as G
 

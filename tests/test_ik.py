@@ -6,8 +6,6 @@ docs/design.md (`analytic_reachable` below) for the reachability mask. Every jit
 a module fixture, so each compiles once (a few s each on 2 cores).
 """
 
-import hvs_jax  # noqa: F401  (must precede any jax import)
-
 import math
 
 import jax
@@ -16,6 +14,7 @@ import mujoco
 import numpy as np
 import pytest
 
+import hvs_jax  # noqa: F401  (must precede any jax import)
 from hvs_jax.planner import ik, reach
 
 JAC_TOL = 1e-4  # float32 MJX against float64 MuJoCo C, m/rad and rad/rad

@@ -4,13 +4,12 @@ Only that it runs end to end on both solvers and that both solve these easy warm
 problems; the throughput numbers themselves are `hvs bench`'s business.
 """
 
-import hvs_jax  # noqa: F401  (must precede any jax import)
-
 import math
 
+import oracles
 import pytest
 
-import oracles
+import hvs_jax  # noqa: F401  (must precede any jax import)
 
 KEYS = ("jax_solves_per_s", "pk_solves_per_s", "ratio", "jax_converged_fraction",
         "pk_converged_fraction", "jax_iterations", "pk_iterations")

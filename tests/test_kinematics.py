@@ -10,14 +10,13 @@ world origin, where one float32 ulp is 2.4e-7 m, and a dozen chained transforms
 accumulate a few ulps.
 """
 
-import hvs_jax  # noqa: F401  (must precede any jax import)
-
 import jax
 import numpy as np
+import oracles
 import pytest
 
+import hvs_jax  # noqa: F401  (must precede any jax import)
 from hvs_jax import kinematics as kin
-import oracles
 
 POS_TOL_M = 1e-5  # MJX float32 vs a float64 reference, position
 ROT_TOL = 1e-5  # max |element| difference of rotation matrices (~rad for small errors)

@@ -9,9 +9,10 @@ import json
 import sys
 from pathlib import Path
 
-import hvs_jax  # noqa: F401  (must precede any jax import)
 import numpy as np
 import pytest
+
+import hvs_jax  # noqa: F401  (must precede any jax import)
 
 FIGS = Path(__file__).resolve().parents[1] / "paper_figs"
 sys.path.insert(0, str(FIGS))

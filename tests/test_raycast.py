@@ -15,8 +15,6 @@ orientations, aimed at random scene geoms with a jitter of about the geom's size
 every primitive type is hit, grazed and missed.
 """
 
-import hvs_jax  # noqa: F401  (must precede any jax import)
-
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -24,6 +22,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
+import hvs_jax  # noqa: F401  (must precede any jax import)
 from hvs_jax.sensing import raycast as rc
 
 DIST_TOL_M = 1e-4  # caster vs mjx.ray, where mjx.ray agrees with C to DIST_TOL_M / 2

@@ -36,8 +36,6 @@ half-disk means carry the golden-angle pattern's angular discrepancy, ~1e-3 at n
 integrate (1 - u)^(-1/2), singular at the rim: ~1-2 % at n = 1024.
 """
 
-import hvs_jax  # noqa: F401  (must precede any jax import)
-
 import dataclasses
 import functools
 
@@ -48,6 +46,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
+import hvs_jax  # noqa: F401  (must precede any jax import)
 from hvs_jax import config as config_lib
 from hvs_jax import kinematics, workcell
 from hvs_jax.sensing import camera, detection, kinect, raycast, sense, stereo
@@ -85,7 +84,7 @@ TINY_XML = f"""
 OCCLUDER_TOP_Z_M = 0.505
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _caster(scene):
     """One jitted `raycast.cast` per scene (scenes hash by identity)."""
     return jax.jit(functools.partial(raycast.cast, scene))
@@ -184,7 +183,7 @@ def kinect_quiet():
     return dataclasses.replace(p, depth_noise_mm=jnp.zeros(3), edge_smear_m=jnp.asarray(0.0))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _kinect_detect():
     return jax.jit(kinect.detect)
 
@@ -244,7 +243,7 @@ def stereo_quiet():
     return dataclasses.replace(p, point_noise_m=jnp.asarray(0.0))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _stereo_detect():
     return jax.jit(stereo.detect)
 

@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 
 from hvs_jax import config as C
-from hvs_jax import loop
-from hvs_jax import sweep
+from hvs_jax import loop, sweep
 from hvs_jax.config import ConfigError
 from hvs_jax.experiments import servo
 

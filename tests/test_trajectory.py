@@ -1,15 +1,15 @@
 """Segment trajectories (Sec. 2.3, 2.4): limits, exact endpoints, synchronised joints, gradients."""
 
-import hvs_jax  # noqa: F401  (must precede any jax import)
-
 import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
+import hvs_jax  # noqa: F401  (must precede any jax import)
 from hvs_jax.planner import trajectory as tr
 
 LIMIT_RTOL = 1e-4  # float32: sampled |qd|, |qdd| may exceed the limit by this fraction

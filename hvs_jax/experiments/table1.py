@@ -90,7 +90,8 @@ def write(rows: list[dict], out: Path) -> None:
     for r in rows:
         lines.append(
             f"| {r['scenario']} | {r['mode']} | {r['rollouts']} "
-            f"| {_fmt(r['success_rate'])} [{r['success_ci95_lo']:.2f}, {r['success_ci95_hi']:.2f}] / {_fmt(r['paper_success_rate'])} "
+            f"| {_fmt(r['success_rate'])} [{r['success_ci95_lo']:.2f}, {r['success_ci95_hi']:.2f}] "
+            f"/ {_fmt(r['paper_success_rate'])} "
             f"| {_fmt(r['time_to_goal_s'], 1)} / {_fmt(r['paper_time_to_goal_s'], 1)} "
             f"| {_fmt(r['iterations'], 0)} / {_fmt(r['paper_iterations'], 0)} "
             f"| {_fmt(r['accuracy_mm'], 1)} / {_fmt(r['paper_accuracy_mm'], 1)} |"

@@ -16,10 +16,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hvs_jax import kinematics
+from hvs_jax import kinematics, workcell
 from hvs_jax.planner import ik
 from hvs_jax.sensing import fusion, kinect, sense, stereo
-from hvs_jax import workcell
 from hvs_jax.workcell import PARK_Z_M, Workcell
 
 PAPER_ETOH_MEDIAN_MM = 38.0  # paper Sec. 3.1

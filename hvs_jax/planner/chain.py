@@ -30,7 +30,6 @@ import mujoco
 import numpy as np
 
 from hvs_jax.vec import quat_to_mat
-
 from hvs_jax.workcell import Workcell
 
 _SNAP = 1e-12  # host constants this close to 0 or +-1 are taken as exactly that

@@ -66,7 +66,7 @@ class IKWeights:
     w2: jax.Array  # (..., 3) unitless, on the approach axis error (a is a unit vector)
     c: jax.Array  # (..., 6) 1/rad^2, on the distance from q_ref
 
-    def replace(self, **kw) -> "IKWeights":
+    def replace(self, **kw) -> IKWeights:
         return dataclasses.replace(self, **kw)
 
 
@@ -143,7 +143,7 @@ def _tip_site(wc: Workcell, tool: str | None) -> int:
     return wc.ids.tip_site if tool is None else wc.ids.tip_sites[tool]
 
 
-_CHAINS: "weakref.WeakKeyDictionary[Workcell, chain_lib.Chain]" = weakref.WeakKeyDictionary()
+_CHAINS: weakref.WeakKeyDictionary[Workcell, chain_lib.Chain] = weakref.WeakKeyDictionary()
 
 
 def arm_chain(wc: Workcell) -> chain_lib.Chain:

@@ -40,11 +40,11 @@ class PlanState:
     have_next: jax.Array  # bool: a planned segment is waiting
     n_segments: jax.Array  # int32: segments started
 
-    def replace(self, **kw) -> "PlanState":
+    def replace(self, **kw) -> PlanState:
         return dataclasses.replace(self, **kw)
 
     @classmethod
-    def init(cls, q0, y0_m, a0, v_max_rad_s, a_max_rad_s2) -> "PlanState":
+    def init(cls, q0, y0_m, a0, v_max_rad_s, a_max_rad_s2) -> PlanState:
         """At rest at q0 (tip y0_m, tool axis a0): a zero-length segment, nothing planned."""
         seg = trajectory.plan_segment(q0, q0, v_max_rad_s, a_max_rad_s2)
         return cls(segment=seg, seg_t_s=jnp.asarray(0.0), wait_s=jnp.asarray(0.0), y_goal_m=y0_m, a_goal=a0,

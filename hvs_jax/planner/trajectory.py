@@ -51,7 +51,7 @@ class Segment:
     duration_s: jax.Array  # (...) s, t_e - t_0; 0 for a zero-length segment
     accel_fraction: jax.Array  # (...) t_accel / duration, in (0, 1/2]; 1/2 is triangular
 
-    def replace(self, **kw) -> "Segment":
+    def replace(self, **kw) -> Segment:
         return dataclasses.replace(self, **kw)
 
     @property

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import jax
 import jax.numpy as jnp
 from jax.tree_util import register_dataclass
-from dataclasses import dataclass
 
 from hvs_jax.sensing import camera
 

@@ -42,7 +42,7 @@ class KinectParams:
     calibration_centre_m: jax.Array  # (3,)
 
     @classmethod
-    def from_config(cls, cfg: Config) -> "KinectParams":
+    def from_config(cls, cfg: Config) -> KinectParams:
         k = cfg.kinect
         fh, fv = np.radians(k.fov_h_deg), np.radians(k.fov_v_deg)
         f = lambda x: jnp.asarray(x, jnp.float32)

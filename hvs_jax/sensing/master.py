@@ -55,7 +55,7 @@ class MasterState:
     s_ok: jax.Array  # bool: an estimate has been obtained
 
     @classmethod
-    def init(cls, s0_m) -> "MasterState":
+    def init(cls, s0_m) -> MasterState:
         return cls(mode=jnp.asarray(ETOH, jnp.int32), p_einh=jnp.asarray(0.0), s_m=s0_m, s_ok=jnp.array(False))
 
 

@@ -30,8 +30,8 @@ Differences from mjx.ray:
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Iterable
 
 import jax
 import jax.numpy as jnp

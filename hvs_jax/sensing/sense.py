@@ -117,7 +117,7 @@ class Schedule:
     stereo_delay: int
 
     @classmethod
-    def from_config(cls, cfg) -> "Schedule":
+    def from_config(cls, cfg) -> Schedule:
         tick = cfg.sim.tick_s
         every = lambda rate_hz: max(1, int(round(1.0 / (rate_hz * tick))))  # noqa: E731
         return cls(kinect_every=every(cfg.kinect.rate_hz), stereo_every=every(cfg.stereo.rate_hz),
@@ -134,7 +134,7 @@ class SenseState:
     stereo_buf: jax.Array  # (stereo_delay + 1, 4): EinH estimates
 
     @classmethod
-    def init(cls, schedule: Schedule) -> "SenseState":
+    def init(cls, schedule: Schedule) -> SenseState:
         return cls(kinect_buf=jnp.zeros((schedule.kinect_delay + 1, 4)),
                    stereo_buf=jnp.zeros((schedule.stereo_delay + 1, 4)))
 

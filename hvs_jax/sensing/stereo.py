@@ -38,7 +38,7 @@ class StereoParams:
     glossy_depth_bias_m: jax.Array
 
     @classmethod
-    def from_config(cls, cfg: Config) -> "StereoParams":
+    def from_config(cls, cfg: Config) -> StereoParams:
         s = cfg.stereo
         th = np.tan(np.radians(s.fov_h_deg) / 2)
         tv = th * s.height_px / s.width_px  # square pixels
