@@ -104,8 +104,8 @@ class SimConfig:
 
     timestep_s: float = param(0.002, "s", "assumed: 500 Hz physics", 1e-4, 0.02, role=STATIC)
     integrator: str = param(
-        "implicitfast", "-", "MuJoCo: implicit in the actuators' kv damping",
-        choices=("euler", "implicitfast", "implicit", "rk4"), role=STATIC
+        "implicitfast", "-", "MuJoCo: implicit in the actuators' kv damping (MJX has no full implicit)",
+        choices=("euler", "implicitfast", "rk4"), role=STATIC
     )
     control_dt_s: float = param(0.008, "s", "UR CB3 servo rate, 125 Hz", 1e-3, 0.1, role=STATIC)
     tick_s: float = param(

@@ -82,16 +82,7 @@ def site_jacobian(wc: Workcell, q, site: int | None = None):
     Rows are [linear velocity; angular velocity] in the world frame (as mj_jacSite), so
     [v; w] = J @ qdot.
     """
-    site = wc.ids.flange_site if site is None else site
-    m = wc.mjx_model
-    body = int(wc.mj_model.site_bodyid[site])
-
-    def one(qi):
-        d = mjx.com_pos(m, mjx_kinematics(wc, qi))
-        jacp, jacr = mjx.jac(m, d, d.site_xpos[site], body)
-        return jnp.concatenate([jacp.T, jacr.T], axis=0)[:, :6]
-
-    return batched(one, _check_q(q))
+    return pose_and_jacobian(wc, q, site)[2]
 
 
 def pose_and_jacobian(wc: Workcell, q, site: int | None = None):

@@ -1,8 +1,11 @@
-"""Every allowed value of every enum-valued config key runs: a four-tick rollout of finite metrics.
+"""Every allowed value of every enum-valued config key makes a working rollout.
 
-Values that are static (tool, integrator, fusion, planning, execution, experiment) compile
-a loop each; master.mode is traced and runs in one batch. A value that cannot work fails
-here, not as a traceback in a user's sweep (e.g. the inverse-variance fusion once did).
+Each value is traced through a whole rollout (`jax.eval_shape`: every stage, no compile),
+where a value that cannot work fails (the inverse-variance fusion once raised there), and
+gives Metrics of the right shapes. The values of the keys the loop branches on at run
+time or that caused that failure -- master.mode (traced) and master.fusion -- also run a
+four-tick rollout for real with finite metrics; compiling a loop for every static value
+(~20 compiles, minutes each on 2 cores) would dwarf the rest of the suite.
 """
 
 from __future__ import annotations
@@ -26,15 +29,31 @@ def test_the_enum_keys_are_the_ones_covered():
                               "planner.planning", "planner.execution", "experiment.name"}
 
 
-@pytest.mark.parametrize("key, value", CASES, ids=[f"{k}={v}" for k, v in CASES])
-def test_each_enum_value_runs_a_rollout(key, value):
+def _experiment(key, value):
     cfg = C.replace(C.Config(), {key: value, "experiment.horizon_s": HORIZON_S})
-    exp = servo.from_config(cfg)
+    return cfg, servo.from_config(cfg)
+
+
+@pytest.mark.parametrize("key, value", CASES, ids=[f"{k}={v}" for k, v in CASES])
+def test_each_enum_value_traces_a_rollout(key, value):
+    cfg, exp = _experiment(key, value)
+    sc = jax.tree.map(lambda x: x[0], exp.scenarios)
+    out = jax.eval_shape(lambda p: loop.rollout(exp.task, p, sc), loop.default_params(cfg))
+    assert out.success.shape == () and out.success.dtype == bool and out.time_to_goal_s.dtype == np.float32
+
+
+FUSIONS = C.field_meta("master.fusion")["choices"]
+MODES = C.field_meta("master.mode")["choices"]
+
+
+@pytest.mark.parametrize("fusion", FUSIONS)
+def test_each_fusion_runs_a_rollout_in_each_mode(fusion):
+    """A four-tick rollout per fusion method, in every Master mode (traced: one batch, one compile)."""
+    cfg, exp = _experiment("master.fusion", fusion)
     sc = jax.tree.map(lambda x: x[:1], exp.scenarios)
     p = loop.default_params(cfg)
-    m = loop.run_batch(exp.task, *loop.cross([p], sc))
+    m = loop.run_batch(exp.task, *loop.cross([loop.with_mode(p, mode) for mode in MODES], sc))
     for name, v in m.items():
-        assert np.all(np.isfinite(np.asarray(v, float))), (key, value, name)
-    assert exp.task.n_ticks == 4 and 0 <= int(m["einh_ticks"][0]) <= 4
-    if key == "master.mode" and value == "kinect_only":
-        assert int(m["einh_ticks"][0]) == 0
+        assert np.all(np.isfinite(np.asarray(v, float))), (fusion, name)
+    assert exp.task.n_ticks == 4 and np.all(m["einh_ticks"] <= 4)
+    assert int(m["einh_ticks"][MODES.index("kinect_only")]) == 0
