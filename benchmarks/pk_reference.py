@@ -52,11 +52,13 @@ def _mat_to_rpy(R: np.ndarray) -> tuple[float, float, float]:
         yaw = np.arctan2(-R[0, 1], R[1, 1])
     # the UR chain has several exact pi/2 pitches: make sure the conversion held
     cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
-    back = np.array([
-        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-        [-sp, cp * sr, cp * cr],
-    ])
+    back = np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
     assert np.abs(back - R).max() < 1e-9, "rpy conversion lost precision"
     return float(roll), float(pitch), float(yaw)
 
@@ -110,8 +112,10 @@ def arm_urdf(wc, end: str = "flange") -> tuple[str, str]:
         T_pb = _transform(m.body_pos[b], quat_to_mat(m.body_quat[b]))
         nj = int(m.body_jntnum[b])
         if nj == 0:
-            joints.append(f'<joint name="{name(b)}_fixed" type="fixed"><parent link="{parent}"/>'
-                          f'<child link="{name(b)}"/>{_origin(T_pb)}</joint>')
+            joints.append(
+                f'<joint name="{name(b)}_fixed" type="fixed"><parent link="{parent}"/>'
+                f'<child link="{name(b)}"/>{_origin(T_pb)}</joint>'
+            )
             links.append(name(b))
             continue
         if nj > 1 or m.jnt_type[m.body_jntadr[b]] != mujoco.mjtJoint.mjJNT_HINGE:
@@ -126,17 +130,22 @@ def arm_urdf(wc, end: str = "flange") -> tuple[str, str]:
         joints.append(
             f'<joint name="{jname}" type="revolute"><parent link="{parent}"/><child link="{child}"/>'
             f'{_origin(T_j)}<axis xyz="{" ".join(repr(float(v)) for v in axis)}"/>'
-            f'<limit lower="{lo!r}" upper="{hi!r}" effort="0" velocity="0"/></joint>')
+            f'<limit lower="{lo!r}" upper="{hi!r}" effort="0" velocity="0"/></joint>'
+        )
         links.append(child)
         if child != name(b):
-            joints.append(f'<joint name="{name(b)}_from_joint" type="fixed"><parent link="{child}"/>'
-                          f'<child link="{name(b)}"/>{_origin(_transform(-jpos, np.eye(3)))}</joint>')
+            joints.append(
+                f'<joint name="{name(b)}_from_joint" type="fixed"><parent link="{child}"/>'
+                f'<child link="{name(b)}"/>{_origin(_transform(-jpos, np.eye(3)))}</joint>'
+            )
             links.append(name(b))
     end_link = name(end_body)
     if site_id >= 0:
         T_s = _transform(m.site_pos[site_id], quat_to_mat(m.site_quat[site_id]))
-        joints.append(f'<joint name="{end}_fixed" type="fixed"><parent link="{end_link}"/>'
-                      f'<child link="{end}"/>{_origin(T_s)}</joint>')
+        joints.append(
+            f'<joint name="{end}_fixed" type="fixed"><parent link="{end_link}"/>'
+            f'<child link="{end}"/>{_origin(T_s)}</joint>'
+        )
         links.append(end)
         end_link = end
     body = "\n  ".join([f'<link name="{ln}"/>' for ln in links] + joints)
@@ -197,8 +206,7 @@ def pk_fk_and_jacobian(chain, q, base_world=None) -> tuple[np.ndarray, np.ndarra
     R0 = T_base[:3, :3]
     T = T_base @ T
     J = np.concatenate([R0 @ J[:, :3], R0 @ J[:, 3:]], axis=1)
-    return (T[:, :3, 3].reshape(batch + (3,)), T[:, :3, :3].reshape(batch + (3, 3)),
-            J.reshape(batch + (6, 6)))
+    return (T[:, :3, 3].reshape(batch + (3,)), T[:, :3, :3].reshape(batch + (3, 3)), J.reshape(batch + (6, 6)))
 
 
 def pk_throughput(wc, batch: int = 4096, repeats: int = 10, seed: int = 0, end: str = "flange") -> float:
@@ -297,8 +305,15 @@ def _wall_s(fn) -> float:
     return time.perf_counter() - t0
 
 
-def ik_throughput(wc, batch: int = 1024, seed: int = 0, repeats: int = 3, tool: str = "touch",
-                  pk_compile: bool = False, min_converged: float = IK_MIN_CONVERGED) -> dict:
+def ik_throughput(
+    wc,
+    batch: int = 1024,
+    seed: int = 0,
+    repeats: int = 3,
+    tool: str = "touch",
+    pk_compile: bool = False,
+    min_converged: float = IK_MIN_CONVERGED,
+) -> dict:
     """IK solves per second: hvs_jax.planner.ik (Eq. 2, LM) against pk.PseudoInverseIK, CPU.
 
     Same problems (`ik_problems`: `batch` goals from random configurations near home_q, at
@@ -370,13 +385,19 @@ def ik_throughput(wc, batch: int = 1024, seed: int = 0, repeats: int = 3, tool: 
     from hvs_jax import config as config_lib
 
     jax_times = time_ours((repeats + 1) // 2)
-    spec = {"config": config_lib.to_dict(wc.config),
-            "args": dict(batch=batch, seed=seed, tool=tool, repeats=repeats, pk_compile=pk_compile,
-                         min_converged=min_converged)}
-    code = ("import sys; sys.path.insert(0, sys.argv[2]); from benchmarks import pk_reference; "
-            "pk_reference._pk_ik_main(sys.argv[1])")
-    r = subprocess.run([sys.executable, "-c", code, json.dumps(spec), str(REPO_ROOT)],
-                       capture_output=True, text=True, timeout=1800)
+    spec = {
+        "config": config_lib.to_dict(wc.config),
+        "args": dict(
+            batch=batch, seed=seed, tool=tool, repeats=repeats, pk_compile=pk_compile, min_converged=min_converged
+        ),
+    }
+    code = (
+        "import sys; sys.path.insert(0, sys.argv[2]); from benchmarks import pk_reference; "
+        "pk_reference._pk_ik_main(sys.argv[1])"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code, json.dumps(spec), str(REPO_ROOT)], capture_output=True, text=True, timeout=1800
+    )
     if r.returncode != 0:
         raise RuntimeError(f"the pytorch-kinematics IK process failed: {r.stderr[-2000:]}")
     pk_stats = json.loads(r.stdout.strip().splitlines()[-1])
@@ -395,12 +416,14 @@ def ik_throughput(wc, batch: int = 1024, seed: int = 0, repeats: int = 3, tool: 
         "jax_devices": len(jax.devices()),
         "torch_threads": int(cores),
         "pk_compile": bool(pk_compile),
-        "note": (f"pk solves the 6-DoF tip pose (position + full rotation), ours the 5-DoF goal of "
-                 f"Eq. 2 (position + approach axis); same {batch} goals near home and warm starts "
-                 f"(+-0.25 rad); converged = MuJoCo FK tip <= 1 mm and axis <= 0.5 deg; each solver "
-                 f"at the fewest iterations giving >= {min_converged:.0%}; pk early-stops when all "
-                 f"converge, ours runs a fixed count; best of {repeats}, float32, CPU; pk timed in "
-                 f"its own process"),
+        "note": (
+            f"pk solves the 6-DoF tip pose (position + full rotation), ours the 5-DoF goal of "
+            f"Eq. 2 (position + approach axis); same {batch} goals near home and warm starts "
+            f"(+-0.25 rad); converged = MuJoCo FK tip <= 1 mm and axis <= 0.5 deg; each solver "
+            f"at the fewest iterations giving >= {min_converged:.0%}; pk early-stops when all "
+            f"converge, ours runs a fixed count; best of {repeats}, float32, CPU; pk timed in "
+            f"its own process"
+        ),
     }
 
 
@@ -426,10 +449,16 @@ def _pk_ik(wc, batch: int, seed: int, tool: str, repeats: int, pk_compile: bool,
 
     def pk_solver(max_iterations):
         s = pk.PseudoInverseIK(
-            chain, pos_tolerance=IK_POS_TOL_M, rot_tolerance=float(IK_AXIS_TOL_RAD),
-            retry_configs=th_init[:1], max_iterations=max_iterations,
-            early_stopping_any_converged=True, enforce_joint_limits=False, clamp_to_limits=True,
-            use_compile=pk_compile)
+            chain,
+            pos_tolerance=IK_POS_TOL_M,
+            rot_tolerance=float(IK_AXIS_TOL_RAD),
+            retry_configs=th_init[:1],
+            max_iterations=max_iterations,
+            early_stopping_any_converged=True,
+            enforce_joint_limits=False,
+            clamp_to_limits=True,
+            use_compile=pk_compile,
+        )
         s.initial_config = th_init  # (N * 1, 6): one warm start per problem
         return s
 

@@ -36,16 +36,17 @@ def random_states(wc, n: int, seed: int = 0):
     m = wc.mjx_model
     rng = np.random.default_rng(seed)
     q = rng.uniform(-np.pi, np.pi, (n, 6)).astype(np.float32)
-    body_of = {int(wc.mj_model.body_mocapid[b]): b for b in range(wc.mj_model.nbody)
-               if wc.mj_model.body_mocapid[b] >= 0}
-    mocap_pos = np.stack([np.broadcast_to(wc.mj_model.body_pos[body_of[i]], (n, 3))
-                          for i in range(wc.mj_model.nmocap)], axis=1).copy()
+    body_of = {
+        int(wc.mj_model.body_mocapid[b]): b for b in range(wc.mj_model.nbody) if wc.mj_model.body_mocapid[b] >= 0
+    }
+    mocap_pos = np.stack(
+        [np.broadcast_to(wc.mj_model.body_pos[body_of[i]], (n, 3)) for i in range(wc.mj_model.nmocap)], axis=1
+    ).copy()
     lo, hi = np.asarray(wc.config.workspace.box_min_m), np.asarray(wc.config.workspace.box_max_m)
     for i in wc.ids.target_mocap.values():
         mocap_pos[:, i] = rng.uniform(lo, hi, (n, 3))
     torso, upper, fore = wc.ids.operator_mocap
-    mocap_pos[:, torso] = np.stack([rng.uniform(-0.6, 0.6, n), rng.uniform(1.0, 1.4, n),
-                                    np.full(n, 0.3)], axis=1)
+    mocap_pos[:, torso] = np.stack([rng.uniform(-0.6, 0.6, n), rng.uniform(1.0, 1.4, n), np.full(n, 0.3)], axis=1)
     mocap_pos[:, upper] = mocap_pos[:, torso] + [0.22, -0.15, 0.15]
     mocap_pos[:, fore] = rng.uniform(lo + [0, 0.3, 0], hi + [0, 0.5, 0], (n, 3))
     quat = rng.normal(size=(n, wc.mj_model.nmocap, 4))
@@ -57,8 +58,7 @@ def random_states(wc, n: int, seed: int = 0):
         d = mjx.kinematics(m, d)
         return mjx.camlight(m, d)
 
-    return jax.jit(jax.vmap(one))(jnp.asarray(q), jnp.asarray(mocap_pos, jnp.float32),
-                                  jnp.asarray(quat, jnp.float32))
+    return jax.jit(jax.vmap(one))(jnp.asarray(q), jnp.asarray(mocap_pos, jnp.float32), jnp.asarray(quat, jnp.float32))
 
 
 def bundle(origin, aim, n_rays: int, key, spread: float = 0.15):
@@ -97,8 +97,14 @@ def _timed(fns: dict, args, repeats: int) -> dict:
     return {k: (min(wall[k]), min(cpu[k])) for k in fns}
 
 
-def run(batch: int = 1024, n_rays: int = 16, repeats: int = 20, groups=raycast.DEFAULT_GROUPS,
-        camera: int = 0, seed: int = 0) -> dict:
+def run(
+    batch: int = 1024,
+    n_rays: int = 16,
+    repeats: int = 20,
+    groups=raycast.DEFAULT_GROUPS,
+    camera: int = 0,
+    seed: int = 0,
+) -> dict:
     """Time both casters on the same sharded batch; us per ray = time / (batch * n_rays).
 
     `*_us_per_ray` is the best wall time; `*_cpu_us_per_ray` the best process CPU time
@@ -112,26 +118,36 @@ def run(batch: int = 1024, n_rays: int = 16, repeats: int = 20, groups=raycast.D
     origin = d.cam_xpos[:, camera]
     dirs = bundle(origin, d.site_xpos[:, ball], n_rays, jax.random.PRNGKey(seed))
     args = parallel.shard_batch((d.geom_xpos, d.geom_xmat, origin, dirs))
-    fns = {"raycast": jax.jit(jax.vmap(lambda *a: raycast.cast(scene, *a))),
-           "mjx_ray": jax.jit(jax.vmap(mjx_cast(wc, scene)))}
+    fns = {
+        "raycast": jax.jit(jax.vmap(lambda *a: raycast.cast(scene, *a))),
+        "mjx_ray": jax.jit(jax.vmap(mjx_cast(wc, scene))),
+    }
     times = _timed(fns, args, repeats)
     (d0, g0), (d1, g1) = (jax.device_get(f(*args)) for f in fns.values())
     per = 1e6 / (n * n_rays)
     ndev = parallel.n_devices()
-    out = {"batch": n, "rays": n_rays, "camera": camera, "groups": list(scene.groups),
-           "geoms_tested": scene.size, "devices": [str(x) for x in jax.devices()]}
+    out = {
+        "batch": n,
+        "rays": n_rays,
+        "camera": camera,
+        "groups": list(scene.groups),
+        "geoms_tested": scene.size,
+        "devices": [str(x) for x in jax.devices()],
+    }
     for k, (wall, cpu) in times.items():
         out[f"{k}_us_per_ray"] = wall * per
         out[f"{k}_cpu_us_per_ray"] = cpu * per / ndev
     out["speedup"] = times["mjx_ray"][0] / times["raycast"][0]
     out["speedup_cpu"] = times["mjx_ray"][1] / times["raycast"][1]
     same = g0 == g1
-    out.update({
-        "max_abs_dist_diff_m_same_geom": float(np.max(np.abs(d0 - d1)[same], initial=0.0)),
-        "geom_id_mismatches": int(np.sum(~same)),
-        "hit_fraction": float(np.mean(g1 >= 0)),
-        "rays_compared": int(g0.size),
-    })
+    out.update(
+        {
+            "max_abs_dist_diff_m_same_geom": float(np.max(np.abs(d0 - d1)[same], initial=0.0)),
+            "geom_id_mismatches": int(np.sum(~same)),
+            "hit_fraction": float(np.mean(g1 >= 0)),
+            "rays_compared": int(g0.size),
+        }
+    )
     return out
 
 
@@ -145,8 +161,7 @@ def main(argv=None):
     from hvs_jax import bench  # machine and versions, as `hvs bench` prints them
 
     results = [run(a.batch, r, a.repeats, camera=a.camera) for r in a.rays]
-    print(json.dumps({"machine": bench.machine(), "versions": bench.versions(),
-                      "results": results}, indent=2))
+    print(json.dumps({"machine": bench.machine(), "versions": bench.versions(), "results": results}, indent=2))
 
 
 if __name__ == "__main__":

@@ -25,8 +25,18 @@ import numpy as np
 from hvs_jax import _env, kinematics, parallel, physics
 from hvs_jax import workcell as workcell_lib
 
-PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "optax", "numpy", "rerun-sdk",
-            "matplotlib", "torch", "pytorch-kinematics")
+PACKAGES = (
+    "jax",
+    "jaxlib",
+    "mujoco",
+    "mujoco-mjx",
+    "optax",
+    "numpy",
+    "rerun-sdk",
+    "matplotlib",
+    "torch",
+    "pytorch-kinematics",
+)
 
 
 def versions() -> dict:
@@ -181,9 +191,14 @@ def loop_throughput(batch: int, horizon_s: float, seed: int, repeats: int = 2) -
     jax.block_until_ready(g(q0, q_ref))
     physics_s = best_time(lambda: jax.block_until_ready(g(q0, q_ref)), repeats)
     robot_s = batch * task.n_ticks * task.wc.config.sim.tick_s
-    return {"loop_robot_s_per_wall_s": robot_s / loop_s, "loop_vs_physics_only": loop_s / physics_s,
-            "loop_wall_s": loop_s, "loop_physics_only_wall_s": physics_s, "loop_batch": batch,
-            "loop_horizon_s": task.n_ticks * task.wc.config.sim.tick_s}
+    return {
+        "loop_robot_s_per_wall_s": robot_s / loop_s,
+        "loop_vs_physics_only": loop_s / physics_s,
+        "loop_wall_s": loop_s,
+        "loop_physics_only_wall_s": physics_s,
+        "loop_batch": batch,
+        "loop_horizon_s": task.n_ticks * task.wc.config.sim.tick_s,
+    }
 
 
 def _compile_probe_main(batch: int, steps: int) -> None:
@@ -253,15 +268,19 @@ def run(out_dir: Path, seed: int = 0, batch: int = 1024, steps: int = 200, progr
     progress("IK (Eq. 2) against pytorch-kinematics's batched IK, same problems and accuracy")
     try:
         ik_stats = pk_reference().ik_throughput(wc, batch=parallel.padded_size(1024), seed=seed, repeats=30)
-        progress(f"  ours {ik_stats['jax_solves_per_s']:,.0f} /s, pytorch-kinematics {ik_stats['pk_solves_per_s']:,.0f} /s")
+        progress(
+            f"  ours {ik_stats['jax_solves_per_s']:,.0f} /s, pytorch-kinematics {ik_stats['pk_solves_per_s']:,.0f} /s"
+        )
     except ImportError as e:
         progress(f"  pytorch-kinematics unavailable ({e}); ratio not measured")
         ik_stats = {}
 
     progress("loop: ball touching, 1024 rollouts x 2 s, against physics only")
     loop_stats = loop_throughput(parallel.padded_size(1024), 2.0, seed)
-    progress(f"  {loop_stats['loop_robot_s_per_wall_s']:.1f} robot-s per wall-s, "
-             f"{loop_stats['loop_vs_physics_only']:.2f} x physics only")
+    progress(
+        f"  {loop_stats['loop_robot_s_per_wall_s']:.1f} robot-s per wall-s, "
+        f"{loop_stats['loop_vs_physics_only']:.2f} x physics only"
+    )
 
     progress("compile: cold and warm persistent cache, fresh processes")
     cold, warm = compile_times(batch, steps)

@@ -73,8 +73,10 @@ def cmd_info(args) -> int:
         return 0
     w, m = info["workcell"], info["machine"]
     print(f"hvs_jax {hvs_jax.__version__}: hybrid multi-camera visual servoing (IROS 2018)")
-    print(f"workcell  inverted UR10 at {w['mount_height_m']} m, tool '{w['tool']}', "
-          f"nq={w['nq']} nbody={w['nbody']} ngeom={w['ngeom']} nmocap={w['nmocap']}")
+    print(
+        f"workcell  inverted UR10 at {w['mount_height_m']} m, tool '{w['tool']}', "
+        f"nq={w['nq']} nbody={w['nbody']} ngeom={w['ngeom']} nmocap={w['nmocap']}"
+    )
     print(f"          cameras {', '.join(w['cameras'])}")
     print(f"          physics dt {w['timestep_s'] * 1e3:g} ms, {w['integrator']}")
     print("versions  " + ", ".join(f"{k} {v}" for k, v in info["versions"].items() if v))
@@ -88,11 +90,17 @@ def cmd_bench(args) -> int:
     from hvs_jax import bench
 
     out = out_dir(args.out)
-    s = bench.run(out, seed=args.seed, batch=args.batch, steps=args.steps,
-                  progress=_status)
-    for key in ("mjx_vs_native_physics", "kinematics_vs_pytorch_kinematics", "sensing_vs_physics_tick",
-                "loop_robot_s_per_wall_s", "loop_vs_physics_only", "ik_vs_pytorch_kinematics",
-                "compile_cold_s", "compile_warm_s"):
+    s = bench.run(out, seed=args.seed, batch=args.batch, steps=args.steps, progress=_status)
+    for key in (
+        "mjx_vs_native_physics",
+        "kinematics_vs_pytorch_kinematics",
+        "sensing_vs_physics_tick",
+        "loop_robot_s_per_wall_s",
+        "loop_vs_physics_only",
+        "ik_vs_pytorch_kinematics",
+        "compile_cold_s",
+        "compile_warm_s",
+    ):
         v = s.get(key)
         print(f"{key:36s} {v:.3f}" if v is not None else f"{key:36s} n/a")
     print(f"wrote {out / 'summary.json'}")
@@ -186,11 +194,15 @@ def cmd_calibrate(args) -> int:
         if h["step"] % 10 == 0 or h["step"] == args.steps - 1:
             _status(f"{name} step {h['step']:3d}  scale {h['scale']:.3f}  median {h['median_mm']:.1f} mm")
 
-    res = calibrate.fit(wc, jax.random.PRNGKey(args.seed), n_rollouts=args.rollouts, steps=args.steps, progress=progress)
+    res = calibrate.fit(
+        wc, jax.random.PRNGKey(args.seed), n_rollouts=args.rollouts, steps=args.steps, progress=progress
+    )
     res["seed"] = args.seed
     _write_json(out / "summary.json", res)
-    lines = [f"{k.split('.')[1]} = {v}  # {k.split('.')[0]}; fitted by `hvs calibrate --seed {args.seed}`"
-             for k, v in res["fitted"].items()]
+    lines = [
+        f"{k.split('.')[1]} = {v}  # {k.split('.')[0]}; fitted by `hvs calibrate --seed {args.seed}`"
+        for k, v in res["fitted"].items()
+    ]
     (out / "fitted.toml").write_text("\n".join(lines) + "\n")
     for k, v in res["fitted"].items():
         print(f"{k} = {v}")
@@ -207,13 +219,24 @@ def cmd_table1(args) -> int:
     out = out_dir(args.out)
     cfg = _config(args)
     t0 = time.perf_counter()
-    rows = table1.run(cfg, seed=args.seed, rollouts=args.rollouts,
-                      progress=lambda m: _status(f"{m}  ({time.perf_counter() - t0:.0f} s)"))
+    rows = table1.run(
+        cfg,
+        seed=args.seed,
+        rollouts=args.rollouts,
+        progress=lambda m: _status(f"{m}  ({time.perf_counter() - t0:.0f} s)"),
+    )
     table1.write(rows, out)
-    _write_json(out / "summary.json", {
-        "experiment": "table1 (paper Table 1, Sec. 3.4-3.5)", "rows": rows, "seed": args.seed,
-        "rollouts": args.rollouts, "wall_s": time.perf_counter() - t0, "config": config_lib.to_dict(cfg),
-    })
+    _write_json(
+        out / "summary.json",
+        {
+            "experiment": "table1 (paper Table 1, Sec. 3.4-3.5)",
+            "rows": rows,
+            "seed": args.seed,
+            "rollouts": args.rollouts,
+            "wall_s": time.perf_counter() - t0,
+            "config": config_lib.to_dict(cfg),
+        },
+    )
     print((out / "table1.md").read_text(), end="")
     print(f"wrote {out / 'summary.json'}, table1.csv, table1.md")
     return 0
@@ -232,11 +255,15 @@ def cmd_run(args) -> int:
     metrics = servo.run(exp, modes=modes)
     rows = table1.rows_for(exp.name, metrics, modes)
     table1.write(rows, out)
-    per = [{"mode": m, "label": lab,
-            **{k: v[i][j].item() for k, v in metrics.items() if k not in loop.INTERNAL_METRICS}}
-           for i, m in enumerate(modes) for j, lab in enumerate(exp.labels)]
-    _write_json(out / "summary.json", {"experiment": exp.name, "rows": rows, "rollouts": per, "seed": args.seed,
-                                       "config": config_lib.to_dict(cfg)})
+    per = [
+        {"mode": m, "label": lab, **{k: v[i][j].item() for k, v in metrics.items() if k not in loop.INTERNAL_METRICS}}
+        for i, m in enumerate(modes)
+        for j, lab in enumerate(exp.labels)
+    ]
+    _write_json(
+        out / "summary.json",
+        {"experiment": exp.name, "rows": rows, "rollouts": per, "seed": args.seed, "config": config_lib.to_dict(cfg)},
+    )
     print((out / "table1.md").read_text(), end="")
     print(f"wrote {out / 'summary.json'}")
     return 0
@@ -265,8 +292,10 @@ def cmd_record(args) -> int:
         raise UsageError(f"--rollout {args.rollout}: {exp.name} has rollouts 0..{len(exp.labels) - 1}")
     _status(f"{exp.name} rollout {args.rollout} ({exp.labels[args.rollout]}), {args.mode}")
     m = record.record(exp, args.rollout, args.mode, out, seed=args.seed, spawn=spawn)
-    print(f"success {bool(m['success'])}  time_to_goal_s {float(m['time_to_goal_s']):.1f}  "
-          f"final_distance_m {float(m['final_distance_m']):.3f}  einh_ticks {int(m['einh_ticks'])}")
+    print(
+        f"success {bool(m['success'])}  time_to_goal_s {float(m['time_to_goal_s']):.1f}  "
+        f"final_distance_m {float(m['final_distance_m']):.3f}  einh_ticks {int(m['einh_ticks'])}"
+    )
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
     return 0
 
@@ -295,8 +324,10 @@ def cmd_tune(args) -> int:
     print(f"gradient check {'passed' if check['passed'] else 'FAILED'} (rtol {check['rtol']})")
     print(f"tuned at step {s['tuned_step']}: " + ", ".join(f"{k}={v:.4g}" for k, v in s["tuned"].items()))
     for r in s["held_out"]:
-        print(f"  held-out {r['setting']:<9} success {r['success_rate']:.3f} [{r['ci95_lo']:.2f}, {r['ci95_hi']:.2f}]"
-              f" over {r['rollouts']} rollouts  ({', '.join(f'{k}={v:.4g}' for k, v in r['params'].items())})")
+        print(
+            f"  held-out {r['setting']:<9} success {r['success_rate']:.3f} [{r['ci95_lo']:.2f}, {r['ci95_hi']:.2f}]"
+            f" over {r['rollouts']} rollouts  ({', '.join(f'{k}={v:.4g}' for k, v in r['params'].items())})"
+        )
     print(f"wrote {out / 'summary.json'} and {out / 'history.csv'}")
     return 0
 
@@ -340,8 +371,12 @@ def build_parser() -> argparse.ArgumentParser:
     t1.add_argument("--out", required=True, help="output folder")
     t1.add_argument("--config", help="TOML config (default: the built-in defaults)")
     t1.add_argument("--seed", type=seed_int, default=0)
-    t1.add_argument("--rollouts", type=positive_int, default=None,
-                    help="rollouts per experiment and mode (default: the paper's protocol sizes)")
+    t1.add_argument(
+        "--rollouts",
+        type=positive_int,
+        default=None,
+        help="rollouts per experiment and mode (default: the paper's protocol sizes)",
+    )
     t1.set_defaults(fn=cmd_table1)
 
     r = sub.add_parser("run", help="one experiment from a config (its [experiment] section)")
@@ -357,8 +392,11 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--rollout", type=int, default=0, help="rollout index, as in `hvs run`'s summary (default 0)")
     rec.add_argument("--mode", choices=("hybrid", "kinect_only"), default="hybrid")
     rec.add_argument("--seed", type=seed_int, default=0)
-    rec.add_argument("--spawn", action="store_true",
-                     help="also stream to a rerun viewer (without a display: saves only, with a note)")
+    rec.add_argument(
+        "--spawn",
+        action="store_true",
+        help="also stream to a rerun viewer (without a display: saves only, with a note)",
+    )
     rec.set_defaults(fn=cmd_record)
 
     sw = sub.add_parser("sweep", help="grid or random sweep of loop parameters; resumable")

@@ -57,14 +57,22 @@ class WorkcellConfig:
     mount_height_m: float = param(1.6, "m", "assumed (paper gives none; docs/design.md)", 1.0, 2.5, role=STATIC)
     kinect_positions_m: tuple = param(
         ((1.2, 1.2, 1.8), (-1.2, 1.2, 1.8), (-1.2, -1.2, 1.8), (1.2, -1.2, 1.8)),
-        "m", "assumed: the four top corners of the cell frame (paper Fig. 1, 4)", -3.0, 3.0, length=(4, 3), role=STATIC
+        "m",
+        "assumed: the four top corners of the cell frame (paper Fig. 1, 4)",
+        -3.0,
+        3.0,
+        length=(4, 3),
+        role=STATIC,
     )
     kinect_look_at_m: tuple = param(
         _vec(0.0, 0.0, 0.5), "m", "assumed: the centre of the workspace box", -3.0, 3.0, length=3, role=STATIC
     )
     tool: str = param(
-        "touch", "-", "paper Sec. 3: touch tip (3.2, 3.3), straw (3.4), gripper (3.5)",
-        choices=("touch", "straw", "gripper"), role=STATIC
+        "touch",
+        "-",
+        "paper Sec. 3: touch tip (3.2, 3.3), straw (3.4), gripper (3.5)",
+        choices=("touch", "straw", "gripper"),
+        role=STATIC,
     )
 
 
@@ -73,28 +81,61 @@ class ArmConfig:
     """The UR10 and its joint servos (UR10 datasheet, URScript manual)."""
 
     kp_nm_per_rad: tuple = param(
-        _vec(4000, 4000, 2000, 500, 500, 300), "N m/rad", "assumed: stiff position servo", 1.0, 1e5, length=6, role=STATIC
+        _vec(4000, 4000, 2000, 500, 500, 300),
+        "N m/rad",
+        "assumed: stiff position servo",
+        1.0,
+        1e5,
+        length=6,
+        role=STATIC,
     )
     kv_nms_per_rad: tuple = param(
         _vec(250, 250, 120, 25, 25, 12), "N m s/rad", "assumed: about critical damping", 0.0, 1e4, length=6, role=STATIC
     )
     joint_min_rad: tuple = param(
-        _vec(-2 * PI, -2 * PI, -PI, -2 * PI, -2 * PI, -2 * PI), "rad",
-        "UR10 datasheet +-360 deg; elbow +-180 deg as the ROS URDF", -2 * PI, 2 * PI, length=6, role=STATIC
+        _vec(-2 * PI, -2 * PI, -PI, -2 * PI, -2 * PI, -2 * PI),
+        "rad",
+        "UR10 datasheet +-360 deg; elbow +-180 deg as the ROS URDF",
+        -2 * PI,
+        2 * PI,
+        length=6,
+        role=STATIC,
     )
     joint_max_rad: tuple = param(
-        _vec(2 * PI, 2 * PI, PI, 2 * PI, 2 * PI, 2 * PI), "rad", "as joint_min_rad", -2 * PI, 2 * PI, length=6, role=STATIC
+        _vec(2 * PI, 2 * PI, PI, 2 * PI, 2 * PI, 2 * PI),
+        "rad",
+        "as joint_min_rad",
+        -2 * PI,
+        2 * PI,
+        length=6,
+        role=STATIC,
     )
     max_velocity_rad_s: tuple = param(
-        _vec(*(math.radians(v) for v in (120, 120, 180, 180, 180, 180))), "rad/s",
-        "UR10 datasheet: 120 deg/s shoulders, 180 deg/s elbow and wrists", 0.01, 10.0, length=6, role=TRACED
+        _vec(*(math.radians(v) for v in (120, 120, 180, 180, 180, 180))),
+        "rad/s",
+        "UR10 datasheet: 120 deg/s shoulders, 180 deg/s elbow and wrists",
+        0.01,
+        10.0,
+        length=6,
+        role=TRACED,
     )
     max_acceleration_rad_s2: tuple = param(
-        _vec(1.4, 1.4, 1.4, 1.4, 1.4, 1.4), "rad/s^2", "URScript movej default (not published)", 0.01, 50.0, length=6, role=TRACED
+        _vec(1.4, 1.4, 1.4, 1.4, 1.4, 1.4),
+        "rad/s^2",
+        "URScript movej default (not published)",
+        0.01,
+        50.0,
+        length=6,
+        role=TRACED,
     )
     home_q_rad: tuple = param(
-        _vec(2.002, -2.915, 1.7771, -2.0037, -2.002, 3.1416), "rad",
-        "assumed: touch tip at (0, 0, 0.7) m pointing at the operator (+y), stereo above the tool, by IK", -2 * PI, 2 * PI, length=6, role=STATIC
+        _vec(2.002, -2.915, 1.7771, -2.0037, -2.002, 3.1416),
+        "rad",
+        "assumed: touch tip at (0, 0, 0.7) m pointing at the operator (+y), stereo above the tool, by IK",
+        -2 * PI,
+        2 * PI,
+        length=6,
+        role=STATIC,
     )
 
 
@@ -104,13 +145,20 @@ class SimConfig:
 
     timestep_s: float = param(0.002, "s", "assumed: 500 Hz physics", 1e-4, 0.02, role=STATIC)
     integrator: str = param(
-        "implicitfast", "-", "MuJoCo: implicit in the actuators' kv damping (MJX has no full implicit)",
-        choices=("euler", "implicitfast", "rk4"), role=STATIC
+        "implicitfast",
+        "-",
+        "MuJoCo: implicit in the actuators' kv damping (MJX has no full implicit)",
+        choices=("euler", "implicitfast", "rk4"),
+        role=STATIC,
     )
     control_dt_s: float = param(0.008, "s", "UR CB3 servo rate, 125 Hz", 1e-3, 0.1, role=STATIC)
     tick_s: float = param(
-        0.1, "s", "the loop's tick: one EinH frame (paper Sec. 3: ~10 Hz); sensors, Master and planner act per tick",
-        0.01, 1.0, role=STATIC
+        0.1,
+        "s",
+        "the loop's tick: one EinH frame (paper Sec. 3: ~10 Hz); sensors, Master and planner act per tick",
+        0.01,
+        1.0,
+        role=STATIC,
     )
 
 
@@ -135,14 +183,26 @@ class KinectConfig:
     range_max_m: float = param(4.5, "m", "Kinect v2 datasheet", 0.1, 10.0, role=TRACED)
     rate_hz: float = param(5.0, "Hz", "paper Sec. 3: EtoH detections at ~5 Hz", 0.1, 100.0, role=STATIC)
     latency_s: float = param(0.1, "s", "assumed: one detection pipeline stage", 0.0, 2.0, role=STATIC)
-    min_pixels: float = param(40.0, "px", "assumed: segmentation threshold (morphological clean-up)", 0.0, 1e5, role=TRACED)
+    min_pixels: float = param(
+        40.0, "px", "assumed: segmentation threshold (morphological clean-up)", 0.0, 1e5, role=TRACED
+    )
     # Axial ToF noise sigma_z(z) = a0 + a1 z + a2 z^2 [mm], z in m: Fankhauser et al.,
     # "Kinect v2 for Mobile Robot Navigation: Evaluation and Modeling", ICAR 2015 (Fig. 7 fit).
-    depth_noise_mm: tuple = param(_vec(1.5, -0.5, 0.3), "mm, mm/m, mm/m^2", "Fankhauser et al. 2015", -10.0, 10.0, length=3, role=TRACED)
-    edge_smear_m: float = param(0.02, "m", "assumed: over-smoothing pulls silhouette pixels back (paper Sec. 3.3)", 0.0, 0.2, role=TRACED)
-    registration_trans_m: float = param(0.02928, "m", "fitted to paper Sec. 3.1 by `hvs calibrate --seed 2018` (optax)", 0.0, 0.2, role=TRACED)
-    registration_rot_deg: float = param(1.9523, "deg", "fitted to paper Sec. 3.1 by `hvs calibrate --seed 2018` (optax)", 0.0, 10.0, role=TRACED)
-    calibration_centre_m: tuple = param(_vec(0.0, 0.0, 0.5), "m", "assumed: registration is best at the cell centre", -3.0, 3.0, length=3, role=TRACED)
+    depth_noise_mm: tuple = param(
+        _vec(1.5, -0.5, 0.3), "mm, mm/m, mm/m^2", "Fankhauser et al. 2015", -10.0, 10.0, length=3, role=TRACED
+    )
+    edge_smear_m: float = param(
+        0.02, "m", "assumed: over-smoothing pulls silhouette pixels back (paper Sec. 3.3)", 0.0, 0.2, role=TRACED
+    )
+    registration_trans_m: float = param(
+        0.02928, "m", "fitted to paper Sec. 3.1 by `hvs calibrate --seed 2018` (optax)", 0.0, 0.2, role=TRACED
+    )
+    registration_rot_deg: float = param(
+        1.9523, "deg", "fitted to paper Sec. 3.1 by `hvs calibrate --seed 2018` (optax)", 0.0, 10.0, role=TRACED
+    )
+    calibration_centre_m: tuple = param(
+        _vec(0.0, 0.0, 0.5), "m", "assumed: registration is best at the cell centre", -3.0, 3.0, length=3, role=TRACED
+    )
 
 
 @dataclass(frozen=True)
@@ -159,24 +219,42 @@ class StereoConfig:
     latency_s: float = param(0.1, "s", "assumed", 0.0, 2.0, role=STATIC)
     min_pixels: float = param(40.0, "px", "assumed: segmentation threshold", 0.0, 1e6, role=TRACED)
     point_noise_m: float = param(0.002, "m", "assumed: per-point stereo matching noise", 0.0, 0.1, role=TRACED)
-    hand_eye_trans_m: float = param(0.00814, "m", "fitted to paper Sec. 3.1 by `hvs calibrate --seed 2018` (optax)", 0.0, 0.1, role=TRACED)
-    hand_eye_rot_deg: float = param(1.3561, "deg", "fitted to paper Sec. 3.1 by `hvs calibrate --seed 2018` (optax)", 0.0, 10.0, role=TRACED)
-    glossy_probability: float = param(0.1, "-", "assumed: paper Sec. 3.2 failures from glossy-ball depth", 0.0, 1.0, role=TRACED)
-    glossy_depth_bias_m: float = param(0.015, "m", "assumed: depth read short on a glossy surface", 0.0, 0.2, role=TRACED)
+    hand_eye_trans_m: float = param(
+        0.00814, "m", "fitted to paper Sec. 3.1 by `hvs calibrate --seed 2018` (optax)", 0.0, 0.1, role=TRACED
+    )
+    hand_eye_rot_deg: float = param(
+        1.3561, "deg", "fitted to paper Sec. 3.1 by `hvs calibrate --seed 2018` (optax)", 0.0, 10.0, role=TRACED
+    )
+    glossy_probability: float = param(
+        0.1, "-", "assumed: paper Sec. 3.2 failures from glossy-ball depth", 0.0, 1.0, role=TRACED
+    )
+    glossy_depth_bias_m: float = param(
+        0.015, "m", "assumed: depth read short on a glossy surface", 0.0, 0.2, role=TRACED
+    )
 
 
 @dataclass(frozen=True)
 class MasterConfig:
     """The Master's EtoH/EinH switching (paper Sec. 2.1)."""
 
-    mode: str = param("hybrid", "-", "paper Sec. 3: Hybrid or Kinect-only", choices=("hybrid", "kinect_only"), role=TRACED)
+    mode: str = param(
+        "hybrid", "-", "paper Sec. 3: Hybrid or Kinect-only", choices=("hybrid", "kinect_only"), role=TRACED
+    )
     hysteresis_m: float = param(0.05, "m", "paper Sec. 2.1: 5 cm EtoH -> EinH", 0.0, 0.5, role=TUNABLE)
     exit_margin_m: float = param(
-        0.0, "m", "paper Sec. 2.1: EinH -> EtoH once the target is less than this inside the frustum (0: on leaving)",
-        -0.1, 0.2, role=TRACED)
+        0.0,
+        "m",
+        "paper Sec. 2.1: EinH -> EtoH once the target is less than this inside the frustum (0: on leaving)",
+        -0.1,
+        0.2,
+        role=TRACED,
+    )
     fusion: str = param(
-        "closest2", "-", "paper Sec. 2.2: the two closest Kinects that see it, all four if that fails",
-        choices=("closest2", "all", "inverse_variance"), role=STATIC
+        "closest2",
+        "-",
+        "paper Sec. 2.2: the two closest Kinects that see it, all four if that fails",
+        choices=("closest2", "all", "inverse_variance"),
+        role=STATIC,
     )
 
 
@@ -185,9 +263,16 @@ class GoalConfig:
     """The goal update, Eq. 1 (paper Sec. 2.3)."""
 
     alpha: float = param(0.8, "-", "paper Sec. 2.3: movement discount alpha", 0.01, 1.0, role=TUNABLE)
-    near_m: float = param(0.02, "m", "paper Sec. 2.3: alpha = 1 when the target is closer than 2 cm", 0.0, 0.5, role=TUNABLE)
+    near_m: float = param(
+        0.02, "m", "paper Sec. 2.3: alpha = 1 when the target is closer than 2 cm", 0.0, 0.5, role=TUNABLE
+    )
     yaw_hold_m: float = param(
-        0.05, "m", "assumed: below this horizontal offset yaw(s - y) is noise, so a* keeps its yaw", 0.0, 1.0, role=TUNABLE
+        0.05,
+        "m",
+        "assumed: below this horizontal offset yaw(s - y) is noise, so a* keeps its yaw",
+        0.0,
+        1.0,
+        role=TUNABLE,
     )
 
 
@@ -195,26 +280,46 @@ class GoalConfig:
 class PlannerConfig:
     """Eq. 2 weights and the execution scheme (paper Sec. 2.3-2.4, Fig. 3)."""
 
-    w1_m: float = param(1e-3, "m", "assumed (paper: empirically set): W1 = 1 / w1_m^2 on the tip position", 1e-5, 1.0, role=TUNABLE)
+    w1_m: float = param(
+        1e-3, "m", "assumed (paper: empirically set): W1 = 1 / w1_m^2 on the tip position", 1e-5, 1.0, role=TUNABLE
+    )
     w2_rad: float = param(1e-2, "rad", "assumed: W2 = 1 / w2_rad^2 on the approach axis", 1e-4, 10.0, role=TUNABLE)
     c_rad: float = param(1.0, "rad", "assumed: C = 1 / c_rad^2 on the joint change", 1e-3, 1e3, role=TUNABLE)
     planning: str = param(
-        "stop_and_go", "-",
+        "stop_and_go",
+        "-",
         "paper Conclusions 3: the real arm stopped before each new plan (~1 Hz), which Table 1's times "
-        "reflect; 'parallel' is the design of Fig. 3", choices=("parallel", "stop_and_go"), role=STATIC)
-    stop_and_go_pause_s: float = param(0.7, "s", "assumed: gives the ~1 Hz cycle of paper Conclusions 3", 0.0, 10.0, role=TRACED)
-    execution: str = param("physics", "-", "MJX physics, or kinematic (the arm follows the reference exactly)",
-                           choices=("physics", "kinematic"), role=STATIC)
+        "reflect; 'parallel' is the design of Fig. 3",
+        choices=("parallel", "stop_and_go"),
+        role=STATIC,
+    )
+    stop_and_go_pause_s: float = param(
+        0.7, "s", "assumed: gives the ~1 Hz cycle of paper Conclusions 3", 0.0, 10.0, role=TRACED
+    )
+    execution: str = param(
+        "physics",
+        "-",
+        "MJX physics, or kinematic (the arm follows the reference exactly)",
+        choices=("physics", "kinematic"),
+        role=STATIC,
+    )
 
 
 @dataclass(frozen=True)
 class ExperimentConfig:
     """Which experiment `hvs run` runs (paper Sec. 3.2-3.5)."""
 
-    name: str = param("ball", "-", "paper Sec. 3.2 ball, 3.3 bullseye, 3.4 straw, 3.5 hand; free motion",
-                      choices=("ball", "bullseye", "straw", "hand", "free"), role=STATIC)
+    name: str = param(
+        "ball",
+        "-",
+        "paper Sec. 3.2 ball, 3.3 bullseye, 3.4 straw, 3.5 hand; free motion",
+        choices=("ball", "bullseye", "straw", "hand", "free"),
+        role=STATIC,
+    )
     repeats: int = param(1, "-", "rollouts per protocol case (each with its own noise draws)", 1, 10_000, role=STATIC)
-    horizon_s: float = param(0.0, "s", "simulated time per rollout; 0 = the experiment's default", 0.0, 600.0, role=STATIC)
+    horizon_s: float = param(
+        0.0, "s", "simulated time per rollout; 0 = the experiment's default", 0.0, 600.0, role=STATIC
+    )
 
 
 @dataclass(frozen=True)
@@ -250,8 +355,10 @@ class Config:
             raise ConfigError("sim.tick_s must be at least sim.control_dt_s")
         if self.sim.control_dt_s < self.sim.timestep_s:
             raise ConfigError("sim.control_dt_s must be at least sim.timestep_s")
-        for name, ratio in (("control_dt_s", self.sim.control_dt_s / self.sim.timestep_s),
-                            ("tick_s", self.sim.tick_s / self.sim.timestep_s)):
+        for name, ratio in (
+            ("control_dt_s", self.sim.control_dt_s / self.sim.timestep_s),
+            ("tick_s", self.sim.tick_s / self.sim.timestep_s),
+        ):
             if abs(ratio - round(ratio)) > 1e-6:
                 raise ConfigError(f"sim.{name} must be a whole number of sim.timestep_s")
 

@@ -73,9 +73,7 @@ def discount_soft(distance_m, alpha, near_m, temperature_m) -> jax.Array:
     return alpha + (1.0 - alpha) * w_near
 
 
-def goal_position(
-    y_m, s_m, alpha, box_min_m, box_max_m, near_m, temperature_m=None
-) -> jax.Array:
+def goal_position(y_m, s_m, alpha, box_min_m, box_max_m, near_m, temperature_m=None) -> jax.Array:
     """y* = y + alpha (s - y), alpha -> 1 within near_m, clipped to the box (Eq. 1, Sec. 2.3).
 
     temperature_m=None uses the hard discount; a value uses `discount_soft` (for gradients).
@@ -116,8 +114,17 @@ class Goal(NamedTuple):
     yaw_held: jax.Array  # (...) bool: a* kept a_prev (s - y shorter than yaw_hold_m horizontally)
 
 
-def goal(y_m, s_m, params: GoalParams, temperature_m=None, *, a_prev=None, yaw_hold_m=0.0, standoff_m: float = 0.0,
-         approach: str = "operator") -> Goal:
+def goal(
+    y_m,
+    s_m,
+    params: GoalParams,
+    temperature_m=None,
+    *,
+    a_prev=None,
+    yaw_hold_m=0.0,
+    standoff_m: float = 0.0,
+    approach: str = "operator",
+) -> Goal:
     """The goal of segment k from y = y_k(t0) and s = s_{k-1} (Eq. 1 and its constraints, Sec. 2.3).
 
     approach 'operator': a* = [sin gamma*, cos gamma*, 0] (Sec. 2.3), or a_prev when s - y is

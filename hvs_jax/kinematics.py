@@ -22,7 +22,7 @@ def batched(fn: Callable, q: jax.Array, core_ndim: int = 1):
     """Apply `fn` (defined on one joint vector) over the leading batch dims of `q`."""
     q = jnp.asarray(q)
     batch = q.shape[: q.ndim - core_ndim]
-    flat = q.reshape((-1,) + q.shape[q.ndim - core_ndim:])
+    flat = q.reshape((-1,) + q.shape[q.ndim - core_ndim :])
     out = jax.vmap(fn)(flat)
     return jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), out)
 

@@ -175,7 +175,10 @@ def init_state(task: Task, p: LoopParams, sc: Scenario) -> LoopState:
     y0, R0 = kinematics.tip_pose(wc, q0)
     v = p.values
     return LoopState(
-        qpos=q0, qvel=jnp.zeros(6), sense=sense.SenseState.init(task.schedule), master=master.MasterState.init(y0),
+        qpos=q0,
+        qvel=jnp.zeros(6),
+        sense=sense.SenseState.init(task.schedule),
+        master=master.MasterState.init(y0),
         plan=segments.PlanState.init(q0, y0, R0[:, 2], v.arm.max_velocity_rad_s, v.arm.max_acceleration_rad_s2),
         metrics=metrics_lib.init_metrics(task.n_ticks * wc.config.sim.tick_s),
     )
@@ -198,43 +201,113 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
     tick_s, dt = wc.config.sim.tick_s, wc.config.sim.timestep_s
     mocap, mocap_quat, d = _scene(task, st, target_pos, target_quat)
 
-    sense_st, seen = sense.sense(s, task.schedule, p.kinect, p.stereo, reg, he, st.sense, d, i, key,
-                                 dither=relax is not None and relax.dither_depth)
+    sense_st, seen = sense.sense(
+        s,
+        task.schedule,
+        p.kinect,
+        p.stereo,
+        reg,
+        he,
+        st.sense,
+        d,
+        i,
+        key,
+        dither=relax is not None and relax.dither_depth,
+    )
     master_st, have = master.master_step(
-        st.master, seen.etoh_m, seen.etoh_ok, seen.etoh_margin_m, seen.einh_m, seen.einh_ok, seen.einh_margin_m,
-        v.master.hysteresis_m, p.kinect_only, None if relax is None else relax.switch_temperature_m,
-        v.master.exit_margin_m)
+        st.master,
+        seen.etoh_m,
+        seen.etoh_ok,
+        seen.etoh_margin_m,
+        seen.einh_m,
+        seen.einh_ok,
+        seen.einh_margin_m,
+        v.master.hysteresis_m,
+        p.kinect_only,
+        None if relax is None else relax.switch_temperature_m,
+        v.master.exit_margin_m,
+    )
     plan_st, planned = segments.plan_step(
-        wc, task.planning, task.approach, task.standoff_m, None if relax is None else relax.discount_temperature_m,
-        st.plan, master_st.s_m, master_st.s_ok, p.goal, p.weights, v.goal.yaw_hold_m,
-        v.planner.stop_and_go_pause_s, v.arm.max_velocity_rad_s, v.arm.max_acceleration_rad_s2, tick_s,
-        task.steps_per_tick * dt)
-    qpos, qvel = physics.execute(wc, plan_st.segment, planned.seg_t0_s, st.qpos, st.qvel, task.steps_per_tick,
-                                 task.control_every, i * task.steps_per_tick, task.execution == "kinematic")
+        wc,
+        task.planning,
+        task.approach,
+        task.standoff_m,
+        None if relax is None else relax.discount_temperature_m,
+        st.plan,
+        master_st.s_m,
+        master_st.s_ok,
+        p.goal,
+        p.weights,
+        v.goal.yaw_hold_m,
+        v.planner.stop_and_go_pause_s,
+        v.arm.max_velocity_rad_s,
+        v.arm.max_acceleration_rad_s2,
+        tick_s,
+        task.steps_per_tick * dt,
+    )
+    qpos, qvel = physics.execute(
+        wc,
+        plan_st.segment,
+        planned.seg_t0_s,
+        st.qpos,
+        st.qvel,
+        task.steps_per_tick,
+        task.control_every,
+        i * task.steps_per_tick,
+        task.execution == "kinematic",
+    )
 
     # measure, from the true scene at the tick's start
     tip, aim = d.site_xpos[wc.ids.tip_site], d.site_xpos[s.target.aim_site]
-    ok, bad, dist, acc = metrics_lib.criterion(task.criterion, task.geometry, task.success_tol_m, tip, aim,
-                                               target_pos, d.xmat[s.target.body].reshape(3, 3))
+    ok, bad, dist, acc = metrics_lib.criterion(
+        task.criterion, task.geometry, task.success_tol_m, tip, aim, target_pos, d.xmat[s.target.body].reshape(3, 3)
+    )
     m = st.metrics
     counts = i >= goal_tick
     hard_mode = master_st.mode if relax is None else jnp.int32(0)
-    soft = soft_progress(m.soft_min_distance_m, m.soft_time_s, dist, counts, task.success_tol_m, tick_s,
-                         relax or SOFT_METRICS)
-    events = (metrics_lib.event_code(planned.boundary, planned.plan_now, planned.plan_now & planned.yaw_held,
-                                     seen.etoh_ok, seen.einh_ok, hard_mode)
-              ^ (metrics_lib.ray_code(jnp.where(seen.kinect_fresh, seen.kinects.rays, 0), seen.stereo_rays)
-                 << jnp.uint32(6)))
+    soft = soft_progress(
+        m.soft_min_distance_m, m.soft_time_s, dist, counts, task.success_tol_m, tick_s, relax or SOFT_METRICS
+    )
+    events = metrics_lib.event_code(
+        planned.boundary, planned.plan_now, planned.plan_now & planned.yaw_held, seen.etoh_ok, seen.einh_ok, hard_mode
+    ) ^ (metrics_lib.ray_code(jnp.where(seen.kinect_fresh, seen.kinects.rays, 0), seen.stereo_rays) << jnp.uint32(6))
     metrics = metrics_lib.measure(
-        m, ok=ok, bad=bad, dist_m=dist, acc_m=acc, counts=counts, t_s=i * tick_s, n_segments=st.plan.n_segments,
-        mode=master_st.mode, have=have, ik_failed=planned.plan_now & ~planned.converged, soft=soft, events=events)
+        m,
+        ok=ok,
+        bad=bad,
+        dist_m=dist,
+        acc_m=acc,
+        counts=counts,
+        t_s=i * tick_s,
+        n_segments=st.plan.n_segments,
+        mode=master_st.mode,
+        have=have,
+        ik_failed=planned.plan_now & ~planned.converged,
+        soft=soft,
+        events=events,
+    )
 
     new = LoopState(qpos=qpos, qvel=qvel, sense=sense_st, master=master_st, plan=plan_st, metrics=metrics)
     trace = Trace(
-        tip_m=tip, target_m=aim, s_m=master_st.s_m, mode=master_st.mode, p_einh=master_st.p_einh, distance_m=dist,
-        boundary=planned.boundary, y_goal_m=plan_st.y_goal_m, qpos=st.qpos, etoh_m=seen.etoh_m,
-        etoh_ok=seen.etoh_ok, einh_m=seen.einh_m, einh_ok=seen.einh_ok, mocap_pos_m=mocap, mocap_quat=mocap_quat,
-        kinect_m=seen.kinects.position_m, kinect_ok=seen.kinects.detected, segment=plan_st.segment)
+        tip_m=tip,
+        target_m=aim,
+        s_m=master_st.s_m,
+        mode=master_st.mode,
+        p_einh=master_st.p_einh,
+        distance_m=dist,
+        boundary=planned.boundary,
+        y_goal_m=plan_st.y_goal_m,
+        qpos=st.qpos,
+        etoh_m=seen.etoh_m,
+        etoh_ok=seen.etoh_ok,
+        einh_m=seen.einh_m,
+        einh_ok=seen.einh_ok,
+        mocap_pos_m=mocap,
+        mocap_quat=mocap_quat,
+        kinect_m=seen.kinects.position_m,
+        kinect_ok=seen.kinects.detected,
+        segment=plan_st.segment,
+    )
     return new, trace
 
 
@@ -255,8 +328,7 @@ def rollout(task: Task, p: LoopParams, sc: Scenario, trace: bool = False):
     step = lambda c, x: tick(task, p, reg, he, c, x)  # noqa: E731
     if task.relax is not None:  # gradients: recompute each tick on the way back, keep only the carry
         step = jax.checkpoint(step)
-    final, tr = jax.lax.scan(step, init_state(task, p, sc),
-                             (ticks, sc.target_pos_m, quats, keys, goal_ticks))
+    final, tr = jax.lax.scan(step, init_state(task, p, sc), (ticks, sc.target_pos_m, quats, keys, goal_ticks))
     return (final.metrics, tr) if trace else final.metrics
 
 

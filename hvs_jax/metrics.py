@@ -48,7 +48,8 @@ class Geometry:
         box_z = float(box.pos[2]) - float(mouth_site.pos[2])
         half = m.geom("mouth").size
         return cls(
-            ball_radius_m=float(m.geom("ball").size[0]), disc_radius_m=float(m.geom("bullseye").size[0]),
+            ball_radius_m=float(m.geom("ball").size[0]),
+            disc_radius_m=float(m.geom("bullseye").size[0]),
             face_half_x_m=float(box.size[0]),
             face_z_m=(box_z - float(box.size[2]), box_z + float(box.size[2])),
             mouth_half_m=(float(half[0]), float(half[2])),
@@ -87,12 +88,20 @@ class Metrics:
 def init_metrics(horizon_s: float) -> Metrics:
     """Metrics before the first tick (time to goal = the horizon: never)."""
     return Metrics(
-        success=jnp.array(False), failed=jnp.array(False), time_to_goal_s=jnp.asarray(horizon_s, jnp.float32),
-        iterations=jnp.asarray(0, jnp.int32), accuracy_m=jnp.asarray(1.0), final_distance_m=jnp.asarray(1.0),
-        min_distance_m=jnp.asarray(10.0), einh_ticks=jnp.asarray(0, jnp.int32),
-        lost_ticks=jnp.asarray(0, jnp.int32), ik_failures=jnp.asarray(0, jnp.int32),
-        soft_min_distance_m=jnp.asarray(NO_DISTANCE_M), soft_success=jnp.asarray(0.0),
-        soft_time_s=jnp.asarray(0.0), events=jnp.asarray(0, jnp.uint32),
+        success=jnp.array(False),
+        failed=jnp.array(False),
+        time_to_goal_s=jnp.asarray(horizon_s, jnp.float32),
+        iterations=jnp.asarray(0, jnp.int32),
+        accuracy_m=jnp.asarray(1.0),
+        final_distance_m=jnp.asarray(1.0),
+        min_distance_m=jnp.asarray(10.0),
+        einh_ticks=jnp.asarray(0, jnp.int32),
+        lost_ticks=jnp.asarray(0, jnp.int32),
+        ik_failures=jnp.asarray(0, jnp.int32),
+        soft_min_distance_m=jnp.asarray(NO_DISTANCE_M),
+        soft_success=jnp.asarray(0.0),
+        soft_time_s=jnp.asarray(0.0),
+        events=jnp.asarray(0, jnp.uint32),
     )
 
 
@@ -152,7 +161,7 @@ def event_code(*flags) -> jax.Array:
 def ray_code(*counts) -> jax.Array:
     """The sensors' kept-ray counts (the discrete part of each estimate) mixed into one uint32."""
     flat = jnp.concatenate([jnp.atleast_1d(c) for c in counts]).astype(jnp.uint32)
-    mix = jnp.asarray(RAY_MIX[:flat.shape[0]], jnp.uint32)
+    mix = jnp.asarray(RAY_MIX[: flat.shape[0]], jnp.uint32)
     return jnp.sum(flat * mix, dtype=jnp.uint32)
 
 
@@ -179,6 +188,8 @@ def measure(m: Metrics, *, ok, bad, dist_m, acc_m, counts, t_s, n_segments, mode
         einh_ticks=m.einh_ticks + (mode == master.EINH).astype(jnp.int32),
         lost_ticks=m.lost_ticks + (~have).astype(jnp.int32),
         ik_failures=m.ik_failures + ik_failed.astype(jnp.int32),
-        soft_min_distance_m=soft_min, soft_success=soft_ok, soft_time_s=soft_time,
+        soft_min_distance_m=soft_min,
+        soft_success=soft_ok,
+        soft_time_s=soft_time,
         events=m.events * jnp.uint32(EVENT_HASH) ^ events,
     )

@@ -69,8 +69,9 @@ def initialize_distributed(coordinator_address: str, num_processes: int, process
     Call it before anything runs on a device.
     """
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    jax.distributed.initialize(coordinator_address=coordinator_address, num_processes=num_processes,
-                               process_id=process_id)
+    jax.distributed.initialize(
+        coordinator_address=coordinator_address, num_processes=num_processes, process_id=process_id
+    )
 
 
 def to_host(x) -> np.ndarray:

@@ -102,14 +102,23 @@ def default_params(cfg: config_lib.Config, overrides: Mapping[str, jax.Array] | 
     def get(key):
         return overrides[key] if key in overrides else config_lib.get(cfg, key)
 
-    values = Values(**{
-        sec: cls(**{f.name: _leaf(f"{sec}.{f.name}", get(f"{sec}.{f.name}")) for f in dataclasses.fields(cls)})
-        for sec, cls in SECTION_VALUES.items()})
+    values = Values(
+        **{
+            sec: cls(**{f.name: _leaf(f"{sec}.{f.name}", get(f"{sec}.{f.name}")) for f in dataclasses.fields(cls)})
+            for sec, cls in SECTION_VALUES.items()
+        }
+    )
     goal = goal_lib.GoalParams.from_config(cfg).replace(
-        alpha=jnp.asarray(get("goal.alpha"), jnp.float32), near_m=jnp.asarray(get("goal.near_m"), jnp.float32))
+        alpha=jnp.asarray(get("goal.alpha"), jnp.float32), near_m=jnp.asarray(get("goal.near_m"), jnp.float32)
+    )
     weights = ik.weights_from_scales(get("planner.w1_m"), get("planner.w2_rad"), get("planner.c_rad"))
-    return LoopParams(values=values, goal=goal, weights=weights, kinect=kinect.KinectParams.from_config(cfg),
-                      stereo=stereo.StereoParams.from_config(cfg))
+    return LoopParams(
+        values=values,
+        goal=goal,
+        weights=weights,
+        kinect=kinect.KinectParams.from_config(cfg),
+        stereo=stereo.StereoParams.from_config(cfg),
+    )
 
 
 def with_mode(p: LoopParams, mode: str) -> LoopParams:

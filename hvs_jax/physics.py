@@ -34,8 +34,17 @@ def rollout(wc: Workcell, qpos0: jax.Array, q_ref: jax.Array):
     return qpos, qvel
 
 
-def execute(wc: Workcell, segment: trajectory.Segment, seg_t0_s, qpos, qvel, steps: int, control_every: int = 1,
-            step0=0, kinematic: bool = False):
+def execute(
+    wc: Workcell,
+    segment: trajectory.Segment,
+    seg_t0_s,
+    qpos,
+    qvel,
+    steps: int,
+    control_every: int = 1,
+    step0=0,
+    kinematic: bool = False,
+):
     """The execute stage: `steps` physics steps of the servos tracking `segment` from time seg_t0_s into it.
 
     The reference changes on the controller's grid, every `control_every` physics steps

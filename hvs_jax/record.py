@@ -53,8 +53,14 @@ PLAN_SAMPLES = 32  # points along a segment's tip path
 POINT_RADIUS_M = 0.012
 MODE_NAMES = {master.ETOH: "EtoH", master.EINH: "EinH"}
 COLORS = {  # RGB of the points and lines
-    "target": (40, 200, 80), "tip": (255, 255, 255), "goal": (255, 150, 0), "plan": (255, 150, 0),
-    "fused": (255, 230, 0), "etoh": (60, 120, 255), "einh": (230, 60, 230), "kinect": (120, 200, 255),
+    "target": (40, 200, 80),
+    "tip": (255, 255, 255),
+    "goal": (255, 150, 0),
+    "plan": (255, 150, 0),
+    "fused": (255, 230, 0),
+    "etoh": (60, 120, 255),
+    "einh": (230, 60, 230),
+    "kinect": (120, 200, 255),
 }
 
 
@@ -73,8 +79,9 @@ def scene_poses(wc: Workcell, qpos, mocap_pos_m, mocap_quat) -> dict:
     rows = []
     for q, mp, mq in zip(qpos, mocap_pos_m, mocap_quat):
         _set_scene(wc, d, q, mp, mq)
-        rows.append((d.xpos.copy(), d.xmat.reshape(-1, 3, 3).copy(),
-                     d.cam_xpos.copy(), d.cam_xmat.reshape(-1, 3, 3).copy()))
+        rows.append(
+            (d.xpos.copy(), d.xmat.reshape(-1, 3, 3).copy(), d.cam_xpos.copy(), d.cam_xmat.reshape(-1, 3, 3).copy())
+        )
     keys = ("body_pos_m", "R_world_body", "cam_pos_m", "R_world_cam")
     return {k: np.stack(v) for k, v in zip(keys, zip(*rows))}
 
@@ -114,8 +121,12 @@ def _drawn_geoms(task: loop.Task) -> list[int]:
     """Geoms as simulated: the cell, the arm, the configured tool (not the others), the task's target, the operator."""
     m, ids = task.wc.mj_model, task.wc.ids
     other_tools = set(TOOL_GEOM_GROUP.values()) - {ids.tool_geom_group}
-    return [g for g in range(m.ngeom) if m.geom_group[g] not in other_tools
-            and (m.geom_group[g] != TARGET_GEOM_GROUP or m.geom_bodyid[g] == task.sensing.target.body)]
+    return [
+        g
+        for g in range(m.ngeom)
+        if m.geom_group[g] not in other_tools
+        and (m.geom_group[g] != TARGET_GEOM_GROUP or m.geom_bodyid[g] == task.sensing.target.body)
+    ]
 
 
 def _times(t_s) -> rr.TimeColumn:
@@ -158,17 +169,28 @@ def log_cameras(rec: rr.RecordingStream, wc: Workcell, p: loop.LoopParams, t_s, 
         path = f"world/cameras/{wc.mj_model.cam(cam).name}"
         _log_pose(rec, path, t_s, poses["cam_pos_m"][:, cam], poses["R_world_cam"][:, cam])
         focal_px = (0.5 * c.width_px / float(sp.tan_half_h), 0.5 * c.height_px / float(sp.tan_half_v))
-        rec.log(path, rr.Pinhole(focal_length=focal_px, width=c.width_px, height=c.height_px,
-                                 camera_xyz=rr.ViewCoordinates.RUB,  # MuJoCo cameras look along -z, y up
-                                 image_plane_distance=c.range_max_m), static=True)
+        rec.log(
+            path,
+            rr.Pinhole(
+                focal_length=focal_px,
+                width=c.width_px,
+                height=c.height_px,
+                camera_xyz=rr.ViewCoordinates.RUB,  # MuJoCo cameras look along -z, y up
+                image_plane_distance=c.range_max_m,
+            ),
+            static=True,
+        )
 
 
 def _log_points(rec: rr.RecordingStream, path: str, t_s, pos_m, ok, color) -> None:
     """One point per tick (T, 3) where ok (T,), none where not."""
     ok = np.broadcast_to(ok, len(t_s)).astype(bool)
     k = int(ok.sum())
-    cols = rr.Points3D.columns(positions=pos_m[ok], colors=np.tile(color, (k, 1)).astype(np.uint8),
-                               radii=np.full(k, POINT_RADIUS_M, np.float32))
+    cols = rr.Points3D.columns(
+        positions=pos_m[ok],
+        colors=np.tile(color, (k, 1)).astype(np.uint8),
+        radii=np.full(k, POINT_RADIUS_M, np.float32),
+    )
     rec.send_columns(path, indexes=[_times(t_s)], columns=cols.partition(ok.astype(np.int32)))
 
 
@@ -183,8 +205,14 @@ def log_estimates(rec: rr.RecordingStream, task: loop.Task, t_s, tr: loop.Trace)
     _log_points(rec, "world/estimate/einh", t_s, tr.einh_m, tr.einh_ok, c["einh"])
     sampled = np.arange(len(t_s)) % task.schedule.kinect_every == 0  # the Kinects' own rate
     for k, cam in enumerate(task.sensing.kinect_cams):
-        _log_points(rec, f"world/estimate/{task.wc.mj_model.cam(cam).name}", t_s[sampled], tr.kinect_m[sampled, k],
-                    tr.kinect_ok[sampled, k], c["kinect"])
+        _log_points(
+            rec,
+            f"world/estimate/{task.wc.mj_model.cam(cam).name}",
+            t_s[sampled],
+            tr.kinect_m[sampled, k],
+            tr.kinect_ok[sampled, k],
+            c["kinect"],
+        )
 
 
 def _segment_at(tr: loop.Trace, i: int) -> trajectory.Segment:
@@ -210,26 +238,41 @@ def log_loop(rec: rr.RecordingStream, wc: Workcell, t_s, tr: loop.Trace) -> None
             seg = _segment_at(tr, i)
             if tr.boundary[i]:
                 y = ", ".join(f"{v:.3f}" for v in tr.y_goal_m[i])
-                rec.log("events", rr.TextLog(f"segment {segments[i]} starts: y* = ({y}) m, "
-                                             f"{float(seg.duration_s):.2f} s", level="DEBUG"))
-            rec.log("world/plan", rr.LineStrips3D([planned_tip_path_m(wc, seg)], colors=[COLORS["plan"]],
-                                                  radii=[0.004]))
+                rec.log(
+                    "events",
+                    rr.TextLog(
+                        f"segment {segments[i]} starts: y* = ({y}) m, {float(seg.duration_s):.2f} s", level="DEBUG"
+                    ),
+                )
+            rec.log(
+                "world/plan", rr.LineStrips3D([planned_tip_path_m(wc, seg)], colors=[COLORS["plan"]], radii=[0.004])
+            )
 
 
 def _rollout_document(exp: Experiment, index: int, mode: str, metrics: dict, seed: int | None) -> str:
-    lines = [f"# {exp.name}, rollout {index}: {exp.labels[index]}", "",
-             f"mode **{mode}**" + (f", seed {seed}" if seed is not None else ""), "",
-             "| metric | value |", "|---|---|"]
-    lines += [f"| {k} | {v.item():.4g} |" if v.dtype.kind == "f" else f"| {k} | {v.item()} |"
-              for k, v in metrics.items() if k not in loop.INTERNAL_METRICS]
+    lines = [
+        f"# {exp.name}, rollout {index}: {exp.labels[index]}",
+        "",
+        f"mode **{mode}**" + (f", seed {seed}" if seed is not None else ""),
+        "",
+        "| metric | value |",
+        "|---|---|",
+    ]
+    lines += [
+        f"| {k} | {v.item():.4g} |" if v.dtype.kind == "f" else f"| {k} | {v.item()} |"
+        for k, v in metrics.items()
+        if k not in loop.INTERNAL_METRICS
+    ]
     return "\n".join(lines)
 
 
 def blueprint() -> rrb.Blueprint:
     """The workcell in 3D beside the loop's plots, events and the rollout's summary."""
-    side = rrb.Vertical(rrb.TimeSeriesView(origin="/plots", name="loop"),
-                        rrb.TextLogView(origin="/events", name="events"),
-                        rrb.TextDocumentView(origin="/rollout", name="rollout"))
+    side = rrb.Vertical(
+        rrb.TimeSeriesView(origin="/plots", name="loop"),
+        rrb.TextLogView(origin="/events", name="events"),
+        rrb.TextDocumentView(origin="/rollout", name="rollout"),
+    )
     workcell = rrb.Spatial3DView(origin="/world", name="workcell")
     return rrb.Blueprint(rrb.Horizontal(workcell, side, column_shares=[3, 1]))
 
@@ -239,8 +282,16 @@ def display_available() -> bool:
     return not sys.platform.startswith("linux") or bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
-def record(exp: Experiment, index: int, mode: str, path: str | Path, *, seed: int | None = None,
-           params: loop.LoopParams | None = None, spawn: bool = False) -> dict:
+def record(
+    exp: Experiment,
+    index: int,
+    mode: str,
+    path: str | Path,
+    *,
+    seed: int | None = None,
+    params: loop.LoopParams | None = None,
+    spawn: bool = False,
+) -> dict:
     """Run rollout `index` of `exp` in `mode`, write its recording to `path` (and stream it to a
     spawned viewer if `spawn`); returns the rollout's metrics. `seed` is only noted in the recording."""
     wc = exp.task.wc
@@ -257,8 +308,11 @@ def record(exp: Experiment, index: int, mode: str, path: str | Path, *, seed: in
         rec.save(path, default_blueprint=blueprint())
     rec.send_recording_name(f"{exp.name} rollout {index} ({exp.labels[index]}), {mode}")
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-    rec.log("rollout", rr.TextDocument(_rollout_document(exp, index, mode, metrics, seed), media_type="text/markdown"),
-            static=True)
+    rec.log(
+        "rollout",
+        rr.TextDocument(_rollout_document(exp, index, mode, metrics, seed), media_type="text/markdown"),
+        static=True,
+    )
     log_workcell(rec, exp.task, t_s, poses)
     log_cameras(rec, wc, p, t_s, poses)
     log_estimates(rec, exp.task, t_s, tr)

@@ -27,8 +27,9 @@ def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def bootstrap_median(x, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED,
-                     level: float = 0.95) -> tuple[float, float]:
+def bootstrap_median(
+    x, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED, level: float = 0.95
+) -> tuple[float, float]:
     """Percentile-bootstrap interval (lo, hi) of the median of x (1-D, non-empty)."""
     x = np.asarray(x, float)
     b = np.random.default_rng(seed).choice(x, (resamples, x.size)).astype(float)

@@ -26,10 +26,29 @@ from hvs_jax import spec as spec_lib
 from hvs_jax.config import ConfigError
 from hvs_jax.experiments import servo
 
-METRIC_OF = {"ball": "success_rate", "bullseye": "accuracy_mm", "straw": "success_rate", "hand": "success_rate",
-             "free": "success_rate"}
-COLUMNS = ["chunk", "experiment", "setting", "mode", "seed", "case", "success", "failed", "time_to_goal_s",
-           "iterations", "accuracy_mm", "min_distance_mm", "einh_ticks", "lost_ticks"]
+METRIC_OF = {
+    "ball": "success_rate",
+    "bullseye": "accuracy_mm",
+    "straw": "success_rate",
+    "hand": "success_rate",
+    "free": "success_rate",
+}
+COLUMNS = [
+    "chunk",
+    "experiment",
+    "setting",
+    "mode",
+    "seed",
+    "case",
+    "success",
+    "failed",
+    "time_to_goal_s",
+    "iterations",
+    "accuracy_mm",
+    "min_distance_mm",
+    "einh_ticks",
+    "lost_ticks",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,8 +70,9 @@ def load_spec(path: str | Path, sets=()) -> SweepSpec:
     """Read and check a sweep file (`sets`: --set items on its base config); ConfigError names what is wrong."""
     path = Path(path)
     t = spec_lib.read(path, "sweep", {"sweep", "grid", "random"})
-    s = spec_lib.check_table(t.get("sweep", {}), "sweep",
-                             {"experiments", "modes", "seeds", "chunk", "config", "samples", "sample_seed"})
+    s = spec_lib.check_table(
+        t.get("sweep", {}), "sweep", {"experiments", "modes", "seeds", "chunk", "config", "samples", "sample_seed"}
+    )
     experiments = spec_lib.choices(s, "experiments", ["ball"], servo.EXPERIMENTS, "sweep", "experiment")
     modes = spec_lib.choices(s, "modes", ["hybrid"], servo.MODES, "sweep", "mode")
     seeds = spec_lib.integers(s, "seeds", [0], 0, spec_lib.SEED_MAX, "seeds", "sweep")
@@ -68,7 +88,9 @@ def load_spec(path: str | Path, sets=()) -> SweepSpec:
         n = spec_lib.integer(s, "samples", 16, 1, 1 << 20, "sweep")
         rng = np.random.default_rng(spec_lib.integer(s, "sample_seed", 0, 0, spec_lib.SEED_MAX - 1, "sweep"))
         for k, v in rnd.items():
-            if not (isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) for x in v) and v[0] <= v[1]):
+            if not (
+                isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) for x in v) and v[0] <= v[1]
+            ):
                 raise ConfigError(f"random.{k} must be [low, high]")
         settings = [{k: float(rng.uniform(*v)) for k, v in rnd.items()} for _ in range(n)]
     else:
@@ -111,7 +133,7 @@ def run(spec: SweepSpec, out: Path, progress=None, max_chunks: int | None = None
         rows = [(si, mode, seed, c) for si, mode, seed in items for c in range(cases)]
         for k in range(0, len(rows), spec.chunk):
             cid = f"{exp_name}|{'&'.join(f'{a}={b}' for a, b in static) or '-'}|{k // spec.chunk}"
-            jobs.append((cid, exp_name, cfg_static, rows[k:k + spec.chunk]))
+            jobs.append((cid, exp_name, cfg_static, rows[k : k + spec.chunk]))
     total_rollouts = sum(len(j[3]) for j in jobs)
     todo = [j for j in jobs if j[0] not in done]
     t0, ran, n_done = time.perf_counter(), 0, total_rollouts - sum(len(j[3]) for j in todo)
@@ -138,10 +160,25 @@ def run(spec: SweepSpec, out: Path, progress=None, max_chunks: int | None = None
                 new_file = False
             keys = sorted({k for st in spec.settings for k in st})
             for j, (si, mode, seed, c) in enumerate(rows):
-                w.writerow([cid, exp_name, si, mode, seed, c, int(m["success"][j]), int(m["failed"][j]),
-                            f"{m['time_to_goal_s'][j]:.3f}", int(m["iterations"][j]), f"{m['accuracy_m'][j] * 1e3:.3f}",
-                            f"{m['min_distance_m'][j] * 1e3:.3f}", int(m["einh_ticks"][j]), int(m["lost_ticks"][j])]
-                           + [spec.settings[si].get(k, "") for k in keys])
+                w.writerow(
+                    [
+                        cid,
+                        exp_name,
+                        si,
+                        mode,
+                        seed,
+                        c,
+                        int(m["success"][j]),
+                        int(m["failed"][j]),
+                        f"{m['time_to_goal_s'][j]:.3f}",
+                        int(m["iterations"][j]),
+                        f"{m['accuracy_m'][j] * 1e3:.3f}",
+                        f"{m['min_distance_m'][j] * 1e3:.3f}",
+                        int(m["einh_ticks"][j]),
+                        int(m["lost_ticks"][j]),
+                    ]
+                    + [spec.settings[si].get(k, "") for k in keys]
+                )
         ran += n
         n_done += n
         if progress:

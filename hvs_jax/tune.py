@@ -87,9 +87,24 @@ def load_spec(path: str | Path, sets=()) -> TuneSpec:
     """Read and check a tune file (`sets`: --set items on its base config); ConfigError names what is wrong."""
     path = Path(path)
     t = spec_lib.read(path, "tune", {"tune", "relax", "grid"})
-    s = spec_lib.check_table(t.get("tune", {}), "tune", {
-        "experiment", "mode", "params", "train_seeds", "heldout_seeds", "cases", "steps", "learning_rate",
-        "horizon_s", "time_weight", "fd_step", "config"})
+    s = spec_lib.check_table(
+        t.get("tune", {}),
+        "tune",
+        {
+            "experiment",
+            "mode",
+            "params",
+            "train_seeds",
+            "heldout_seeds",
+            "cases",
+            "steps",
+            "learning_rate",
+            "horizon_s",
+            "time_weight",
+            "fd_step",
+            "config",
+        },
+    )
     exp = s.get("experiment", "ball")
     if exp not in SUCCESS_EXPERIMENTS:
         raise ConfigError(f"tune.experiment: {exp!r} is not one of {', '.join(SUCCESS_EXPERIMENTS)}")
@@ -112,18 +127,33 @@ def load_spec(path: str | Path, sets=()) -> TuneSpec:
     horizon = s.get("horizon_s")
     horizon = None if horizon is None else spec_lib.number(s, "horizon_s", None, 0.5, 600.0)
     r = spec_lib.check_table(t.get("relax", {}), "relax", {f.name for f in dataclasses.fields(loop.Relaxation)})
-    relax = loop.Relaxation(**{k: spec_lib.flag(r, k, "relax") if isinstance(getattr(loop.Relaxation, k), bool)
-                               else spec_lib.number(r, k, None, 1e-5, 1.0, "relax") for k in r})
+    relax = loop.Relaxation(
+        **{
+            k: spec_lib.flag(r, k, "relax")
+            if isinstance(getattr(loop.Relaxation, k), bool)
+            else spec_lib.number(r, k, None, 1e-5, 1.0, "relax")
+            for k in r
+        }
+    )
     base = spec_lib.base_config(s, path, sets)
     grid = spec_lib.check_table(t.get("grid", {}), "grid", params)
     for setting in spec_lib.grid_settings(grid):
         config_lib.replace(base, setting)  # checks type and range
     spec = TuneSpec(
-        experiment=exp, mode=mode, params=tuple(params), train_seeds=train, heldout_seeds=held,
-        cases=cases, steps=spec_lib.integer(s, "steps", 30, 0, 10_000),
-        learning_rate=spec_lib.number(s, "learning_rate", 0.05, 1e-6, 1.0), horizon_s=horizon,
-        time_weight=spec_lib.number(s, "time_weight", 0.5, 0.0, 100.0), fd_step=spec_lib.number(s, "fd_step", FD_STEP, 1e-6, 0.5),
-        relax=relax, grid=dict(grid), base=base,
+        experiment=exp,
+        mode=mode,
+        params=tuple(params),
+        train_seeds=train,
+        heldout_seeds=held,
+        cases=cases,
+        steps=spec_lib.integer(s, "steps", 30, 0, 10_000),
+        learning_rate=spec_lib.number(s, "learning_rate", 0.05, 1e-6, 1.0),
+        horizon_s=horizon,
+        time_weight=spec_lib.number(s, "time_weight", 0.5, 0.0, 100.0),
+        fd_step=spec_lib.number(s, "fd_step", FD_STEP, 1e-6, 0.5),
+        relax=relax,
+        grid=dict(grid),
+        base=base,
     )
     n = len(servo.build(exp, base, seed=train[0], horizon_s=horizon).labels)
     if spec.cases and max(spec.cases) >= n:
@@ -144,8 +174,9 @@ def _build(spec: TuneSpec, seed: int, relaxed: bool) -> servo.Experiment:
         exp = servo.build(spec.experiment, cfg, seed=seed, horizon_s=spec.horizon_s)
     if spec.cases is not None:
         idx = np.asarray(spec.cases)
-        exp = dataclasses.replace(exp, scenarios=jax.tree.map(lambda x: x[idx], exp.scenarios),
-                                  labels=[exp.labels[i] for i in spec.cases])
+        exp = dataclasses.replace(
+            exp, scenarios=jax.tree.map(lambda x: x[idx], exp.scenarios), labels=[exp.labels[i] for i in spec.cases]
+        )
     return exp
 
 
@@ -201,8 +232,11 @@ class Scale:
         v = np.clip(np.asarray(values, np.float64), self.lo, self.hi)
         safe_lo = np.where(self.lo > 0, self.lo, 1.0)
         with np.errstate(divide="ignore", invalid="ignore"):
-            u = np.where(self.log, np.log(np.maximum(v, safe_lo) / safe_lo) / np.log(self.hi / safe_lo),
-                         (v - self.lo) / (self.hi - self.lo))
+            u = np.where(
+                self.log,
+                np.log(np.maximum(v, safe_lo) / safe_lo) / np.log(self.hi / safe_lo),
+                (v - self.lo) / (self.hi - self.lo),
+            )
         return u.astype(np.float32)
 
 
@@ -239,7 +273,7 @@ class Objective:
         if mask is not None:
             w = parallel.shard_batch(parallel.pad_batch(jnp.asarray(mask, jnp.float32), w.shape[0]) * w)
         (v, (terms, events)), g = self._value_and_grad(jnp.asarray(u, jnp.float32), self._args[0], w)
-        return float(v), np.asarray(g), parallel.to_host(terms)[:self.n], parallel.to_host(events)[:self.n]
+        return float(v), np.asarray(g), parallel.to_host(terms)[: self.n], parallel.to_host(events)[: self.n]
 
     def terms(self, u):
         """Each training rollout's term of J and its discrete-path checksum (numpy, real rollouts)."""
@@ -288,9 +322,19 @@ def gradient_check(obj: Objective, u, step: float) -> dict:
             ad = float(obj.value_and_grad(u, mask=same)[1][i])
             rel = abs(ad - fd) / max(abs(fd), abs(ad), GRAD_CHECK_FLOOR)
         ok = rel is not None and rel <= GRAD_CHECK_RTOL and same.mean() >= 0.5
-        rows.append({"param": k, "autodiff": ad, "finite_difference": fd, "relative_error": rel,
-                     "rollouts_compared": int(same.sum()), "rollouts": int(same.size), "ok": bool(ok),
-                     "autodiff_all": float(g_all[i]), "finite_difference_all": fd_all})
+        rows.append(
+            {
+                "param": k,
+                "autodiff": ad,
+                "finite_difference": fd,
+                "relative_error": rel,
+                "rollouts_compared": int(same.sum()),
+                "rollouts": int(same.size),
+                "ok": bool(ok),
+                "autodiff_all": float(g_all[i]),
+                "finite_difference_all": fd_all,
+            }
+        )
     return {"step": step, "rtol": GRAD_CHECK_RTOL, "params": rows, "passed": all(r["ok"] for r in rows)}
 
 
@@ -329,8 +373,9 @@ def hard_success(spec: TuneSpec, task: loop.Task, scenarios: loop.Scenario, sett
     out = []
     for st, o in zip(settings, ok):
         lo, hi = stats.wilson(int(o.sum()), o.size)
-        out.append({"params": st, "success_rate": float(o.mean()), "ci95_lo": lo, "ci95_hi": hi,
-                    "rollouts": int(o.size)})
+        out.append(
+            {"params": st, "success_rate": float(o.mean()), "ci95_lo": lo, "ci95_hi": hi, "rollouts": int(o.size)}
+        )
     return out
 
 
@@ -348,10 +393,12 @@ def run(spec: TuneSpec, out: Path, progress=None) -> dict:
     say(f"gradient check at the defaults ({len(spec.params)} parameters, step {spec.fd_step} of each range)")
     check = gradient_check(obj, u0, spec.fd_step)
     for r in check["params"]:
-        say(f"  {r['param']}: on {r['rollouts_compared']}/{r['rollouts']} rollouts of unchanged path: autodiff "
+        say(
+            f"  {r['param']}: on {r['rollouts_compared']}/{r['rollouts']} rollouts of unchanged path: autodiff "
             f"{_g(r['autodiff'])}, finite difference {_g(r['finite_difference'])}, relative error "
             f"{_g(r['relative_error'])} ({'ok' if r['ok'] else 'FAIL'}); whole batch, jumps included: "
-            f"{_g(r['finite_difference_all'])}")
+            f"{_g(r['finite_difference_all'])}"
+        )
     history = optimise(obj, u0, spec.steps, spec.learning_rate, say)
     with open(out / "history.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=["step", "objective", *spec.params])
@@ -376,17 +423,30 @@ def run(spec: TuneSpec, out: Path, progress=None) -> dict:
     _, held_sc = _scenarios(spec, spec.heldout_seeds, relaxed=False)
     held = hard_success(spec, hard_task, held_sc, list(settings.values()))
     summary = {
-        "experiment": spec.experiment, "mode": spec.mode, "params": list(spec.params),
-        "tuned": tuned, "tuned_step": int(best_step["step"]), "defaults": defaults, "grid_best": grid_best,
-        "held_out": [{"setting": name, **{k: v for k, v in r.items() if k != "params"}, "params": r["params"]}
-                     for name, r in zip(settings, held)],
+        "experiment": spec.experiment,
+        "mode": spec.mode,
+        "params": list(spec.params),
+        "tuned": tuned,
+        "tuned_step": int(best_step["step"]),
+        "defaults": defaults,
+        "grid_best": grid_best,
+        "held_out": [
+            {"setting": name, **{k: v for k, v in r.items() if k != "params"}, "params": r["params"]}
+            for name, r in zip(settings, held)
+        ],
         "gradient_check": check,
-        "objective": {"start": history[0]["objective"], "tuned": best_step["objective"],
-                      "formula": "mean(-soft_success + time_weight * soft_time_s / horizon_s)",
-                      "time_weight": spec.time_weight},
-        "relax": dataclasses.asdict(spec.relax), "train_seeds": list(spec.train_seeds),
-        "heldout_seeds": list(spec.heldout_seeds), "cases": None if spec.cases is None else list(spec.cases),
-        "steps": spec.steps, "learning_rate": spec.learning_rate,
+        "objective": {
+            "start": history[0]["objective"],
+            "tuned": best_step["objective"],
+            "formula": "mean(-soft_success + time_weight * soft_time_s / horizon_s)",
+            "time_weight": spec.time_weight,
+        },
+        "relax": dataclasses.asdict(spec.relax),
+        "train_seeds": list(spec.train_seeds),
+        "heldout_seeds": list(spec.heldout_seeds),
+        "cases": None if spec.cases is None else list(spec.cases),
+        "steps": spec.steps,
+        "learning_rate": spec.learning_rate,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary

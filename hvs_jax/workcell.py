@@ -160,8 +160,13 @@ def _resolve_ids(m: mujoco.MjModel, cfg: config_lib.Config) -> Ids:
             raise ValueError(f"workcell model has no {kind.name[6:].lower()} named {name!r}")
         return i
 
-    J, S, C, B, A = (mujoco.mjtObj.mjOBJ_JOINT, mujoco.mjtObj.mjOBJ_SITE, mujoco.mjtObj.mjOBJ_CAMERA,
-                     mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_ACTUATOR)
+    J, S, C, B, A = (
+        mujoco.mjtObj.mjOBJ_JOINT,
+        mujoco.mjtObj.mjOBJ_SITE,
+        mujoco.mjtObj.mjOBJ_CAMERA,
+        mujoco.mjtObj.mjOBJ_BODY,
+        mujoco.mjtObj.mjOBJ_ACTUATOR,
+    )
     joints = [oid(J, n) for n in ARM_JOINTS]
     tips = {tool: oid(S, site) for tool, site in TOOL_TIPS.items()}
     return Ids(

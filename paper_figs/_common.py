@@ -35,10 +35,13 @@ DPI = 110
 def parser(description: str) -> argparse.ArgumentParser:
     """The flags every figure script takes: --runs (hvs outputs) and --out (the PNG's folder)."""
     p = argparse.ArgumentParser(description=description)
-    p.add_argument("--runs", type=Path, default=RUNS,
-                   help=f"folder of hvs outputs, made here when missing (default: {RUNS.relative_to(ROOT)}/)")
-    p.add_argument("--out", type=Path, default=OUT,
-                   help=f"folder for the PNG (default: {OUT.relative_to(ROOT)}/)")
+    p.add_argument(
+        "--runs",
+        type=Path,
+        default=RUNS,
+        help=f"folder of hvs outputs, made here when missing (default: {RUNS.relative_to(ROOT)}/)",
+    )
+    p.add_argument("--out", type=Path, default=OUT, help=f"folder for the PNG (default: {OUT.relative_to(ROOT)}/)")
     return p
 
 
@@ -96,11 +99,21 @@ def default_value(key: str):
 
 def style() -> None:
     """Large enough to read in a README at half width."""
-    plt.rcParams.update({
-        "figure.dpi": DPI, "savefig.dpi": DPI, "font.size": 10, "axes.titlesize": 11,
-        "axes.labelsize": 10, "legend.fontsize": 9, "axes.grid": True, "grid.alpha": 0.3,
-        "axes.spines.top": False, "axes.spines.right": False, "figure.constrained_layout.use": True,
-    })
+    plt.rcParams.update(
+        {
+            "figure.dpi": DPI,
+            "savefig.dpi": DPI,
+            "font.size": 10,
+            "axes.titlesize": 11,
+            "axes.labelsize": 10,
+            "legend.fontsize": 9,
+            "axes.grid": True,
+            "grid.alpha": 0.3,
+            "axes.spines.top": False,
+            "axes.spines.right": False,
+            "figure.constrained_layout.use": True,
+        }
+    )
 
 
 def save(fig, out: Path, name: str) -> Path:

@@ -70,8 +70,9 @@ def plot(summary: dict, experiment: str | None = None, modes=("hybrid",)):
     fig, (ax, ax_l) = plt.subplots(1, 2, figsize=(13, 5.4), gridspec_kw=dict(width_ratios=[1.25, 1]))
     cmap = "viridis" if higher_better else "viridis_r"
     # Success: the colour scale from a round floor below the worst setting to 1, for contrast.
-    vmin, vmax = ((max(0.0, np.floor(np.nanmin(val) * 10) / 10 - 0.1), 1.0) if higher_better
-                  else (np.nanmin(val), np.nanmax(val)))
+    vmin, vmax = (
+        (max(0.0, np.floor(np.nanmin(val) * 10) / 10 - 0.1), 1.0) if higher_better else (np.nanmin(val), np.nanmax(val))
+    )
     im = ax.imshow(val, origin="lower", cmap=cmap, vmin=vmin, vmax=vmax, aspect="auto")
     fig.colorbar(im, ax=ax, label=METRIC_LABEL.get(metric, metric))
     for i in range(len(rows)):
@@ -80,8 +81,7 @@ def plot(summary: dict, experiment: str | None = None, modes=("hybrid",)):
                 dark = (val[i, j] - vmin) / max(vmax - vmin, 1e-9) < 0.55
                 if not higher_better:
                     dark = not dark
-                ax.text(j, i, f"{val[i, j]:.2f}", ha="center", va="center", fontsize=8,
-                        color="w" if dark else "k")
+                ax.text(j, i, f"{val[i, j]:.2f}", ha="center", va="center", fontsize=8, color="w" if dark else "k")
     ax.set_xticks(range(len(cols)), [f"{c * xf:g}" for c in cols])
     ax.set_yticks(range(len(rows)), [f"{r * yf:g}" for r in rows])
     ax.set_xlabel(xlab)
@@ -90,21 +90,36 @@ def plot(summary: dict, experiment: str | None = None, modes=("hybrid",)):
     best = np.nanargmax(val) if higher_better else np.nanargmin(val)
     bi, bj = np.unravel_index(best, val.shape)
     ax.add_patch(plt.Rectangle((bj - 0.5, bi - 0.5), 1, 1, fill=False, ec=C.PAPER, lw=2.5, ls="--"))
-    handles = [plt.Line2D([], [], color=C.PAPER, lw=2.5, ls="--",
-                          label=f"best: {val[bi, bj]:.2f} [{lo[bi, bj]:.2f}, {hi[bi, bj]:.2f}]")]
+    handles = [
+        plt.Line2D(
+            [],
+            [],
+            color=C.PAPER,
+            lw=2.5,
+            ls="--",
+            label=f"best: {val[bi, bj]:.2f} [{lo[bi, bj]:.2f}, {hi[bi, bj]:.2f}]",
+        )
+    ]
     d0, d1 = C.default_value(keys[0]), C.default_value(keys[1])
     pi = next((i for i, r in enumerate(rows) if np.isclose(r, d0)), None)  # the paper's row / column
     pj = next((j for j, c in enumerate(cols) if np.isclose(c, d1)), None)
     if pi is not None and pj is not None:
         ax.add_patch(plt.Rectangle((pj - 0.5, pi - 0.5), 1, 1, fill=False, ec="w", lw=2.5))
-        handles.insert(0, plt.Line2D([], [], color="w", lw=2.5,
-                                     label=f"paper ({d0 * yf:g}, {d1 * xf:g}): {val[pi, pj]:.2f} "
-                                           f"[{lo[pi, pj]:.2f}, {hi[pi, pj]:.2f}]"))
-    leg = ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2, fontsize=8,
-                    facecolor="0.8")
+        handles.insert(
+            0,
+            plt.Line2D(
+                [],
+                [],
+                color="w",
+                lw=2.5,
+                label=f"paper ({d0 * yf:g}, {d1 * xf:g}): {val[pi, pj]:.2f} [{lo[pi, pj]:.2f}, {hi[pi, pj]:.2f}]",
+            ),
+        )
+    leg = ax.legend(
+        handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2, fontsize=8, facecolor="0.8"
+    )
     leg.get_frame().set_edgecolor("0.5")
-    ax.set_title(f"{name}: {METRIC_LABEL.get(metric, metric)} per setting "
-                 f"({int(np.nanmedian(n))} rollouts each)")
+    ax.set_title(f"{name}: {METRIC_LABEL.get(metric, metric)} per setting ({int(np.nanmedian(n))} rollouts each)")
 
     lines = [(bi, f"{yshort} = {rows[bi] * yf:g} (best)", C.PAPER)]
     if pi is not None and pi != bi:
@@ -121,9 +136,12 @@ def plot(summary: dict, experiment: str | None = None, modes=("hybrid",)):
         ax_l.set_ylim(max(0.0, min(vmin, np.nanmin([lo[i] for i, _, _ in lines]) - 0.05)), 1.02)
     ax_l.set_title(f"{METRIC_LABEL.get(metric, metric)} along {keys[1]}")
     ax_l.legend(fontsize=8, loc="lower left")
-    fig.suptitle(f"Sweep {keys[0]} x {keys[1]}: {name}, "
-                 f"{' + '.join(C.MODE_LABEL.get(m, m) for m in modes) or 'unknown'} mode; "
-                 f"{int(np.nansum(n))} rollouts", fontsize=12)
+    fig.suptitle(
+        f"Sweep {keys[0]} x {keys[1]}: {name}, "
+        f"{' + '.join(C.MODE_LABEL.get(m, m) for m in modes) or 'unknown'} mode; "
+        f"{int(np.nansum(n))} rollouts",
+        fontsize=12,
+    )
     return fig
 
 
@@ -133,8 +151,9 @@ def main(argv=None) -> Path:
     p.add_argument("--experiment", default=None, help="which experiment of the sweep (default: its first)")
     args = p.parse_args(argv)
     summary_path = inputs(args.runs, args.sweep)
-    return C.save(plot(C.read_json(summary_path), args.experiment, modes(summary_path.parent / "results.csv")),
-                  args.out, NAME)
+    return C.save(
+        plot(C.read_json(summary_path), args.experiment, modes(summary_path.parent / "results.csv")), args.out, NAME
+    )
 
 
 if __name__ == "__main__":

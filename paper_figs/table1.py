@@ -21,8 +21,13 @@ import hvs_jax  # noqa: F401  (must precede any jax import)
 NAME = "table1"
 WIDTH = 0.2  # bar width, in scenario slots
 MODES = ("hybrid", "kinect_only")
-SCENARIO_LABEL = {"ball": "ball\n(Sec. 3.2)", "bullseye": "bulls-eye\n(Sec. 3.3)", "straw": "straw\n(Sec. 3.4)",
-                  "hand": "hand\n(Sec. 3.5)", "free": "free motion\n(ours only)"}
+SCENARIO_LABEL = {
+    "ball": "ball\n(Sec. 3.2)",
+    "bullseye": "bulls-eye\n(Sec. 3.3)",
+    "straw": "straw\n(Sec. 3.4)",
+    "hand": "hand\n(Sec. 3.5)",
+    "free": "free motion\n(ours only)",
+}
 
 
 def inputs(runs: Path) -> Path:
@@ -47,8 +52,16 @@ def _bars(ax, rows, scenarios, metric, ci=False, digits=2):
         color = C.MODE_COLOR[mode]
         ax.bar(x + off_ours, vals, WIDTH, color=color, label=f"{C.MODE_LABEL[mode]}, ours", **kw)
         pv = np.array([np.nan if v is None else v for v in paper], float)
-        ax.bar(x + off_paper, pv, WIDTH, color="white", edgecolor=color, hatch="///", lw=1.2,
-               label=f"{C.MODE_LABEL[mode]}, paper")
+        ax.bar(
+            x + off_paper,
+            pv,
+            WIDTH,
+            color="white",
+            edgecolor=color,
+            hatch="///",
+            lw=1.2,
+            label=f"{C.MODE_LABEL[mode]}, paper",
+        )
         top = ax.get_ylim()[1] if not ci else 1.0
         for xi, v, p in zip(x, vals, pv):
             if np.isfinite(v) and not ci:
@@ -92,8 +105,11 @@ def plot(summary: dict):
         ax.set_title(title)
         ax.margins(y=0.12)
     n = ", ".join(f"{s} {next(r['rollouts'] for r in rows if r['scenario'] == s)}" for s in scenarios)
-    fig.suptitle(f"Table 1 and Sec. 3.4-3.5: simulation (seed {summary.get('seed', '?')}) beside the paper\n"
-                 f"rollouts per mode: {n}; n/r = not reported by the paper", fontsize=12)
+    fig.suptitle(
+        f"Table 1 and Sec. 3.4-3.5: simulation (seed {summary.get('seed', '?')}) beside the paper\n"
+        f"rollouts per mode: {n}; n/r = not reported by the paper",
+        fontsize=12,
+    )
     return fig
 
 

@@ -23,8 +23,20 @@ import hvs_jax  # noqa: F401  (must precede any jax import)
 
 NAME = "timeline"
 DEFAULT_WAYPOINT = 15  # seed 0, Hybrid: EinH, EtoH, EinH from 6.6 s; alpha -> 1 at 8.9 s; touch at 9.1 s
-TRACE_KEYS = ("tip_m", "target_m", "s_m", "mode", "distance_m", "boundary", "y_goal_m", "qpos", "etoh_m",
-              "etoh_ok", "einh_m", "einh_ok")
+TRACE_KEYS = (
+    "tip_m",
+    "target_m",
+    "s_m",
+    "mode",
+    "distance_m",
+    "boundary",
+    "y_goal_m",
+    "qpos",
+    "etoh_m",
+    "etoh_ok",
+    "einh_m",
+    "einh_ok",
+)
 EINH = 1  # hvs_jax.sensing.master.EINH
 FLOOR_MM = 0.5  # log axis floor: a touch has distance 0
 
@@ -47,9 +59,16 @@ def simulate(waypoint: int, mode: str, seed: int, horizon_s: float | None) -> di
     metrics, tr = servo.trace_rollout(exp, waypoint, mode)
     out = {k: getattr(tr, k) for k in TRACE_KEYS}
     out.update(
-        tick_s=cfg.sim.tick_s, alpha=cfg.goal.alpha, near_m=cfg.goal.near_m, planning=exp.task.planning,
-        goal_tick=int(exp.scenarios.goal_tick[waypoint]), success=bool(metrics["success"]),
-        time_to_goal_s=float(metrics["time_to_goal_s"]), label=exp.labels[waypoint], mode_name=mode, seed=seed,
+        tick_s=cfg.sim.tick_s,
+        alpha=cfg.goal.alpha,
+        near_m=cfg.goal.near_m,
+        planning=exp.task.planning,
+        goal_tick=int(exp.scenarios.goal_tick[waypoint]),
+        success=bool(metrics["success"]),
+        time_to_goal_s=float(metrics["time_to_goal_s"]),
+        label=exp.labels[waypoint],
+        mode_name=mode,
+        seed=seed,
         success_tol_m=exp.task.success_tol_m,
     )
     return out
@@ -117,25 +136,48 @@ def plot(tr: dict):
     bounds = t[np.asarray(tr["boundary"], bool)]
     plans, gap, alpha = alpha_in_use(tr)
     err_mm = np.linalg.norm(tr["s_m"] - tr["target_m"], axis=-1) * 1e3
-    fig, (ax_d, ax_m, ax_a) = plt.subplots(3, 1, figsize=(11, 8), sharex=True,
-                                          gridspec_kw=dict(height_ratios=[3, 1, 1.2]))
+    fig, (ax_d, ax_m, ax_a) = plt.subplots(
+        3, 1, figsize=(11, 8), sharex=True, gridspec_kw=dict(height_ratios=[3, 1, 1.2])
+    )
     for ax in (ax_d, ax_m, ax_a):
         for k, b in enumerate(bounds):
             ax.axvline(b, color="0.6", lw=0.8, ls="-", zorder=0, label="segment boundary" if k == 0 else None)
-        ax.axvline(tr["goal_tick"] * tr["tick_s"], color="k", lw=1.2, ls="--", zorder=0,
-                   label="target arrives and pauses" if ax is ax_d else None)
+        ax.axvline(
+            tr["goal_tick"] * tr["tick_s"],
+            color="k",
+            lw=1.2,
+            ls="--",
+            zorder=0,
+            label="target arrives and pauses" if ax is ax_d else None,
+        )
         if tr["success"]:
-            ax.axvline(tr["time_to_goal_s"], color=C.PAPER, lw=1.5, zorder=0,
-                       label=f"touch (success) at {tr['time_to_goal_s']:.1f} s" if ax is ax_d else None)
-            ax.axvspan(tr["time_to_goal_s"], n * tr["tick_s"], color="0.5", alpha=0.12, lw=0, zorder=0,
-                       label="after the touch (the rollout runs on)" if ax is ax_d else None)
+            ax.axvline(
+                tr["time_to_goal_s"],
+                color=C.PAPER,
+                lw=1.5,
+                zorder=0,
+                label=f"touch (success) at {tr['time_to_goal_s']:.1f} s" if ax is ax_d else None,
+            )
+            ax.axvspan(
+                tr["time_to_goal_s"],
+                n * tr["tick_s"],
+                color="0.5",
+                alpha=0.12,
+                lw=0,
+                zorder=0,
+                label="after the touch (the rollout runs on)" if ax is ax_d else None,
+            )
 
     ax_d.plot(t, np.maximum(tr["distance_m"] * 1e3, FLOOR_MM), color="k", lw=2, label="tip to ball surface (true)")
     ax_d.plot(t, np.maximum(err_mm, FLOOR_MM), color="0.4", lw=1, label="estimate error |s - ball centre|")
-    ax_d.plot(t[plans], np.maximum(gap * 1e3, FLOOR_MM), "s", color=C.OURS, ms=5,
-              label="|s - y| at each plan (Eq. 1)")
-    ax_d.axhline(tr["success_tol_m"] * 1e3, color=C.PAPER, lw=1, ls=":",
-                 label=f"success: within {tr['success_tol_m'] * 1e3:.0f} mm (Sec. 3.2)")
+    ax_d.plot(t[plans], np.maximum(gap * 1e3, FLOOR_MM), "s", color=C.OURS, ms=5, label="|s - y| at each plan (Eq. 1)")
+    ax_d.axhline(
+        tr["success_tol_m"] * 1e3,
+        color=C.PAPER,
+        lw=1,
+        ls=":",
+        label=f"success: within {tr['success_tol_m'] * 1e3:.0f} mm (Sec. 3.2)",
+    )
     ax_d.axhline(tr["near_m"] * 1e3, color=C.OURS, lw=1, ls=":", label=f"alpha -> 1 below {tr['near_m'] * 1e2:.0f} cm")
     ax_d.set_yscale("log")
     ax_d.set_ylim(FLOOR_MM, None)
@@ -153,8 +195,14 @@ def plot(tr: dict):
     ax_m.set_ylabel("sensor")
     ax_m.set_title("Active sensor (Sec. 2.1, 5 cm hysteresis into EinH)", fontsize=10)
 
-    ax_a.step(np.append(t, n * tr["tick_s"]), np.append(alpha, alpha[-1]), where="post", color=C.OURS, lw=2,
-              label="alpha of the running segment")
+    ax_a.step(
+        np.append(t, n * tr["tick_s"]),
+        np.append(alpha, alpha[-1]),
+        where="post",
+        color=C.OURS,
+        lw=2,
+        label="alpha of the running segment",
+    )
     ax_a.set_ylim(min(tr["alpha"], 1.0) - 0.15, 1.1)
     ax_a.set_yticks(sorted({round(float(tr["alpha"]), 2), 1.0}))
     ax_a.set_ylabel("alpha (Eq. 1)")
@@ -170,8 +218,11 @@ def plot(tr: dict):
     fig.legend(handles, labels, loc="outside lower center", ncol=4, fontsize=8)
     mode_name = C.MODE_LABEL.get(str(tr["mode_name"]), str(tr["mode_name"]))
     verdict = f"touched at {tr['time_to_goal_s']:.1f} s" if tr["success"] else "not touched"
-    fig.suptitle(f"One ball-touching rollout (Sec. 3.2): {tr['label']}, {mode_name}, seed {tr['seed']}, "
-                 f"{tr['planning']} planning: {len(bounds)} segments, {verdict}", fontsize=12)
+    fig.suptitle(
+        f"One ball-touching rollout (Sec. 3.2): {tr['label']}, {mode_name}, seed {tr['seed']}, "
+        f"{tr['planning']} planning: {len(bounds)} segments, {verdict}",
+        fontsize=12,
+    )
     return fig
 
 

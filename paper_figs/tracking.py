@@ -20,8 +20,10 @@ from _common import plt
 import hvs_jax  # noqa: F401  (must precede any jax import)
 
 NAME = "tracking"
-SENSORS = {"etoh": ("EtoH", "4 Kinects, ball on the moving tooltip", C.ETOH),
-           "einh": ("EinH", "stereo, static bulls-eye", C.EINH)}
+SENSORS = {
+    "etoh": ("EtoH", "4 Kinects, ball on the moving tooltip", C.ETOH),
+    "einh": ("EinH", "stereo, static bulls-eye", C.EINH),
+}
 
 
 def inputs(runs: Path) -> tuple[Path, Path]:
@@ -54,8 +56,14 @@ def plot(errors: dict, summary: dict):
         e, rate = errors[s]
         ours = float(np.median(e)) if e.size else np.nan
         paper = summary.get(f"paper_{s}_median_mm")
-        h, _, _ = ax_h.hist(e, bins=bins, density=True, color=color, alpha=0.45,
-                            label=f"{name} ({what}): {e.size} detections, {rate:.0%} detected")
+        h, _, _ = ax_h.hist(
+            e,
+            bins=bins,
+            density=True,
+            color=color,
+            alpha=0.45,
+            label=f"{name} ({what}): {e.size} detections, {rate:.0%} detected",
+        )
         top = max(top, h.max())
         ax_h.axvline(ours, color=color, lw=2, label=f"{name} median, ours: {ours:.1f} mm")
         if paper is not None:
@@ -66,8 +74,17 @@ def plot(errors: dict, summary: dict):
         note = f"ours {ours:.1f} mm" + ("" if paper is None else f"\npaper {paper:.0f} mm")
         ax_c.annotate(note, (ours, 0.5), xytext=(8, -28), textcoords="offset points", color=color)
         if paper is not None:
-            ax_c.plot([paper], [0.5], marker="D", color=C.PAPER, ms=8, mfc="none", mew=2, ls="none",
-                      label=f"{name} median, paper ({paper:.0f} mm)")
+            ax_c.plot(
+                [paper],
+                [0.5],
+                marker="D",
+                color=C.PAPER,
+                ms=8,
+                mfc="none",
+                mew=2,
+                ls="none",
+                label=f"{name} median, paper ({paper:.0f} mm)",
+            )
     ax_h.set_xlabel("error |estimate - true target centre| (mm)")
     ax_h.set_ylabel("probability density (1/mm)")
     ax_h.set_title("Per-detection error: solid = our median, dashed = paper's")
@@ -81,8 +98,11 @@ def plot(errors: dict, summary: dict):
     ax_c.set_ylabel("fraction of detections with error <= x")
     ax_c.set_title("Cumulative distribution; medians at 0.5")
     ax_c.legend(loc="lower right", fontsize=8)
-    fig.suptitle(f"Sec. 3.1 tracking accuracy: {summary.get('rollouts', '?')} rollouts (each with its own "
-                 f"calibration errors), seed {summary.get('seed', '?')}", fontsize=12)
+    fig.suptitle(
+        f"Sec. 3.1 tracking accuracy: {summary.get('rollouts', '?')} rollouts (each with its own "
+        f"calibration errors), seed {summary.get('seed', '?')}",
+        fontsize=12,
+    )
     return fig
 
 

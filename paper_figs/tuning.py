@@ -27,8 +27,11 @@ import hvs_jax  # noqa: F401  (must precede any jax import)
 
 NAME = "tuning"
 DEFAULT_TUNE = C.SWEEPS / "tune_alpha_hysteresis.toml"
-SETTING = {"tuned": ("tuned (optax)", C.OURS), "defaults": ("defaults (config)", "0.45"),
-           "grid_best": ("grid best", C.PAPER)}
+SETTING = {
+    "tuned": ("tuned (optax)", C.OURS),
+    "defaults": ("defaults (config)", "0.45"),
+    "grid_best": ("grid best", C.PAPER),
+}
 
 
 def inputs(runs: Path, tune: Path = DEFAULT_TUNE) -> tuple[Path, Path]:
@@ -59,8 +62,9 @@ def plot(history: dict, summary: dict):
     gb = summary.get("grid_best")
     if gb and gb.get("objective") is not None:
         where = ", ".join(f"{p} {gb[p]:g}" for p in params if p in gb)
-        ax_o.axhline(gb["objective"], color=C.PAPER, ls="--", lw=1.5,
-                     label=f"grid best: {gb['objective']:.4g} ({where})")
+        ax_o.axhline(
+            gb["objective"], color=C.PAPER, ls="--", lw=1.5, label=f"grid best: {gb['objective']:.4g} ({where})"
+        )
     ax_o.set_xlabel("optax step")
     ax_o.set_ylabel("surrogate objective (lower is better)")
     ax_o.set_title("Smooth surrogate objective per step")
@@ -90,12 +94,21 @@ def plot(history: dict, summary: dict):
     for j, h in enumerate(held):
         color = SETTING.get(h["setting"], (h["setting"], "0.3"))[1]
         v = h["success_rate"]
-        ax_h.bar(j, v, 0.6, color=color, yerr=[[v - h["ci95_lo"]], [h["ci95_hi"] - v]], capsize=5,
-                 error_kw=dict(lw=1.2))
-        ax_h.annotate(f"{v:.2f}\n[{h['ci95_lo']:.2f}, {h['ci95_hi']:.2f}]", (j, h["ci95_hi"]), ha="center",
-                      va="bottom", fontsize=8, xytext=(0, 3), textcoords="offset points")
-    ax_h.set_xticks(range(len(held)), [f"{SETTING.get(h['setting'], (h['setting'],))[0]}\n"
-                                       f"n = {h['rollouts']}" for h in held])
+        ax_h.bar(
+            j, v, 0.6, color=color, yerr=[[v - h["ci95_lo"]], [h["ci95_hi"] - v]], capsize=5, error_kw=dict(lw=1.2)
+        )
+        ax_h.annotate(
+            f"{v:.2f}\n[{h['ci95_lo']:.2f}, {h['ci95_hi']:.2f}]",
+            (j, h["ci95_hi"]),
+            ha="center",
+            va="bottom",
+            fontsize=8,
+            xytext=(0, 3),
+            textcoords="offset points",
+        )
+    ax_h.set_xticks(
+        range(len(held)), [f"{SETTING.get(h['setting'], (h['setting'],))[0]}\nn = {h['rollouts']}" for h in held]
+    )
     ax_h.set_ylim(0, 1.2)
     ax_h.set_yticks(np.linspace(0, 1, 6))
     ax_h.set_ylabel("held-out success rate (hard loop)")
@@ -103,8 +116,11 @@ def plot(history: dict, summary: dict):
     ax_h.grid(axis="x", visible=False)
     if not held:
         ax_h.text(0.5, 0.5, "no held-out evaluation", ha="center", transform=ax_h.transAxes)
-    fig.suptitle(f"Gradient tuning of {', '.join(params)}: {len(step)} optax steps on a smooth relaxation of "
-                 "the loop, checked on held-out hard rollouts", fontsize=12)
+    fig.suptitle(
+        f"Gradient tuning of {', '.join(params)}: {len(step)} optax steps on a smooth relaxation of "
+        "the loop, checked on held-out hard rollouts",
+        fontsize=12,
+    )
     return fig
 
 

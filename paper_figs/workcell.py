@@ -56,15 +56,38 @@ def scene():
     cfg = wc.config
     cams = []
     for k, cid in enumerate(wc.ids.kinect_cams):
-        cams.append(dict(name=f"Kinect {k} (EtoH)", color=KINECT_COLORS[k], **frustum(
-            d.cam_xpos[cid], d.cam_xmat[cid], cfg.kinect.fov_h_deg, cfg.kinect.fov_v_deg,
-            cfg.kinect.range_min_m, cfg.kinect.range_max_m)))
+        cams.append(
+            dict(
+                name=f"Kinect {k} (EtoH)",
+                color=KINECT_COLORS[k],
+                **frustum(
+                    d.cam_xpos[cid],
+                    d.cam_xmat[cid],
+                    cfg.kinect.fov_h_deg,
+                    cfg.kinect.fov_v_deg,
+                    cfg.kinect.range_min_m,
+                    cfg.kinect.range_max_m,
+                ),
+            )
+        )
     cid = wc.ids.einh_cam
-    fov_v = 2 * np.degrees(np.arctan(np.tan(np.radians(cfg.stereo.fov_h_deg / 2)) * cfg.stereo.height_px
-                                     / cfg.stereo.width_px))
-    cams.append(dict(name="stereo (EinH)", color=STEREO_COLOR, **frustum(
-        d.cam_xpos[cid], d.cam_xmat[cid], cfg.stereo.fov_h_deg, fov_v, cfg.stereo.range_min_m,
-        cfg.stereo.range_max_m)))
+    fov_v = 2 * np.degrees(
+        np.arctan(np.tan(np.radians(cfg.stereo.fov_h_deg / 2)) * cfg.stereo.height_px / cfg.stereo.width_px)
+    )
+    cams.append(
+        dict(
+            name="stereo (EinH)",
+            color=STEREO_COLOR,
+            **frustum(
+                d.cam_xpos[cid],
+                d.cam_xmat[cid],
+                cfg.stereo.fov_h_deg,
+                fov_v,
+                cfg.stereo.range_min_m,
+                cfg.stereo.range_max_m,
+            ),
+        )
+    )
     return wc, d, cams, servo.ball_waypoints()
 
 
@@ -102,11 +125,15 @@ def box_edges(points: np.ndarray):
     """The 12 edges of the axis-aligned box around points."""
     lo, hi = points.min(axis=0), points.max(axis=0)
     corners = np.array(list(itertools.product(*zip(lo, hi))))
-    return [(corners[i], corners[j]) for i, j in itertools.combinations(range(8), 2)
-            if np.count_nonzero(corners[i] != corners[j]) == 1]
+    return [
+        (corners[i], corners[j])
+        for i, j in itertools.combinations(range(8), 2)
+        if np.count_nonzero(corners[i] != corners[j]) == 1
+    ]
 
 
 # ------------------------------------------------------------------ MuJoCo offscreen render
+
 
 def _gl_context(w: int, h: int):
     """A headless OpenGL context: EGL, else OSMesa; raises if neither works here."""
@@ -126,8 +153,9 @@ def _add_capsule(scn, a, b, rgba, radius):
     if scn.ngeom >= scn.maxgeom:
         return
     g = scn.geoms[scn.ngeom]
-    mujoco.mjv_initGeom(g, mujoco.mjtGeom.mjGEOM_CAPSULE, np.zeros(3), np.zeros(3), np.zeros(9),
-                        np.asarray(rgba, np.float32))
+    mujoco.mjv_initGeom(
+        g, mujoco.mjtGeom.mjGEOM_CAPSULE, np.zeros(3), np.zeros(3), np.zeros(9), np.asarray(rgba, np.float32)
+    )
     mujoco.mjv_connector(g, mujoco.mjtGeom.mjGEOM_CAPSULE, radius, np.asarray(a, float), np.asarray(b, float))
     scn.ngeom += 1
 
@@ -135,8 +163,14 @@ def _add_capsule(scn, a, b, rgba, radius):
 def _add_sphere(scn, p, rgba, radius):
     if scn.ngeom >= scn.maxgeom:
         return
-    mujoco.mjv_initGeom(scn.geoms[scn.ngeom], mujoco.mjtGeom.mjGEOM_SPHERE, np.array([radius, 0, 0]),
-                        np.asarray(p, float), np.eye(3).ravel(), np.asarray(rgba, np.float32))
+    mujoco.mjv_initGeom(
+        scn.geoms[scn.ngeom],
+        mujoco.mjtGeom.mjGEOM_SPHERE,
+        np.array([radius, 0, 0]),
+        np.asarray(p, float),
+        np.eye(3).ravel(),
+        np.asarray(rgba, np.float32),
+    )
     scn.ngeom += 1
 
 
@@ -202,22 +236,40 @@ def draw_render(ax, wc, d, cams, waypoints) -> None:
     ax.imshow(img)
     ax.set_axis_off()
     for c in cams:
-        (x, y), = project(c["pos"])
+        ((x, y),) = project(c["pos"])
         dy = 22 if "Kinect" in c["name"] else 45
-        ax.annotate(c["name"], (x, y), xytext=(0, dy), textcoords="offset points", ha="center", fontsize=9,
-                    color="w", bbox=dict(boxstyle="round,pad=0.2", fc=c["color"], ec="none", alpha=0.9),
-                    arrowprops=dict(arrowstyle="-", color=c["color"]))
+        ax.annotate(
+            c["name"],
+            (x, y),
+            xytext=(0, dy),
+            textcoords="offset points",
+            ha="center",
+            fontsize=9,
+            color="w",
+            bbox=dict(boxstyle="round,pad=0.2", fc=c["color"], ec="none", alpha=0.9),
+            arrowprops=dict(arrowstyle="-", color=c["color"]),
+        )
     lo, hi = waypoints.min(axis=0), waypoints.max(axis=0)
-    (x, y), = project([hi[0], lo[1], lo[2]])
-    ax.annotate("ball box: 22 waypoints\n(100 x 50 x 50 cm, Sec. 3.2)", (x, y), xytext=(40, -50),
-                textcoords="offset points", fontsize=9, color="w",
-                bbox=dict(boxstyle="round,pad=0.2", fc=BOX_COLOR, ec="none", alpha=0.9),
-                arrowprops=dict(arrowstyle="-", color=BOX_COLOR))
-    ax.set_title(f"MuJoCo render at home pose; Kinect frustums drawn to {KINECT_DRAW_M} m "
-                 f"(range to {cams[0]['far_m']:g} m), stereo's in full", fontsize=10)
+    ((x, y),) = project([hi[0], lo[1], lo[2]])
+    ax.annotate(
+        "ball box: 22 waypoints\n(100 x 50 x 50 cm, Sec. 3.2)",
+        (x, y),
+        xytext=(40, -50),
+        textcoords="offset points",
+        fontsize=9,
+        color="w",
+        bbox=dict(boxstyle="round,pad=0.2", fc=BOX_COLOR, ec="none", alpha=0.9),
+        arrowprops=dict(arrowstyle="-", color=BOX_COLOR),
+    )
+    ax.set_title(
+        f"MuJoCo render at home pose; Kinect frustums drawn to {KINECT_DRAW_M} m "
+        f"(range to {cams[0]['far_m']:g} m), stereo's in full",
+        fontsize=10,
+    )
 
 
 # ------------------------------------------------------------------ matplotlib 3D (no OpenGL)
+
 
 def draw_3d(ax, wc, d, cams, waypoints) -> None:
     """The same scene with matplotlib: table, arm links, frustums, ball box."""
@@ -226,8 +278,16 @@ def draw_3d(ax, wc, d, cams, waypoints) -> None:
     (x0, y0, _), (sx, sy, _) = d.geom_xpos[t.id], m.geom_size[t.id]
     xx, yy = np.meshgrid([x0 - sx, x0 + sx], [y0 - sy, y0 + sy])
     ax.plot_surface(xx, yy, np.zeros_like(xx), color="#8c7f73", alpha=0.35)
-    chain = ["ur10_base", "shoulder_link", "upper_arm_link", "forearm_link", "wrist_1_link", "wrist_2_link",
-             "wrist_3_link", "tool0"]
+    chain = [
+        "ur10_base",
+        "shoulder_link",
+        "upper_arm_link",
+        "forearm_link",
+        "wrist_1_link",
+        "wrist_2_link",
+        "wrist_3_link",
+        "tool0",
+    ]
     p = np.array([d.xpos[m.body(b).id] for b in chain] + [d.site_xpos[wc.ids.tip_site]])
     ax.plot(*p.T, "-o", color="0.2", lw=4, ms=4, label="UR10 at home pose (link origins)")
     for c in cams:
@@ -251,6 +311,7 @@ def draw_3d(ax, wc, d, cams, waypoints) -> None:
 
 # ------------------------------------------------------------------ top view
 
+
 def draw_top(ax, wc, d, cams, waypoints) -> None:
     z = float(waypoints[:, 2].mean())
     for c in cams:
@@ -261,8 +322,11 @@ def draw_top(ax, wc, d, cams, waypoints) -> None:
         ax.plot(*c["pos"][:2], "^", color=c["color"], ms=10, mec="k")
     ws = wc.config.workspace
     (x0, y0, _), (x1, y1, _) = ws.box_min_m, ws.box_max_m
-    ax.add_patch(plt.Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, ec="k", ls="--", lw=1,
-                               label="workspace box of y* (Sec. 2.3)"))
+    ax.add_patch(
+        plt.Rectangle(
+            (x0, y0), x1 - x0, y1 - y0, fill=False, ec="k", ls="--", lw=1, label="workspace box of y* (Sec. 2.3)"
+        )
+    )
     t = wc.mj_model.geom("table")
     sx, sy = wc.mj_model.geom_size[t.id][:2]
     ax.add_patch(plt.Rectangle((-sx, -sy), 2 * sx, 2 * sy, fc="#8c7f73", alpha=0.2, ec="#8c7f73", label="table"))
@@ -303,16 +367,23 @@ def plot(backend: str = "auto"):
         draw_3d(fig.add_subplot(gs[0], projection="3d"), wc, d, cams, waypoints)
     draw_top(fig.add_subplot(gs[1]), wc, d, cams, waypoints)
     k, s = wc.config.kinect, wc.config.stereo
-    fig.suptitle(f"Workcell: inverted UR10, 4 Kinect v2 (EtoH, {k.fov_h_deg:g} x {k.fov_v_deg:g} deg, "
-                 f"{k.range_min_m:g}-{k.range_max_m:g} m) and the stereo on the bracket (EinH, {s.fov_h_deg:g} deg "
-                 f"wide, {s.range_min_m * 100:g}-{s.range_max_m * 100:g} cm)", fontsize=12)
+    fig.suptitle(
+        f"Workcell: inverted UR10, 4 Kinect v2 (EtoH, {k.fov_h_deg:g} x {k.fov_v_deg:g} deg, "
+        f"{k.range_min_m:g}-{k.range_max_m:g} m) and the stereo on the bracket (EinH, {s.fov_h_deg:g} deg "
+        f"wide, {s.range_min_m * 100:g}-{s.range_max_m * 100:g} cm)",
+        fontsize=12,
+    )
     return fig, used
 
 
 def main(argv=None) -> Path:
     p = C.parser(__doc__.splitlines()[0])
-    p.add_argument("--backend", choices=("auto", "mujoco", "matplotlib"), default="auto",
-                   help="left panel: MuJoCo offscreen render (auto: if headless OpenGL works) or matplotlib 3D")
+    p.add_argument(
+        "--backend",
+        choices=("auto", "mujoco", "matplotlib"),
+        default="auto",
+        help="left panel: MuJoCo offscreen render (auto: if headless OpenGL works) or matplotlib 3D",
+    )
     args = p.parse_args(argv)
     fig, _ = plot(args.backend)
     return C.save(fig, args.out, NAME)

@@ -74,8 +74,14 @@ def test_mount_height_moves_the_root_only(wc, wc_high):
     np.testing.assert_allclose(a.root_pos - b.root_pos, [0.0, 0.0, dz], atol=1e-12)
     np.testing.assert_array_equal(a.link_pos, b.link_pos)
     np.testing.assert_array_equal(a.link_rot, b.link_rot)
-    assert a.body_names == ("shoulder_link", "upper_arm_link", "forearm_link", "wrist_1_link",
-                            "wrist_2_link", "wrist_3_link")
+    assert a.body_names == (
+        "shoulder_link",
+        "upper_arm_link",
+        "forearm_link",
+        "wrist_1_link",
+        "wrist_2_link",
+        "wrist_3_link",
+    )
     assert a.q_index.tolist() == list(range(6))
 
 

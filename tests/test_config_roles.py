@@ -26,9 +26,15 @@ from hvs_jax.sensing import sense
 
 # Perturbations that keep the config valid and move its discretised use (ticks, rates).
 SPECIAL = {
-    "sim.timestep_s": 0.001, "sim.control_dt_s": 0.004, "sim.tick_s": 0.2,
-    "kinect.rate_hz": 2.5, "kinect.latency_s": 0.2, "stereo.rate_hz": 5.0, "stereo.latency_s": 0.2,
-    "experiment.horizon_s": 3.0, "experiment.repeats": 2,
+    "sim.timestep_s": 0.001,
+    "sim.control_dt_s": 0.004,
+    "sim.tick_s": 0.2,
+    "kinect.rate_hz": 2.5,
+    "kinect.latency_s": 0.2,
+    "stereo.rate_hz": 5.0,
+    "stereo.latency_s": 0.2,
+    "experiment.horizon_s": 3.0,
+    "experiment.repeats": 2,
 }
 
 
@@ -63,8 +69,19 @@ def test_every_key_has_a_role_and_sweeps_and_tune_derive_from_it():
 
 def _model_digest(m) -> str:
     h = hashlib.sha256()
-    for name in ("body_pos", "body_quat", "cam_pos", "cam_quat", "geom_size", "jnt_range", "actuator_gainprm",
-                 "actuator_biasprm", "qpos0", "geom_group", "geom_contype"):
+    for name in (
+        "body_pos",
+        "body_quat",
+        "cam_pos",
+        "cam_quat",
+        "geom_size",
+        "jnt_range",
+        "actuator_gainprm",
+        "actuator_biasprm",
+        "qpos0",
+        "geom_group",
+        "geom_contype",
+    ):
         h.update(np.ascontiguousarray(getattr(m, name)).tobytes())
     h.update(np.asarray([m.opt.timestep, m.opt.integrator]).tobytes())
     return h.hexdigest()
@@ -78,9 +95,21 @@ def _static_fingerprint(cfg: C.Config, monkeypatch) -> tuple:
     # The experiment, without its start-pose IK (a compile per workcell; not what is checked here).
     monkeypatch.setattr(servo, "_ik_starts", lambda wc_, tips, axes, q: np.tile(wc_.home_q, (len(tips), 1)))
     exp = servo.from_config(cfg)
-    return (_model_digest(wc.mj_model), tuple(np.round(wc.home_q, 9)), wc.ids.tip_site, wc.ids.tool_geom_group,
-            task.steps_per_tick, task.control_every,
-            task.schedule, task.planning, task.execution, s.fusion, exp.name, len(exp.labels), exp.task.n_ticks)
+    return (
+        _model_digest(wc.mj_model),
+        tuple(np.round(wc.home_q, 9)),
+        wc.ids.tip_site,
+        wc.ids.tool_geom_group,
+        task.steps_per_tick,
+        task.control_every,
+        task.schedule,
+        task.planning,
+        task.execution,
+        s.fusion,
+        exp.name,
+        len(exp.labels),
+        exp.task.n_ticks,
+    )
 
 
 @pytest.mark.parametrize("key", C.static_keys())
@@ -106,8 +135,11 @@ def _changed_leaves(key) -> set:
     a = loop.default_params(C.Config())
     b = loop.default_params(C.replace(C.Config(), {key: other_value(key)}))
     flat_a, flat_b = (jax.tree_util.tree_flatten_with_path(x)[0] for x in (a, b))
-    return {jax.tree_util.keystr(k) for (k, x), (_, y) in zip(flat_a, flat_b)
-            if not np.array_equal(np.asarray(x), np.asarray(y))}
+    return {
+        jax.tree_util.keystr(k)
+        for (k, x), (_, y) in zip(flat_a, flat_b)
+        if not np.array_equal(np.asarray(x), np.asarray(y))
+    }
 
 
 @pytest.mark.parametrize("key", C.traced_keys())
@@ -135,14 +167,22 @@ def test_a_traced_override_of_a_non_tunable_key_is_refused():
 def test_set_items_are_checked_like_the_file():
     cfg = C.with_sets(C.Config(), ["goal.alpha=0.7", "master.mode=kinect_only", "arm.home_q_rad=[0,0,0,0,0,0]"])
     assert cfg.goal.alpha == 0.7 and cfg.master.mode == "kinect_only" and cfg.arm.home_q_rad == (0.0,) * 6
-    for item, fragment in [("goal.alfa=0.7", "unknown config key 'goal.alfa'"), ("goal.alpha=2", "out of range"),
-                           ("goal.alpha=high", "must be a number"), ("goal.alpha", "expected section.key=value"),
-                           ("experiment.repeats=1.5", "must be an integer")]:
+    for item, fragment in [
+        ("goal.alfa=0.7", "unknown config key 'goal.alfa'"),
+        ("goal.alpha=2", "out of range"),
+        ("goal.alpha=high", "must be a number"),
+        ("goal.alpha", "expected section.key=value"),
+        ("experiment.repeats=1.5", "must be an integer"),
+    ]:
         with pytest.raises(C.ConfigError, match=fragment):
             C.with_sets(C.Config(), [item])
 
 
 def test_loop_params_values_mirror_the_traced_keys():
     p = loop.default_params(C.Config())
-    names = [f"{s.name}.{f.name}" for s in dataclasses.fields(p.values) for f in dataclasses.fields(getattr(p.values, s.name))]
+    names = [
+        f"{s.name}.{f.name}"
+        for s in dataclasses.fields(p.values)
+        for f in dataclasses.fields(getattr(p.values, s.name))
+    ]
     assert tuple(names) == C.traced_keys()

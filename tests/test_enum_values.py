@@ -25,8 +25,15 @@ CASES = [(k, v) for k in ENUM_KEYS for v in C.field_meta(k)["choices"]]
 
 
 def test_the_enum_keys_are_the_ones_covered():
-    assert set(ENUM_KEYS) == {"workcell.tool", "sim.integrator", "master.mode", "master.fusion",
-                              "planner.planning", "planner.execution", "experiment.name"}
+    assert set(ENUM_KEYS) == {
+        "workcell.tool",
+        "sim.integrator",
+        "master.mode",
+        "master.fusion",
+        "planner.planning",
+        "planner.execution",
+        "experiment.name",
+    }
 
 
 def _experiment(key, value):

@@ -70,9 +70,9 @@ def problems(wc):
     y, a = c_tip(wc, q_goal)
     q_init = (q_goal + rng.uniform(-0.25, 0.25, (n, 6))).astype(np.float32)
     k = N_REACHABLE
-    y[k:k + N_UNREACHABLE] = [(3.0, 0.0, 1.47), (0.0, -3.0, 0.5)]
-    a[k:k + N_UNREACHABLE] = (0.0, 1.0, 0.0)
-    a[k + N_UNREACHABLE:] = 0.0
+    y[k : k + N_UNREACHABLE] = [(3.0, 0.0, 1.47), (0.0, -3.0, 0.5)]
+    a[k : k + N_UNREACHABLE] = (0.0, 1.0, 0.0)
+    a[k + N_UNREACHABLE :] = 0.0
     return q_init, y.astype(np.float32), a.astype(np.float32), q_goal
 
 

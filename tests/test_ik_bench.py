@@ -11,8 +11,15 @@ import pytest
 
 import hvs_jax  # noqa: F401  (must precede any jax import)
 
-KEYS = ("jax_solves_per_s", "pk_solves_per_s", "ratio", "jax_converged_fraction",
-        "pk_converged_fraction", "jax_iterations", "pk_iterations")
+KEYS = (
+    "jax_solves_per_s",
+    "pk_solves_per_s",
+    "ratio",
+    "jax_converged_fraction",
+    "pk_converged_fraction",
+    "jax_iterations",
+    "pk_iterations",
+)
 
 
 def test_ik_throughput_smoke(wc):

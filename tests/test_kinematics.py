@@ -40,8 +40,13 @@ def fns(wc):
     return {
         "flange": jax.jit(lambda q: kin.flange_pose(wc, q)),
         "jac": jax.jit(lambda q: kin.site_jacobian(wc, q)),
-        "tools": jax.jit(lambda q: (kin.flange_pose(wc, q), kin.camera_pose(wc, q),
-                                    {t: kin.tip_pose(wc, q, t) for t in ("touch", "straw", "gripper")})),
+        "tools": jax.jit(
+            lambda q: (
+                kin.flange_pose(wc, q),
+                kin.camera_pose(wc, q),
+                {t: kin.tip_pose(wc, q, t) for t in ("touch", "straw", "gripper")},
+            )
+        ),
     }
 
 
@@ -154,8 +159,9 @@ def test_jacobian_matches_finite_differences(fns, qs, mjx_jac):
 
 def test_tip_and_camera_poses(wc, fns, qs):
     q = qs[:8]
-    (f_pos, f_rot), (c_pos, c_rot), tips = (jax.tree.map(lambda x: np.asarray(x, np.float64), o)
-                                            for o in fns["tools"](q))
+    (f_pos, f_rot), (c_pos, c_rot), tips = (
+        jax.tree.map(lambda x: np.asarray(x, np.float64), o) for o in fns["tools"](q)
+    )
     z = f_rot[..., :, 2]  # flange z axis in the world
     # A MuJoCo camera looks along its -z: the EinH camera looks out of the flange, towards the tool axis.
     assert max_err(-c_rot[..., :, 2], np.einsum("nij,j->ni", f_rot, EINH_VIEW_FLANGE)) < ROT_TOL
@@ -209,8 +215,14 @@ def test_flange_matches_ur10_dh(wc, qs, mjx_flange):
     pos, rot = mjx_flange
     err_zero = max_err(pos[0], pos_dh[0])
     qpos0 = wc.mj_model.qpos0[:6]
-    hint = (f" (mj_model.qpos0[:6] = {np.round(qpos0, 3).tolist()}: MuJoCo turns a hinge by "
-            "qpos - qpos0, so a nonzero qpos0 moves the joint zero)") if np.any(qpos0 != 0) else ""
+    hint = (
+        (
+            f" (mj_model.qpos0[:6] = {np.round(qpos0, 3).tolist()}: MuJoCo turns a hinge by "
+            "qpos - qpos0, so a nonzero qpos0 moves the joint zero)"
+        )
+        if np.any(qpos0 != 0)
+        else ""
+    )
     assert err_zero < POS_TOL_M, f"zero pose: flange {err_zero:.3g} m from DH frame 6{hint}"
     assert max_err(pos, pos_dh) < POS_TOL_M, hint
     assert max_err(rot, rot_dh) < ROT_TOL, hint

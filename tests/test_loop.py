@@ -36,10 +36,20 @@ def _f32(x):
 
 def perfect_params(p: loop.LoopParams) -> loop.LoopParams:
     """No registration / hand-eye error, no smear, no glossy reads, ToF noise at its 0.1 mm floor; Kinect only."""
-    kin = dataclasses.replace(p.kinect, registration_trans_m=_f32(0.0), registration_rot_rad=_f32(0.0),
-                              depth_noise_mm=jnp.zeros(3, jnp.float32), edge_smear_m=_f32(0.0))
-    st = dataclasses.replace(p.stereo, hand_eye_trans_m=_f32(0.0), hand_eye_rot_rad=_f32(0.0),
-                             point_noise_m=_f32(0.0), glossy_probability=_f32(0.0))
+    kin = dataclasses.replace(
+        p.kinect,
+        registration_trans_m=_f32(0.0),
+        registration_rot_rad=_f32(0.0),
+        depth_noise_mm=jnp.zeros(3, jnp.float32),
+        edge_smear_m=_f32(0.0),
+    )
+    st = dataclasses.replace(
+        p.stereo,
+        hand_eye_trans_m=_f32(0.0),
+        hand_eye_rot_rad=_f32(0.0),
+        point_noise_m=_f32(0.0),
+        glossy_probability=_f32(0.0),
+    )
     return loop.with_mode(p.replace(kinect=kin, stereo=st), "kinect_only")
 
 
@@ -50,8 +60,10 @@ def with_alpha(p: loop.LoopParams, alpha: float) -> loop.LoopParams:
 def scenario(wc, target_m, seed: int = 0) -> loop.Scenario:
     """A static target from tick 0, the arm at home, success counted from tick 0."""
     return loop.Scenario(
-        q0=jnp.asarray(wc.home_q), target_pos_m=jnp.broadcast_to(_f32(target_m), (N_TICKS, 3)),
-        target_quat=jnp.array([1.0, 0.0, 0.0, 0.0], jnp.float32), key=jax.random.PRNGKey(seed),
+        q0=jnp.asarray(wc.home_q),
+        target_pos_m=jnp.broadcast_to(_f32(target_m), (N_TICKS, 3)),
+        target_quat=jnp.array([1.0, 0.0, 0.0, 0.0], jnp.float32),
+        key=jax.random.PRNGKey(seed),
         goal_tick=jnp.asarray(0, jnp.int32),
     )
 
@@ -114,8 +126,15 @@ def law_checks(tr, i, home_tip):
     rows = []
     for k, bk in enumerate(b):
         y_prev, t_plan = (home_tip, ok[0]) if k == 0 else (y[b[k - 1]], b[k - 1] + 1)
-        rows.append((np.linalg.norm(s[t_plan] - y_prev), np.linalg.norm(s[t_plan] - y[bk]), y[bk] - s[t_plan],
-                     y[bk] - y_prev, s[t_plan] - y_prev))
+        rows.append(
+            (
+                np.linalg.norm(s[t_plan] - y_prev),
+                np.linalg.norm(s[t_plan] - y[bk]),
+                y[bk] - s[t_plan],
+                y[bk] - y_prev,
+                s[t_plan] - y_prev,
+            )
+        )
     return rows
 
 
@@ -130,7 +149,7 @@ def test_goal_follows_eq1_with_the_discount(kin, setup, i, alpha):
     assert len(near) >= 5
     assert len(far) + len(near) == len(rows)
     # The discounted steps come first, then the arm stays within 2 cm (static target).
-    assert all(r[0] >= NEAR_M for r in rows[:len(far)])
+    assert all(r[0] >= NEAR_M for r in rows[: len(far)])
     for d_prev, d_new, _, step, to_s in far:
         # |s - y*_k| = (1 - alpha) |s - y*_{k-1}| and the step is along s - y*_{k-1}.
         assert d_new == pytest.approx((1 - alpha) * d_prev, rel=1e-3, abs=2e-5)
@@ -179,9 +198,15 @@ def test_same_seed_same_numbers(wc, kin, setup):
 def test_new_parameter_values_do_not_recompile(kin, setup):
     f = kin["f"]
     base, perfect = setup["base"], setup["perfect"]
-    variant = lambda p, a: loop.replace_values(with_alpha(p, a), {  # noqa: E731
-        "master.hysteresis_m": 0.03, "planner.stop_and_go_pause_s": 0.4, "goal.yaw_hold_m": 0.02,
-        "master.mode": "hybrid" if bool(p.kinect_only) else "kinect_only"})
+    variant = lambda p, a: loop.replace_values(
+        with_alpha(p, a),
+        {  # noqa: E731
+            "master.hysteresis_m": 0.03,
+            "planner.stop_and_go_pause_s": 0.4,
+            "goal.yaw_hold_m": 0.02,
+            "master.mode": "hybrid" if bool(p.kinect_only) else "kinect_only",
+        },
+    )
     params = _stack(variant(perfect, 0.7), variant(perfect, ALPHA_SLOW), variant(base, 0.9), variant(base, 0.8))
     params = params.replace(kinect=dataclasses.replace(params.kinect, edge_smear_m=params.kinect.edge_smear_m * 2))
     scs = dataclasses.replace(setup["scs"], key=jax.random.split(jax.random.PRNGKey(11), 4))
@@ -283,7 +308,7 @@ def test_stop_and_go_pauses_between_segments(wc, setup, kin, single_inputs):
     tip = tr.tip_m[0]
     n = int(round(pause_ticks))
     for bk in b_sg[1:]:
-        still = tip[bk - n: bk + 1]
+        still = tip[bk - n : bk + 1]
         assert np.abs(still - still[0]).max() < 1e-6, bk
         assert np.abs(tip[bk - n - 2] - still[0]).max() > 1e-6, bk  # ... and not longer than pause_s + 1 tick
     # Eq. 1 holds in stop-and-go too: there the plan is made on the boundary tick itself.

@@ -39,6 +39,7 @@ def assert_png(path: Path) -> None:
 @pytest.fixture(autouse=True)
 def no_hvs_runs(monkeypatch):
     """A figure test must not start a real hvs run: its inputs are written by the test."""
+
     def refuse(args):
         raise AssertionError(f"unexpected hvs run: {args}")
 
@@ -49,13 +50,23 @@ def write_table1(runs: Path) -> None:
     rows = []
     for sc, paper in (("ball", (0.95, 0.68)), ("bullseye", (None, None)), ("hand", (0.75, 0.58))):
         for mode, p in zip(("hybrid", "kinect_only"), paper):
-            rows.append({
-                "scenario": sc, "mode": mode, "rollouts": 4, "success_rate": 0.75, "success_ci95_lo": 0.3,
-                "success_ci95_hi": 0.95, "time_to_goal_s": 5.0, "iterations": 4.0,
-                "accuracy_mm": 20.0 if sc == "bullseye" else None, "paper_success_rate": p,
-                "paper_time_to_goal_s": 9.0 if sc == "ball" else None, "paper_iterations": None,
-                "paper_accuracy_mm": 15.0 if sc == "bullseye" and mode == "hybrid" else None,
-            })
+            rows.append(
+                {
+                    "scenario": sc,
+                    "mode": mode,
+                    "rollouts": 4,
+                    "success_rate": 0.75,
+                    "success_ci95_lo": 0.3,
+                    "success_ci95_hi": 0.95,
+                    "time_to_goal_s": 5.0,
+                    "iterations": 4.0,
+                    "accuracy_mm": 20.0 if sc == "bullseye" else None,
+                    "paper_success_rate": p,
+                    "paper_time_to_goal_s": 9.0 if sc == "ball" else None,
+                    "paper_iterations": None,
+                    "paper_accuracy_mm": 15.0 if sc == "bullseye" and mode == "hybrid" else None,
+                }
+            )
     (runs / "table1").mkdir(parents=True)
     (runs / "table1" / "summary.json").write_text(json.dumps({"rows": rows, "seed": 0}))
 
@@ -71,8 +82,9 @@ def write_tracking(runs: Path) -> None:
             for i in range(200):
                 ok = i % 17 != 0
                 w.writerow([sensor, i // 20, i % 20, f"{rng.gamma(4.0, scale / 4):.3f}" if ok else "", int(ok)])
-    (d / "summary.json").write_text(json.dumps({"paper_etoh_median_mm": 38.0, "paper_einh_median_mm": 18.0,
-                                                "rollouts": 10, "seed": 0}))
+    (d / "summary.json").write_text(
+        json.dumps({"paper_etoh_median_mm": 38.0, "paper_einh_median_mm": 18.0, "rollouts": 10, "seed": 0})
+    )
 
 
 def write_sweep(runs: Path) -> None:
@@ -85,11 +97,15 @@ def write_sweep(runs: Path) -> None:
         for h in (0.0, 0.05):
             st = {"goal.alpha": a, "master.hysteresis_m": h}
             v = 0.9 - h * 4 + (a - 0.8) * 0.1
-            per.append({"setting": len(settings), "params": st, "success_rate": v, "ci95": [v - 0.1, v + 0.05],
-                        "rollouts": 6})
+            per.append(
+                {"setting": len(settings), "params": st, "success_rate": v, "ci95": [v - 0.1, v + 0.05], "rollouts": 6}
+            )
             settings.append(st)
-    summary = {"experiments": {"ball": {"metric": "success_rate", "settings": per, "best": per[4]}},
-               "settings": settings, "complete": True}
+    summary = {
+        "experiments": {"ball": {"metric": "success_rate", "settings": per, "best": per[4]}},
+        "settings": settings,
+        "complete": True,
+    }
     (d / "summary.json").write_text(json.dumps(summary))
     with open(d / "results.csv", "w", newline="") as f:
         w = csv.writer(f)
@@ -108,12 +124,16 @@ def write_tune(runs: Path, grid_best=True, held_out=True) -> None:
         for s in range(12):
             w.writerow([s, 0.4 * np.exp(-s / 4) + 0.1, 0.8 + 0.01 * s, 0.05 - 0.003 * s])
     summary = {
-        "params": keys, "tuned": {"goal.alpha": 0.91, "master.hysteresis_m": 0.017},
+        "params": keys,
+        "tuned": {"goal.alpha": 0.91, "master.hysteresis_m": 0.017},
         "defaults": {"goal.alpha": 0.8, "master.hysteresis_m": 0.05},
         "grid_best": {"goal.alpha": 1.0, "master.hysteresis_m": 0.0, "objective": 0.12} if grid_best else None,
-        "held_out": [{"setting": s, "success_rate": v, "ci95_lo": v - 0.1, "ci95_hi": min(1.0, v + 0.06),
-                      "rollouts": 44} for s, v in (("tuned", 0.9), ("defaults", 0.8), ("grid_best", 0.93))]
-        if held_out else [],
+        "held_out": [
+            {"setting": s, "success_rate": v, "ci95_lo": v - 0.1, "ci95_hi": min(1.0, v + 0.06), "rollouts": 44}
+            for s, v in (("tuned", 0.9), ("defaults", 0.8), ("grid_best", 0.93))
+        ]
+        if held_out
+        else [],
     }
     (d / "summary.json").write_text(json.dumps(summary))
 
@@ -182,11 +202,27 @@ def synthetic_trace(planning="stop_and_go") -> dict:
     y_goal[5:] = [0.0, 0.3, 0.7]  # plan at tick 5: |s - y| = 0.01 m -> alpha 1
     tr = {k: np.zeros((n, 3), np.float32) for k in ("tip_m", "target_m", "etoh_m", "einh_m")}
     tr["tip_m"][:] = [0.0, 0.0, 0.7]
-    tr.update(s_m=s, y_goal_m=y_goal, qpos=np.zeros((n, 6), np.float32), mode=np.array([0, 0, 0, 1, 1, 1, 0, 0]),
-              distance_m=np.linspace(0.3, 0.0, n), boundary=np.isin(np.arange(n), [1, 5]),
-              etoh_ok=np.arange(n) >= 1, einh_ok=np.isin(np.arange(n), [3, 4, 5]),
-              tick_s=0.1, alpha=0.8, near_m=0.02, planning=planning, goal_tick=2, success=True,
-              time_to_goal_s=0.6, label="waypoint 0", mode_name="hybrid", seed=0, success_tol_m=0.005)
+    tr.update(
+        s_m=s,
+        y_goal_m=y_goal,
+        qpos=np.zeros((n, 6), np.float32),
+        mode=np.array([0, 0, 0, 1, 1, 1, 0, 0]),
+        distance_m=np.linspace(0.3, 0.0, n),
+        boundary=np.isin(np.arange(n), [1, 5]),
+        etoh_ok=np.arange(n) >= 1,
+        einh_ok=np.isin(np.arange(n), [3, 4, 5]),
+        tick_s=0.1,
+        alpha=0.8,
+        near_m=0.02,
+        planning=planning,
+        goal_tick=2,
+        success=True,
+        time_to_goal_s=0.6,
+        label="waypoint 0",
+        mode_name="hybrid",
+        seed=0,
+        success_tol_m=0.005,
+    )
     return tr
 
 
@@ -201,8 +237,9 @@ def test_timeline_alpha_from_a_synthetic_trace(tmp_path):
     path = timeline.cache_path(tmp_path / "runs", 0, "hybrid", 0, 0.8)
     path.parent.mkdir(parents=True)
     np.savez(path, **tr)
-    out = timeline.main(["--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "--waypoint", "0",
-                         "--horizon-s", "0.8"])
+    out = timeline.main(
+        ["--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "--waypoint", "0", "--horizon-s", "0.8"]
+    )
     assert_png(out)
 
 

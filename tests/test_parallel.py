@@ -40,8 +40,7 @@ def _result(stdout: str) -> dict:
 
 
 def _run(devices: int) -> dict:
-    r = subprocess.run([sys.executable, "-c", _SCRIPT], env=_env(devices), capture_output=True, text=True,
-                       timeout=600)
+    r = subprocess.run([sys.executable, "-c", _SCRIPT], env=_env(devices), capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     return _result(r.stdout)
 
@@ -88,8 +87,16 @@ def test_two_processes_equal_one(unsharded):
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     args = [f"127.0.0.1:{port}", "2"]
-    procs = [subprocess.Popen([sys.executable, "-c", _SCRIPT, *args, str(i)], env=_env(1), stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True) for i in range(2)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", _SCRIPT, *args, str(i)],
+            env=_env(1),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
     try:
         outs = [p.communicate(timeout=600) for p in procs]
     finally:  # a hung peer must not outlive the test

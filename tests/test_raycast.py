@@ -31,9 +31,13 @@ TIE_M = 1e-4  # hits on two geoms this close are a tie: either id is right
 MAX_MJX_OFF = 0.01  # at most this fraction of rays may be ones where mjx.ray is off from C
 N_STATES = 40
 RAYS_PER_CAMERA = 8  # 40 states x 5 cameras x 8 rays = 1600 rays
-TYPES = {int(mujoco.mjtGeom.mjGEOM_PLANE): "plane", int(mujoco.mjtGeom.mjGEOM_SPHERE): "sphere",
-         int(mujoco.mjtGeom.mjGEOM_CAPSULE): "capsule",
-         int(mujoco.mjtGeom.mjGEOM_ELLIPSOID): "ellipsoid", int(mujoco.mjtGeom.mjGEOM_BOX): "box"}
+TYPES = {
+    int(mujoco.mjtGeom.mjGEOM_PLANE): "plane",
+    int(mujoco.mjtGeom.mjGEOM_SPHERE): "sphere",
+    int(mujoco.mjtGeom.mjGEOM_CAPSULE): "capsule",
+    int(mujoco.mjtGeom.mjGEOM_ELLIPSOID): "ellipsoid",
+    int(mujoco.mjtGeom.mjGEOM_BOX): "box",
+}
 
 
 # ------------------------------------------------------------------------ references
@@ -65,8 +69,7 @@ def c_rays(m: mujoco.MjModel, xpos, xmat, origins, dirs, mask):
         data.geom_xmat[:] = np.asarray(xmat[i], np.float64).reshape(-1, 9)
         for idx in np.ndindex(*dirs.shape[1:-1]):
             o = np.asarray(origins[i][idx[:-1]], np.float64)
-            dist[(i, *idx)] = mujoco.mj_ray(m, data, o, np.asarray(dirs[(i, *idx)], np.float64),
-                                            mask, 1, -1, gid)
+            dist[(i, *idx)] = mujoco.mj_ray(m, data, o, np.asarray(dirs[(i, *idx)], np.float64), mask, 1, -1, gid)
             geom[(i, *idx)] = gid[0]
     return dist, geom
 
@@ -92,8 +95,7 @@ def states(wc):
     rng = np.random.default_rng(7)
     q = rng.uniform(-np.pi, np.pi, (N_STATES, 6))
     body_of = {int(mm.body_mocapid[b]): b for b in range(mm.nbody) if mm.body_mocapid[b] >= 0}
-    mocap = np.stack([np.broadcast_to(mm.body_pos[body_of[i]], (N_STATES, 3))
-                      for i in range(mm.nmocap)], axis=1).copy()
+    mocap = np.stack([np.broadcast_to(mm.body_pos[body_of[i]], (N_STATES, 3)) for i in range(mm.nmocap)], axis=1).copy()
     lo, hi = np.asarray(wc.config.workspace.box_min_m), np.asarray(wc.config.workspace.box_max_m)
     for i in wc.ids.target_mocap.values():  # every target in the workspace box (paper Sec. 2.3)
         mocap[:, i] = rng.uniform(lo, hi, (N_STATES, 3))
@@ -153,8 +155,7 @@ def test_scene_of_default_workcell(wc, scene):
 def test_matches_mujoco_c(wc, scene, camera_rays):
     dirs, (dist, geom), _, (c_dist, c_geom) = camera_rays
     ok = agree(dist, geom, c_dist, c_geom, C_TOL_M)
-    assert ok.all(), (f"{(~ok).sum()} of {ok.size} rays differ from mj_ray; worst "
-                      f"{np.max(np.abs(dist - c_dist)[~ok])} m")
+    assert ok.all(), f"{(~ok).sum()} of {ok.size} rays differ from mj_ray; worst {np.max(np.abs(dist - c_dist)[~ok])} m"
     # Every primitive type is hit, and some rays miss everything.
     hit_types = wc.mj_model.geom_type[geom[geom >= 0]]
     for t, name in TYPES.items():
@@ -171,8 +172,7 @@ def test_matches_mjx_ray(camera_rays):
     assert ok[mjx_good].all(), f"{(~ok[mjx_good]).sum()} rays differ from mjx.ray"
     # ...and where mjx.ray is off, the caster is the closer of the two to float64.
     off = ~ok
-    assert np.all(np.abs(dist - c_dist)[off] < np.abs(m_dist - c_dist)[off]
-                  + (m_geom != c_geom)[off])
+    assert np.all(np.abs(dist - c_dist)[off] < np.abs(m_dist - c_dist)[off] + (m_geom != c_geom)[off])
 
 
 def test_inside_origins_match_mjx(wc, scene, states):
@@ -191,10 +191,8 @@ def test_inside_origins_match_mjx(wc, scene, states):
     origins = xpos[np.arange(n)[:, None], inside] + np.einsum("ncij,ncj->nci", R, nudge)
     dirs = rng.normal(size=(n, 4, k, 3)).astype(np.float32)
     origins = origins.astype(np.float32)
-    dist, geom = (np.asarray(x) for x in
-                  jax.jit(lambda *a: rc.cast_many(scene, *a))(xpos, xmat, origins, dirs))
-    m_dist, m_geom = (np.asarray(x) for x in mjx_rays(wc.mjx_model, scene.geomgroup_mask)(
-        xpos, xmat, origins, dirs))
+    dist, geom = (np.asarray(x) for x in jax.jit(lambda *a: rc.cast_many(scene, *a))(xpos, xmat, origins, dirs))
+    m_dist, m_geom = (np.asarray(x) for x in mjx_rays(wc.mjx_model, scene.geomgroup_mask)(xpos, xmat, origins, dirs))
     assert np.all(geom >= 0)
     ok = agree(dist, geom, m_dist, m_geom, DIST_TOL_M)
     assert ok.all(), f"{(~ok).sum()} of {ok.size} inside rays differ from mjx.ray"
@@ -303,8 +301,7 @@ def test_hand_worked_cases(toy):
     dist, geom = jax.jit(lambda *a: rc.cast_many(scene, *a))(xpos, xmat, origins, dirs)
     # mjx.ray on the same toy (it has a material, as mjx.ray requires).
     mm = mjx.put_model(m)
-    ref = mjx_rays(mm, scene.geomgroup_mask)(xpos[None], xmat.reshape(1, -1, 3, 3),
-                                             origins[None], dirs[None])
+    ref = mjx_rays(mm, scene.geomgroup_mask)(xpos[None], xmat.reshape(1, -1, 3, 3), origins[None], dirs[None])
     for i, (name, _, _, want, want_geom) in enumerate(HAND_CASES):
         gid = -1 if want_geom is None else mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, want_geom)
         assert int(geom[i, 0]) == gid, name
@@ -317,14 +314,19 @@ def test_degenerate_directions_give_no_nan(toy):
     m, xpos, xmat = toy
     scene = rc.ray_scene(m)
     origin = np.float32([5, 0, 7])
-    dirs = np.float32([
-        [0, 0, 0],  # zero length: a miss
-        [0, 0, -1e-30],  # below mjMINVAL squared: a miss
-        [0, 0, -1e-6],  # tiny but valid: the capsule at 1.6 / 1e-6
-        [0, 0, -1e18],  # huge
-        [1, 0, 0], [0, 1, 0], [0, 0, 1],  # parallel to box faces and the capsule's axis
-        [np.nan, 0, -1], [np.inf, 0, -1],  # not a ray: a miss
-    ])
+    dirs = np.float32(
+        [
+            [0, 0, 0],  # zero length: a miss
+            [0, 0, -1e-30],  # below mjMINVAL squared: a miss
+            [0, 0, -1e-6],  # tiny but valid: the capsule at 1.6 / 1e-6
+            [0, 0, -1e18],  # huge
+            [1, 0, 0],
+            [0, 1, 0],
+            [0, 0, 1],  # parallel to box faces and the capsule's axis
+            [np.nan, 0, -1],
+            [np.inf, 0, -1],  # not a ray: a miss
+        ]
+    )
     dist, geom = jax.jit(lambda *a: rc.cast(scene, *a))(xpos, xmat, origin, dirs)
     dist, geom = np.asarray(dist), np.asarray(geom)
     assert np.all(np.isfinite(dist))

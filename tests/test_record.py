@@ -15,13 +15,28 @@ HORIZON_S = 2.0  # 20 ticks: enough for a Kinect detection, a plan and a boundar
 ROLLOUT = 3
 FK_TOL_M = 1e-4  # float32 MJX (the trace) against float64 MuJoCo C (the host)
 EXPECTED = [
-    "/world", "/world/static/table", "/world/static/kinect_0_body", "/world/bodies/shoulder_link",
-    "/world/bodies/wrist_3_link/wrist_3_geom", "/world/bodies/tool0/touch_tip", "/world/bodies/target_ball/ball",
-    *(f"/world/cameras/kinect_{k}" for k in range(4)), "/world/cameras/einh_stereo",
-    "/world/target", "/world/tip", "/world/goal", "/world/plan",
-    "/world/estimate/fused", "/world/estimate/etoh", "/world/estimate/einh",
+    "/world",
+    "/world/static/table",
+    "/world/static/kinect_0_body",
+    "/world/bodies/shoulder_link",
+    "/world/bodies/wrist_3_link/wrist_3_geom",
+    "/world/bodies/tool0/touch_tip",
+    "/world/bodies/target_ball/ball",
+    *(f"/world/cameras/kinect_{k}" for k in range(4)),
+    "/world/cameras/einh_stereo",
+    "/world/target",
+    "/world/tip",
+    "/world/goal",
+    "/world/plan",
+    "/world/estimate/fused",
+    "/world/estimate/etoh",
+    "/world/estimate/einh",
     *(f"/world/estimate/kinect_{k}" for k in range(4)),
-    "/plots/distance_m", "/plots/mode", "/plots/segments", "/events", "/rollout",
+    "/plots/distance_m",
+    "/plots/mode",
+    "/plots/segments",
+    "/events",
+    "/rollout",
 ]
 
 

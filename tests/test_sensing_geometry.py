@@ -96,8 +96,11 @@ def tiny():
     mx = mjx.put_model(m)
     d = jax.jit(mjx.kinematics)(mx, mjx.make_data(mx))
     return dict(
-        m=m, xpos=d.geom_xpos, xmat=d.geom_xmat,
-        ball=m.geom("ball").id, occluder=m.geom("occluder").id,
+        m=m,
+        xpos=d.geom_xpos,
+        xmat=d.geom_xmat,
+        ball=m.geom("ball").id,
+        occluder=m.geom("occluder").id,
         full=raycast.ray_scene(m, groups=(0,)),
         bare=raycast.ray_scene(m, groups=(0,), exclude_geoms=("occluder",)),
         pattern=jnp.asarray(camera.sunflower(N_RAYS)),
@@ -218,16 +221,26 @@ def test_kinect_quiet_centroid_and_pixels(tiny, kinect_quiet):
     pixels_hand = np.pi * R_M**2 / KINECT_D_M**2 / float(kinect_quiet.pixel_sr)
     assert pixels_hand == pytest.approx(260.7, rel=1e-3)
     for seed in range(3):  # the noise floor bound holds whatever the key
-        det = _kinect_detect()(kinect_quiet, cam, jnp.eye(3), dirs, dist, geom, ids, edge,
-                               BUNDLE_OVERSIZE * R_M, KINECT_D_M, jnp.eye(3), jnp.zeros(3),
-                               jax.random.PRNGKey(seed))
+        det = _kinect_detect()(
+            kinect_quiet,
+            cam,
+            jnp.eye(3),
+            dirs,
+            dist,
+            geom,
+            ids,
+            edge,
+            BUNDLE_OVERSIZE * R_M,
+            KINECT_D_M,
+            jnp.eye(3),
+            jnp.zeros(3),
+            jax.random.PRNGKey(seed),
+        )
         assert bool(det.detected)
         np.testing.assert_allclose(np.asarray(det.position_m), np.asarray(exact), atol=KINECT_NOISE_FLOOR_M)
-        np.testing.assert_allclose(np.asarray(det.position_m), expect,
-                                   atol=AREA_TOL * R_M + KINECT_NOISE_FLOOR_M)
+        np.testing.assert_allclose(np.asarray(det.position_m), expect, atol=AREA_TOL * R_M + KINECT_NOISE_FLOOR_M)
         assert float(det.pixels) == pytest.approx(pixels_hand, rel=0.02)
-        assert float(det.range_m) == pytest.approx(KINECT_D_M - expect[2],
-                                                   abs=AREA_TOL * R_M + KINECT_NOISE_FLOOR_M)
+        assert float(det.range_m) == pytest.approx(KINECT_D_M - expect[2], abs=AREA_TOL * R_M + KINECT_NOISE_FLOOR_M)
 
 
 # ------------------------------------------------------------------- 3. stereo detect
@@ -258,9 +271,20 @@ def _stereo(tiny, p, cam_z, aim, radius, ids, glossy=False, seed=0):
     # The occluder is behind (above) every stereo camera used here except the flat-face one,
     # which looks at its top face: one scene, one compile.
     dirs, dist, geom, pts = _shoot(tiny, "full", cam, aim, radius)
-    det = _stereo_detect()(p, cam, jnp.eye(3), dirs, dist, geom, jnp.asarray(ids), radius,
-                           jnp.linalg.norm(jnp.asarray(aim, jnp.float32) - cam), jnp.asarray(glossy),
-                           _no_hand_eye(), jax.random.PRNGKey(seed))
+    det = _stereo_detect()(
+        p,
+        cam,
+        jnp.eye(3),
+        dirs,
+        dist,
+        geom,
+        jnp.asarray(ids),
+        radius,
+        jnp.linalg.norm(jnp.asarray(aim, jnp.float32) - cam),
+        jnp.asarray(glossy),
+        _no_hand_eye(),
+        jax.random.PRNGKey(seed),
+    )
     return det, dist, geom, pts
 
 
@@ -271,8 +295,9 @@ def test_quantize_depth_by_hand(stereo_quiet):
     depth = jnp.array([0.25, 0.35, 0.2206, 0.10, 0.55, 0.20, 0.40])
     hand = [0.248276, 0.351724, 0.220690, 0.20, 0.40, 0.20, 0.40]
     np.testing.assert_allclose(np.asarray(stereo.quantize_depth(stereo_quiet, depth)), hand, atol=1e-6)
-    assert float(stereo_quiet.range_max_m - stereo_quiet.range_min_m) / float(stereo_quiet.depth_planes - 1) \
-        == pytest.approx(STEP_M, rel=1e-6)
+    assert float(stereo_quiet.range_max_m - stereo_quiet.range_min_m) / float(
+        stereo_quiet.depth_planes - 1
+    ) == pytest.approx(STEP_M, rel=1e-6)
 
 
 def test_flat_face_reads_its_depth_plane(tiny, stereo_quiet):
@@ -291,12 +316,18 @@ def test_frustum_margin_signs_by_hand(stereo_quiet):
     p, eps = stereo_quiet, 1e-3
     th, tv = float(p.tan_half_h), float(p.tan_half_v)
     cos_h = 1 / np.sqrt(1 + th**2)
-    pts = jnp.array([
-        [0, 0, -(0.40 - eps)], [0, 0, -(0.40 + eps)],  # far plane
-        [0, 0, -(0.20 + eps)], [0, 0, -(0.20 - eps)],  # near plane
-        [0.3 * th - eps, 0, -0.3], [0.3 * th + eps, 0, -0.3],  # side, measured perpendicular
-        [0, -(0.3 * tv - eps), -0.3], [0, -(0.3 * tv + eps), -0.3],
-    ])
+    pts = jnp.array(
+        [
+            [0, 0, -(0.40 - eps)],
+            [0, 0, -(0.40 + eps)],  # far plane
+            [0, 0, -(0.20 + eps)],
+            [0, 0, -(0.20 - eps)],  # near plane
+            [0.3 * th - eps, 0, -0.3],
+            [0.3 * th + eps, 0, -0.3],  # side, measured perpendicular
+            [0, -(0.3 * tv - eps), -0.3],
+            [0, -(0.3 * tv + eps), -0.3],
+        ]
+    )
     margin = np.asarray(stereo.frustum_margin_m(p, jnp.zeros(3), jnp.eye(3), pts))
     np.testing.assert_allclose(margin[:4], [eps, -eps, eps, -eps], atol=1e-6)
     np.testing.assert_allclose(margin[4:6], [eps * cos_h, -eps * cos_h], atol=1e-6)
@@ -353,8 +384,7 @@ def test_glossy_bias_pulls_toward_the_camera(tiny, stereo_quiet):
     # Unbiased reading: centre + (2r/3 + r^2/(2D)) toward the camera (the perspective term of
     # the Kinect test; 0.03333 + 0.00417 = 0.0375 m, exact quadrature 0.03784 m), to within
     # the plane quantisation averaged over the cap's 7 planes.
-    assert STEREO_D_M - float(matte.range_m) == pytest.approx(
-        2 * R_M / 3 + R_M**2 / (2 * STEREO_D_M), abs=STEP_M / 4)
+    assert STEREO_D_M - float(matte.range_m) == pytest.approx(2 * R_M / 3 + R_M**2 / (2 * STEREO_D_M), abs=STEP_M / 4)
 
 
 # -------------------------------------------------- 4. the carried item occludes (Sec. 3.5)
@@ -385,8 +415,17 @@ def gripper():
 
     mocap = jnp.asarray(wc.mocap_pos0).at[:, 2].set(workcell.PARK_Z_M)  # operator too
     quat = jnp.tile(jnp.array([1.0, 0.0, 0.0, 0.0]), (m.nmocap, 1))
-    return dict(wc=wc, m=m, item=item, cam_pos=np.asarray(cam_pos), cam_rot=np.asarray(cam_rot),
-                spec=spec, cast_both=cast_both, mocap=mocap, quat=quat)
+    return dict(
+        wc=wc,
+        m=m,
+        item=item,
+        cam_pos=np.asarray(cam_pos),
+        cam_rot=np.asarray(cam_rot),
+        spec=spec,
+        cast_both=cast_both,
+        mocap=mocap,
+        quat=quat,
+    )
 
 
 def _item_in_camera(g):
@@ -459,14 +498,27 @@ def test_carried_item_occludes_the_palm_circle(gripper):
         mocap, quat = _hand_facing(g, palm)
         radius = g["spec"].einh_radius_m
         cam = jnp.asarray(g["cam_pos"], jnp.float32)
-        dirs = camera.bundle_dirs(cam, jnp.asarray(palm, jnp.float32), radius,
-                                  jnp.asarray(camera.sunflower(N_RAYS)), 0.0)
+        dirs = camera.bundle_dirs(
+            cam, jnp.asarray(palm, jnp.float32), radius, jnp.asarray(camera.sunflower(N_RAYS)), 0.0
+        )
         _, rays = g["cast_both"](mocap, quat, dirs)
-        dets = [_stereo_detect()(p, cam, jnp.asarray(g["cam_rot"]), dirs, dist, geom,
-                                 jnp.asarray(g["spec"].einh_geoms), radius,
-                                 jnp.asarray(np.linalg.norm(palm - g["cam_pos"]), jnp.float32),
-                                 jnp.asarray(False), _no_hand_eye(), jax.random.PRNGKey(0))
-                for dist, geom in rays]
+        dets = [
+            _stereo_detect()(
+                p,
+                cam,
+                jnp.asarray(g["cam_rot"]),
+                dirs,
+                dist,
+                geom,
+                jnp.asarray(g["spec"].einh_geoms),
+                radius,
+                jnp.asarray(np.linalg.norm(palm - g["cam_pos"]), jnp.float32),
+                jnp.asarray(False),
+                _no_hand_eye(),
+                jax.random.PRNGKey(0),
+            )
+            for dist, geom in rays
+        ]
         return dets, [np.asarray(geom) for _, geom in rays]
 
     (occl, open_), (geom_occl, geom_open) = sense_palm(aim_tan)

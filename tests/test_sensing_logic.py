@@ -47,8 +47,13 @@ def test_small_rotation_is_a_rotation_and_nan_free():
 def _dets(ranges, detected):
     ranges = jnp.asarray(ranges, jnp.float32)
     pos = jnp.stack([jnp.full(3, float(i)) for i in range(4)])
-    return Detection(position_m=pos, detected=jnp.asarray(detected), pixels=jnp.full(4, 100.0), range_m=ranges,
-                     rays=jnp.full(4, 100, jnp.int32))
+    return Detection(
+        position_m=pos,
+        detected=jnp.asarray(detected),
+        pixels=jnp.full(4, 100.0),
+        range_m=ranges,
+        rays=jnp.full(4, 100, jnp.int32),
+    )
 
 
 def test_fusion_closest_two():

@@ -34,8 +34,9 @@ def spec_path(tmp_path_factory):
 
 def _rows(path):
     with open(path) as f:
-        return sorted((r["setting"], r["case"], r["success"], r["time_to_goal_s"], r["accuracy_mm"])
-                      for r in csv.DictReader(f))
+        return sorted(
+            (r["setting"], r["case"], r["success"], r["time_to_goal_s"], r["accuracy_mm"]) for r in csv.DictReader(f)
+        )
 
 
 @pytest.fixture(scope="module")
@@ -79,13 +80,16 @@ def test_summary_names_the_best(one_shot):
     assert e["best"]["accuracy_mm"] == min(vals)
 
 
-@pytest.mark.parametrize("text, fragment", [
-    ('[sweep]\nexperiments = ["juggle"]\n', "unknown experiment"),
-    ('[sweep]\nbogus = 1\n', "unknown key 'sweep.bogus'"),
-    ('[grid]\n"goal.alpha" = [2.0]\n', "out of range"),
-    ('[grid]\n"goal.alfa" = [0.5]\n', "unknown config key"),
-    ('[grid]\n"goal.alpha" = [0.5]\n[random]\n"goal.alpha" = [0.5, 1.0]\n', "not both"),
-])
+@pytest.mark.parametrize(
+    "text, fragment",
+    [
+        ('[sweep]\nexperiments = ["juggle"]\n', "unknown experiment"),
+        ("[sweep]\nbogus = 1\n", "unknown key 'sweep.bogus'"),
+        ('[grid]\n"goal.alpha" = [2.0]\n', "out of range"),
+        ('[grid]\n"goal.alfa" = [0.5]\n', "unknown config key"),
+        ('[grid]\n"goal.alpha" = [0.5]\n[random]\n"goal.alpha" = [0.5, 1.0]\n', "not both"),
+    ],
+)
 def test_bad_sweep_files(tmp_path, text, fragment):
     p = tmp_path / "bad.toml"
     p.write_text(text)

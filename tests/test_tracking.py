@@ -64,8 +64,11 @@ def test_calibration_gradient_matches_finite_differences(wc, ts):
     key = jax.random.PRNGKey(3)
 
     def median(log_k):
-        kp = dataclasses.replace(kp0, registration_trans_m=kp0.registration_trans_m * jnp.exp(log_k),
-                                 registration_rot_rad=kp0.registration_rot_rad * jnp.exp(log_k))
+        kp = dataclasses.replace(
+            kp0,
+            registration_trans_m=kp0.registration_trans_m * jnp.exp(log_k),
+            registration_rot_rad=kp0.registration_rot_rad * jnp.exp(log_k),
+        )
         err, ok = tracking.etoh_errors_m(wc, ts, kp, key, N_ROLLOUTS)
         return tracking.median_of_detected(err, ok)
 

@@ -14,8 +14,15 @@ from hvs_jax import config as config_lib
 DATA = Path(__file__).parent / "data"
 
 # A value inside each tunable key's range, away from the default.
-TUNED_VALUES = {"goal.alpha": 0.55, "goal.near_m": 0.031, "goal.yaw_hold_m": 0.07, "master.hysteresis_m": 0.12,
-                "planner.w1_m": 2e-3, "planner.w2_rad": 0.03, "planner.c_rad": 0.5}
+TUNED_VALUES = {
+    "goal.alpha": 0.55,
+    "goal.near_m": 0.031,
+    "goal.yaw_hold_m": 0.07,
+    "master.hysteresis_m": 0.12,
+    "planner.w1_m": 2e-3,
+    "planner.w2_rad": 0.03,
+    "planner.c_rad": 0.5,
+}
 WEIGHT_RTOL = 1e-6  # 1 / v^2 in float32 on the device against float64 on the host, then cast
 
 
@@ -41,27 +48,30 @@ def _spec_file(tmp_path, text):
     return p
 
 
-@pytest.mark.parametrize("text, message", [
-    ("[tune]\nexperiment = 'bullseye'\n", "is not one of"),
-    ("[tune]\nparams = ['arm.kp_nm_per_rad']\n", "cannot be tuned"),
-    ("[tune]\ntrain_seeds = [1]\nheldout_seeds = [1]\n", "must not overlap"),
-    ("[tune]\ncases = [99]\n", "out of range"),
-    ("[tune]\nsteps = -1\n", "integer in \\[0, 10000\\]"),
-    ("[tune]\nlr = 0.1\n", "unknown key 'tune.lr'"),
-    ("[relax]\nswitch_temperature_m = 0\n", "relax.switch_temperature_m = 0.0 is out of range"),
-    ("[grid]\n'goal.alpha' = [2.0]\n", "out of range"),
-    ("[tune]\nparams = ['goal.alpha']\n[grid]\n'master.hysteresis_m' = [0.0]\n", "unknown key 'grid.master"),
-    ("[tune]\nexperiment = 'straw'\n", "is not one of ball, free"),
-    ("[tune]\nheldout_seeds = [-1]\n", "list of seeds in"),
-    ("[tune]\nparams = [['goal.alpha']]\n", "list of config keys"),
-    ("[tune]\nparams = ['goal.alpha', 'goal.alpha']\n", "twice"),
-    ("[tune]\nconfig = 3\n", "must be a path"),
-    ("[tune]\ncases = [true]\n", "rollout indices"),
-    ("[tune]\nsteps = 2.7\n", "must be an integer"),
-    ("tune = 5\n", "must be a table"),
-    ("relax = 1\n", "must be a table"),
-    ("[relax]\ndither_depth = 1\n", "must be true or false"),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("[tune]\nexperiment = 'bullseye'\n", "is not one of"),
+        ("[tune]\nparams = ['arm.kp_nm_per_rad']\n", "cannot be tuned"),
+        ("[tune]\ntrain_seeds = [1]\nheldout_seeds = [1]\n", "must not overlap"),
+        ("[tune]\ncases = [99]\n", "out of range"),
+        ("[tune]\nsteps = -1\n", "integer in \\[0, 10000\\]"),
+        ("[tune]\nlr = 0.1\n", "unknown key 'tune.lr'"),
+        ("[relax]\nswitch_temperature_m = 0\n", "relax.switch_temperature_m = 0.0 is out of range"),
+        ("[grid]\n'goal.alpha' = [2.0]\n", "out of range"),
+        ("[tune]\nparams = ['goal.alpha']\n[grid]\n'master.hysteresis_m' = [0.0]\n", "unknown key 'grid.master"),
+        ("[tune]\nexperiment = 'straw'\n", "is not one of ball, free"),
+        ("[tune]\nheldout_seeds = [-1]\n", "list of seeds in"),
+        ("[tune]\nparams = [['goal.alpha']]\n", "list of config keys"),
+        ("[tune]\nparams = ['goal.alpha', 'goal.alpha']\n", "twice"),
+        ("[tune]\nconfig = 3\n", "must be a path"),
+        ("[tune]\ncases = [true]\n", "rollout indices"),
+        ("[tune]\nsteps = 2.7\n", "must be an integer"),
+        ("tune = 5\n", "must be a table"),
+        ("relax = 1\n", "must be a table"),
+        ("[relax]\ndither_depth = 1\n", "must be true or false"),
+    ],
+)
 def test_bad_tune_files_are_config_errors(tmp_path, text, message):
     with pytest.raises(config_lib.ConfigError, match=message):
         tune.load_spec(_spec_file(tmp_path, text))

@@ -55,13 +55,17 @@ def test_kinects_look_at_the_workspace_centre(wc):
 
 
 def test_kinect_housings_follow_the_cameras():
-    cfg = C.replace(C.Config(), {"workcell.kinect_positions_m": [[1.0, 1.3, 2.0], [-1.2, 1.2, 1.8],
-                                                                   [-1.2, -1.2, 1.8], [1.2, -1.2, 1.8]]})
+    cfg = C.replace(
+        C.Config(),
+        {"workcell.kinect_positions_m": [[1.0, 1.3, 2.0], [-1.2, 1.2, 1.8], [-1.2, -1.2, 1.8], [1.2, -1.2, 1.8]]},
+    )
     m = workcell.load(cfg).mj_model
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)
     cam_z = d.cam_xmat[0].reshape(3, 3)[:, 2]  # points backwards, away from the scene
-    np.testing.assert_allclose(d.geom("kinect_0_body").xpos, d.cam_xpos[0] + workcell.KINECT_HOUSING_BEHIND_M * cam_z, atol=1e-6)
+    np.testing.assert_allclose(
+        d.geom("kinect_0_body").xpos, d.cam_xpos[0] + workcell.KINECT_HOUSING_BEHIND_M * cam_z, atol=1e-6
+    )
 
 
 def test_look_at_quat_is_a_rotation():

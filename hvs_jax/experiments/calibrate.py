@@ -32,8 +32,15 @@ def _fit(loss_fn, steps: int, learning_rate: float, progress=None):
         (loss, med), g = step(log_k)
         updates, state = opt.update(g, state)
         log_k = optax.apply_updates(log_k, updates)
-        history.append({"step": i, "scale": float(jnp.exp(log_k - updates)), "median_mm": float(med) * 1e3,
-                        "loss": float(loss), "grad": float(g)})
+        history.append(
+            {
+                "step": i,
+                "scale": float(jnp.exp(log_k - updates)),
+                "median_mm": float(med) * 1e3,
+                "loss": float(loss),
+                "grad": float(g),
+            }
+        )
         if progress:
             progress(history[-1])
     return float(jnp.exp(log_k)), history
@@ -47,15 +54,21 @@ def fit(wc: Workcell, key, n_rollouts: int = 256, steps: int = 60, learning_rate
     k_etoh, k_einh = jax.random.split(key)
 
     def etoh_loss(log_k):
-        kp = dataclasses.replace(kp0, registration_trans_m=kp0.registration_trans_m * jnp.exp(log_k),
-                                 registration_rot_rad=kp0.registration_rot_rad * jnp.exp(log_k))
+        kp = dataclasses.replace(
+            kp0,
+            registration_trans_m=kp0.registration_trans_m * jnp.exp(log_k),
+            registration_rot_rad=kp0.registration_rot_rad * jnp.exp(log_k),
+        )
         err, ok = tracking.etoh_errors_m(wc, ts, kp, k_etoh, n_rollouts, wc.config.master.fusion)
         med = tracking.median_of_detected(err, ok)
         return jnp.log(jnp.maximum(med, 1e-6) / (tracking.PAPER_ETOH_MEDIAN_MM * 1e-3)) ** 2, med
 
     def einh_loss(log_k):
-        sp = dataclasses.replace(sp0, hand_eye_trans_m=sp0.hand_eye_trans_m * jnp.exp(log_k),
-                                 hand_eye_rot_rad=sp0.hand_eye_rot_rad * jnp.exp(log_k))
+        sp = dataclasses.replace(
+            sp0,
+            hand_eye_trans_m=sp0.hand_eye_trans_m * jnp.exp(log_k),
+            hand_eye_rot_rad=sp0.hand_eye_rot_rad * jnp.exp(log_k),
+        )
         err, ok = tracking.einh_errors_m(wc, ts, sp, k_einh, n_rollouts)
         med = tracking.median_of_detected(err, ok)
         return jnp.log(jnp.maximum(med, 1e-6) / (tracking.PAPER_EINH_MEDIAN_MM * 1e-3)) ** 2, med

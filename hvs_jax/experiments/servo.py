@@ -59,8 +59,9 @@ def ball_waypoints(centre_m=(0.0, -0.15, 0.7), size_m=(1.0, 0.5, 0.5)) -> np.nda
     hx, hy, hz = (s / 2 for s in (size_m[0], size_m[2], size_m[1]))
     corners = [(sx * hx, sy * hy, sz * hz) for sz in (-1, 1) for sy in (-1, 1) for sx in (-1, 1)]
     faces = [(hx, 0, 0), (-hx, 0, 0), (0, hy, 0), (0, -hy, 0), (0, 0, hz), (0, 0, -hz)]
-    edges = [(0, sy * hy, sz * hz) for sz in (-1, 1) for sy in (-1, 1)] + \
-            [(sx * hx, 0, sz * hz) for sz in (-1, 1) for sx in (-1, 1)]
+    edges = [(0, sy * hy, sz * hz) for sz in (-1, 1) for sy in (-1, 1)] + [
+        (sx * hx, 0, sz * hz) for sz in (-1, 1) for sx in (-1, 1)
+    ]
     pts = np.array(corners + faces + edges, np.float32) + c
     assert len(pts) == 22
     # Visit order: nearest neighbour from the first corner, as a demonstrator would walk them.
@@ -91,8 +92,9 @@ def _ik_starts(wc, tips_m, axes, q_seed):
     n = len(tips_m)
 
     def solve(ax):
-        r = ik.solve(wc, jnp.broadcast_to(jnp.asarray(q_seed), (n, 6)), jnp.asarray(tips_m), jnp.asarray(ax),
-                     iterations=80)
+        r = ik.solve(
+            wc, jnp.broadcast_to(jnp.asarray(q_seed), (n, 6)), jnp.asarray(tips_m), jnp.asarray(ax), iterations=80
+        )
         return np.asarray(r.q), np.asarray(r.pos_err_m)
 
     q, err = solve(axes)
@@ -134,13 +136,24 @@ def arrival_tick(path_m) -> int:
 def _scenarios(q0, paths, quat, key, count_from_arrival: bool) -> loop.Scenario:
     n = len(q0)
     goal = [arrival_tick(p) if count_from_arrival else 0 for p in paths]
-    return loop.Scenario(q0=jnp.asarray(q0, jnp.float32), target_pos_m=jnp.asarray(paths, jnp.float32),
-                         target_quat=jnp.broadcast_to(jnp.asarray(quat), (n, 4)), key=jax.random.split(key, n),
-                         goal_tick=jnp.asarray(goal, jnp.int32))
+    return loop.Scenario(
+        q0=jnp.asarray(q0, jnp.float32),
+        target_pos_m=jnp.asarray(paths, jnp.float32),
+        target_quat=jnp.broadcast_to(jnp.asarray(quat), (n, 4)),
+        key=jax.random.split(key, n),
+        goal_tick=jnp.asarray(goal, jnp.int32),
+    )
 
 
-def build(name: str, cfg: config_lib.Config | None = None, repeats: int = 1, seed: int = 0,
-          horizon_s: float | None = None, execution: str | None = None, planning: str | None = None) -> Experiment:
+def build(
+    name: str,
+    cfg: config_lib.Config | None = None,
+    repeats: int = 1,
+    seed: int = 0,
+    horizon_s: float | None = None,
+    execution: str | None = None,
+    planning: str | None = None,
+) -> Experiment:
     """Build experiment `name` ('ball', 'bullseye', 'straw', 'hand', 'free'); None: from cfg."""
     if name not in EXPERIMENTS:
         raise ValueError(f"unknown experiment {name!r} (known: {', '.join(EXPERIMENTS)})")
@@ -176,8 +189,14 @@ def build(name: str, cfg: config_lib.Config | None = None, repeats: int = 1, see
         # Start: touching the previous waypoint's ball (the previous action converged there).
         q0 = _ik_starts(wc, np.asarray(starts), np.tile(TOWARD_OPERATOR, (len(starts), 1)), home)
         quat = IDENTITY_QUAT
-        task = loop.Task(wc=wc, sensing=sense.sensing_setup(wc, "ball"), n_ticks=n, execution=execution,
-                         planning=planning, criterion="touch")
+        task = loop.Task(
+            wc=wc,
+            sensing=sense.sensing_setup(wc, "ball"),
+            n_ticks=n,
+            execution=execution,
+            planning=planning,
+            criterion="touch",
+        )
     elif name == "bullseye":
         horizon_s = horizon_s or 15.0
         n = int(round(horizon_s / tick))
@@ -190,8 +209,15 @@ def build(name: str, cfg: config_lib.Config | None = None, repeats: int = 1, see
         paths = [np.repeat(t[None], n, axis=0) for t in tg]
         labels = [f"target {i // 4} start {i % 4}" for i in range(12)]
         quat = IDENTITY_QUAT  # the disc faces -y, towards the arm
-        task = loop.Task(wc=wc, sensing=sense.sensing_setup(wc, "bullseye"), n_ticks=n, execution=execution,
-                         planning=planning, criterion="aim", operator_holds=False)
+        task = loop.Task(
+            wc=wc,
+            sensing=sense.sensing_setup(wc, "bullseye"),
+            n_ticks=n,
+            execution=execution,
+            planning=planning,
+            criterion="aim",
+            operator_holds=False,
+        )
     elif name == "straw":
         horizon_s = horizon_s or 15.0
         n = int(round(horizon_s / tick))
@@ -199,22 +225,37 @@ def build(name: str, cfg: config_lib.Config | None = None, repeats: int = 1, see
         # Off the x = 0 column, which the tool cannot reach pointing at +y (see ball_waypoints).
         faces = np.array([[-0.3, 0.45, 0.75], [0.3, 0.45, 0.7], [-0.35, 0.4, 0.65], [0.35, 0.4, 0.8]], np.float32)
         mouth = wc.mj_model.site("mouth").pos.astype(np.float32)
-        offsets = np.array([[0, -0.3, 0], [-0.1, -0.25, 0.1], [0.1, -0.25, -0.05], [0, -0.2, 0.15],
-                            [-0.05, -0.35, -0.1], [0.05, -0.3, 0.1]], np.float32)
+        offsets = np.array(
+            [
+                [0, -0.3, 0],
+                [-0.1, -0.25, 0.1],
+                [0.1, -0.25, -0.05],
+                [0, -0.2, 0.15],
+                [-0.05, -0.35, -0.1],
+                [0.05, -0.3, 0.1],
+            ],
+            np.float32,
+        )
         fc = np.repeat(faces, 6, axis=0)
         starts = fc + mouth + np.tile(offsets, (4, 1))
         q0 = _ik_starts(wc, starts, np.tile(TOWARD_OPERATOR, (24, 1)), home)
         paths = [np.repeat(f[None], n, axis=0) for f in fc]
         labels = [f"face {i // 6} start {i % 6}" for i in range(24)]
         quat = IDENTITY_QUAT
-        task = loop.Task(wc=wc, sensing=sense.sensing_setup(wc, "face"), n_ticks=n, execution=execution,
-                         planning=planning, criterion="mouth", operator_holds=False)
+        task = loop.Task(
+            wc=wc,
+            sensing=sense.sensing_setup(wc, "face"),
+            n_ticks=n,
+            execution=execution,
+            planning=planning,
+            criterion="mouth",
+            operator_holds=False,
+        )
     else:  # hand
         horizon_s = horizon_s or 20.0
         n = int(round(horizon_s / tick))
         # 12 hand locations, the hand moving from one to the next (assumed; Sec. 3.5).
-        locs = np.array([[x, y, z] for z in (0.45, 0.6) for y in (-0.2, 0.15) for x in (-0.35, 0.0, 0.35)],
-                        np.float32)
+        locs = np.array([[x, y, z] for z in (0.45, 0.6) for y in (-0.2, 0.15) for x in (-0.35, 0.0, 0.35)], np.float32)
         prev = np.roll(locs, 1, axis=0)
         paths = [moving_path(a, b, n, tick, hold_ticks=5) for a, b in zip(prev, locs)]
         # Gripper tip above the palm at release (assumed): 13 cm puts the palm 5 cm inside the
@@ -224,8 +265,16 @@ def build(name: str, cfg: config_lib.Config | None = None, repeats: int = 1, see
         q0 = _ik_starts(wc, starts, np.tile(DOWN, (12, 1)), home)
         labels = [f"hand location {i}" for i in range(12)]
         quat = IDENTITY_QUAT
-        task = loop.Task(wc=wc, sensing=sense.sensing_setup(wc, "hand"), n_ticks=n, execution=execution,
-                         planning=planning, approach="down", standoff_m=release_m, criterion="deliver")
+        task = loop.Task(
+            wc=wc,
+            sensing=sense.sensing_setup(wc, "hand"),
+            n_ticks=n,
+            execution=execution,
+            planning=planning,
+            approach="down",
+            standoff_m=release_m,
+            criterion="deliver",
+        )
 
     q0 = np.repeat(np.asarray(q0), repeats, axis=0)
     paths = np.repeat(np.stack(paths), repeats, axis=0)

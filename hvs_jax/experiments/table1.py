@@ -19,8 +19,21 @@ from hvs_jax.experiments import servo
 # "moving to 12 different locations repeatedly" (Sec. 3.5, assumed twice).
 DEFAULT_REPEATS = {"ball": 1, "bullseye": 2, "straw": 1, "hand": 2, "free": 1}
 METRICS = ("success_rate", "time_to_goal_s", "iterations", "accuracy_mm")
-FIELDS = ["scenario", "mode", "rollouts", "success_rate", "success_ci95_lo", "success_ci95_hi", "time_to_goal_s",
-          "iterations", "accuracy_mm"] + [f"paper_{m}" for m in METRICS] + [f"diff_{m}" for m in METRICS]
+FIELDS = (
+    [
+        "scenario",
+        "mode",
+        "rollouts",
+        "success_rate",
+        "success_ci95_lo",
+        "success_ci95_hi",
+        "time_to_goal_s",
+        "iterations",
+        "accuracy_mm",
+    ]
+    + [f"paper_{m}" for m in METRICS]
+    + [f"diff_{m}" for m in METRICS]
+)
 
 
 def _median(x) -> float | None:
@@ -36,8 +49,12 @@ def rows_for(name: str, metrics: dict, modes=servo.MODES) -> list[dict]:
         n = int(ok.size)
         lo, hi = stats.wilson(int(ok.sum()), n)
         row = {
-            "scenario": name, "mode": mode, "rollouts": n,
-            "success_rate": float(ok.mean()), "success_ci95_lo": lo, "success_ci95_hi": hi,
+            "scenario": name,
+            "mode": mode,
+            "rollouts": n,
+            "success_rate": float(ok.mean()),
+            "success_ci95_lo": lo,
+            "success_ci95_hi": hi,
             "time_to_goal_s": _median(metrics["time_to_goal_s"][i][ok]),
             "iterations": _median(metrics["iterations"][i][ok]),
             "accuracy_mm": _median(metrics["accuracy_m"][i][ok] * 1e3),
@@ -50,8 +67,9 @@ def rows_for(name: str, metrics: dict, modes=servo.MODES) -> list[dict]:
     return rows
 
 
-def run(cfg: config_lib.Config, seed: int = 0, rollouts: int | None = None, experiments=servo.EXPERIMENTS,
-        progress=None) -> list[dict]:
+def run(
+    cfg: config_lib.Config, seed: int = 0, rollouts: int | None = None, experiments=servo.EXPERIMENTS, progress=None
+) -> list[dict]:
     """Every experiment in both modes; `rollouts` (per experiment and mode) scales the repeats."""
     rows = []
     for k, name in enumerate(experiments):

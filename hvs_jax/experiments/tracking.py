@@ -77,7 +77,9 @@ def setup(wc: Workcell, rate_hz: float | None = None) -> TrackingSetup:
     if errs.max() > 1e-3:
         raise RuntimeError(f"EtoH path not reachable (IK error {errs.max():.4f} m)")
     targets = np.repeat(BULLSEYE_PLACEMENTS_M, len(EINH_STANDOFFS_M), axis=0)
-    offsets = np.tile(EINH_STANDOFFS_M[:, [1, 0, 2]] * np.array([1, -1, 1], np.float32), (len(BULLSEYE_PLACEMENTS_M), 1))
+    offsets = np.tile(
+        EINH_STANDOFFS_M[:, [1, 0, 2]] * np.array([1, -1, 1], np.float32), (len(BULLSEYE_PLACEMENTS_M), 1)
+    )
     einh_q, errs = _ik_path(wc, wc.home_q, targets + offsets)
     if errs.max() > 1e-3:
         raise RuntimeError(f"EinH stereo poses not reachable (IK error {errs.max():.4f} m)")
@@ -129,7 +131,9 @@ def einh_errors_m(wc, ts: TrackingSetup, sp: stereo.StereoParams, key, n_rollout
         k_he, k_poses = jax.random.split(k)
         he = stereo.hand_eye(sp, *stereo.hand_eye_noise(k_he))
         keys = jax.random.split(k_poses, ts.einh_q.shape[0])
-        err, ok = jax.vmap(lambda q, c, kk: one_pose(q, c, he, kk))(jnp.asarray(ts.einh_q), jnp.asarray(ts.einh_target_m), keys)
+        err, ok = jax.vmap(lambda q, c, kk: one_pose(q, c, he, kk))(
+            jnp.asarray(ts.einh_q), jnp.asarray(ts.einh_target_m), keys
+        )
         return err.reshape(-1), ok.reshape(-1)
 
     return jax.vmap(one_rollout)(jax.random.split(key, n_rollouts))
@@ -153,8 +157,10 @@ def run(wc: Workcell, key, n_rollouts: int = 32) -> dict:
     k_etoh, k_einh = jax.random.split(key)
     e_etoh, ok_etoh = jax.jit(lambda k: etoh_errors_m(wc, ts, kp, k, n_rollouts, wc.config.master.fusion))(k_etoh)
     e_einh, ok_einh = jax.jit(lambda k: einh_errors_m(wc, ts, sp, k, n_rollouts))(k_einh)
-    out = {name: np.asarray(x) for name, x in
-           dict(etoh_err_m=e_etoh, etoh_ok=ok_etoh, einh_err_m=e_einh, einh_ok=ok_einh).items()}
+    out = {
+        name: np.asarray(x)
+        for name, x in dict(etoh_err_m=e_etoh, etoh_ok=ok_etoh, einh_err_m=e_einh, einh_ok=ok_einh).items()
+    }
     out["etoh_median_mm"] = float(np.median(out["etoh_err_m"][out["etoh_ok"]]) * 1e3) if out["etoh_ok"].any() else None
     out["einh_median_mm"] = float(np.median(out["einh_err_m"][out["einh_ok"]]) * 1e3) if out["einh_ok"].any() else None
     return out

@@ -118,7 +118,7 @@ def chain_from_model(m: mujoco.MjModel, arm_qpos, sites) -> Chain:
     prev = first - 1
     for b in hinge_bodies:
         k = path.index(b)
-        pos, rot = _compose(m, path[prev + 1:k])  # jointless bodies in between
+        pos, rot = _compose(m, path[prev + 1 : k])  # jointless bodies in between
         link_pos.append(pos + rot @ m.body_pos[b])
         link_rot.append(rot @ quat_to_mat(m.body_quat[b]))
         prev = k
@@ -137,18 +137,24 @@ def chain_from_model(m: mujoco.MjModel, arm_qpos, sites) -> Chain:
         sub = _path_to_world(m, int(m.site_bodyid[s]))[::-1]
         if last not in sub:
             raise ValueError(f"site {s} is not below the chain's last hinge body {name(last)!r}")
-        pos, rot = _compose(m, sub[sub.index(last) + 1:])
+        pos, rot = _compose(m, sub[sub.index(last) + 1 :])
         site_link[s] = len(hinge_bodies) - 1
         site_pos[s] = _snap(pos + rot @ m.site_pos[s])
         site_rot[s] = _snap(rot @ quat_to_mat(m.site_quat[s]))
 
     return Chain(
-        root_pos=_snap(root_pos), root_rot=_snap(root_rot),
-        link_pos=_snap(np.array(link_pos)), link_rot=_snap(np.array(link_rot)),
-        jnt_pos=_snap(np.array([m.jnt_pos[j] for j in joints], np.float64)), jnt_axis=_snap(axis),
-        jnt_qposadr=qposadr, q_index=q_index,
+        root_pos=_snap(root_pos),
+        root_rot=_snap(root_rot),
+        link_pos=_snap(np.array(link_pos)),
+        link_rot=_snap(np.array(link_rot)),
+        jnt_pos=_snap(np.array([m.jnt_pos[j] for j in joints], np.float64)),
+        jnt_axis=_snap(axis),
+        jnt_qposadr=qposadr,
+        q_index=q_index,
         qpos0=np.array([m.qpos0[a] for a in qposadr], np.float64),
-        site_link=site_link, site_pos=site_pos, site_rot=site_rot,
+        site_link=site_link,
+        site_pos=site_pos,
+        site_rot=site_rot,
         body_names=tuple(name(b) for b in hinge_bodies),
     )
 
@@ -255,7 +261,7 @@ def _forward(chain: Chain, q: jax.Array, site: int, with_jac: bool):
     axis = jnp.stack(axes)  # (last + 1, 3)
     lin = jnp.cross(axis, p_site - jnp.stack(anchors))
     jac = jnp.concatenate([lin.T, axis.T])  # (6, last + 1), columns in chain order
-    cols = [int(c) for c in chain.q_index[:last + 1]]
+    cols = [int(c) for c in chain.q_index[: last + 1]]
     if cols != list(range(n)):  # to the order of q; joints beyond the site's body: zero
         where = {c: i for i, c in enumerate(cols)}
         zero = jnp.zeros(6, jnp.float32)

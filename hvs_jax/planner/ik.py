@@ -263,8 +263,7 @@ def solve_one(
     # |J^T r| / (|r| |J|_F), from the carried g = J^T r, f = |r|^2 and trace(H) = |J|_F^2.
     r_norm = jnp.where(jnp.isfinite(f) & (f > _EPS), jnp.sqrt(jnp.where(jnp.isfinite(f), f, 1.0)), 0.0)
     cos_gr = safe_norm(g) / (r_norm * jnp.sqrt(jnp.maximum(jnp.trace(H), 0.0)) + _EPS)
-    stalled = ((windows_needed > _STALL_WINDOWS) | (cos_gr < _STATIONARY_COS) | (lam >= 0.5 * _LAM_MAX)
-               | ~ok)
+    stalled = (windows_needed > _STALL_WINDOWS) | (cos_gr < _STATIONARY_COS) | (lam >= 0.5 * _LAM_MAX) | ~ok
     status = jnp.where(converged, STATUS_CONVERGED, jnp.where(stalled, STATUS_STALLED, STATUS_NOT_CONVERGED))
     return IKResult(
         q=jnp.where(ok, q, q_init),
@@ -305,8 +304,9 @@ def solve(
     y_goal = _core(y_goal, 3, "y_goal")
     a_goal = _core(a_goal, 3, "a_goal")
     q_ref = q_init if q_ref is None else _core(q_ref, 6, "q_ref")
-    w = IKWeights(w1=_core(weights.w1, 3, "weights.w1"), w2=_core(weights.w2, 3, "weights.w2"),
-                  c=_core(weights.c, 6, "weights.c"))
+    w = IKWeights(
+        w1=_core(weights.w1, 3, "weights.w1"), w2=_core(weights.w2, 3, "weights.w2"), c=_core(weights.c, 6, "weights.c")
+    )
     args = (q_init, y_goal, a_goal, q_ref, w.w1, w.w2, w.c)
     batch = np.broadcast_shapes(*(x.shape[:-1] for x in args))
     n = int(np.prod(batch, dtype=int))

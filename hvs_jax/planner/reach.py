@@ -44,8 +44,7 @@ def restart_seeds(wc: Workcell, restarts: int, seed: int = 0) -> np.ndarray:
 @partial(jax.jit, static_argnames=("wc", "iterations", "tool"))
 def _solve_grid(wc, seeds, points, approach, weights, iterations, tool):
     """IK of every (point, seed) pair; per point the restart with the smallest scaled error."""
-    res = ik.solve(wc, seeds[None, :, :], points[:, None, :], approach, weights,
-                   iterations=iterations, tool=tool)
+    res = ik.solve(wc, seeds[None, :, :], points[:, None, :], approach, weights, iterations=iterations, tool=tool)
     orient = jnp.any(weights.w2 > 0)
     # <= 1 exactly when the restart converged (both errors within tolerance).
     score = jnp.maximum(res.pos_err_m / ik.POS_TOL_M, jnp.where(orient, res.ang_err_rad / ik.ANG_TOL_RAD, 0.0))

@@ -47,9 +47,18 @@ class PlanState:
     def init(cls, q0, y0_m, a0, v_max_rad_s, a_max_rad_s2) -> PlanState:
         """At rest at q0 (tip y0_m, tool axis a0): a zero-length segment, nothing planned."""
         seg = trajectory.plan_segment(q0, q0, v_max_rad_s, a_max_rad_s2)
-        return cls(segment=seg, seg_t_s=jnp.asarray(0.0), wait_s=jnp.asarray(0.0), y_goal_m=y0_m, a_goal=a0,
-                   q_next=q0, y_next_m=y0_m, a_next=a0, have_next=jnp.array(False),
-                   n_segments=jnp.asarray(0, jnp.int32))
+        return cls(
+            segment=seg,
+            seg_t_s=jnp.asarray(0.0),
+            wait_s=jnp.asarray(0.0),
+            y_goal_m=y0_m,
+            a_goal=a0,
+            q_next=q0,
+            y_next_m=y0_m,
+            a_next=a0,
+            have_next=jnp.array(False),
+            n_segments=jnp.asarray(0, jnp.int32),
+        )
 
 
 @register_dataclass
@@ -64,9 +73,24 @@ class Planned:
     yaw_held: jax.Array  # bool: this tick's plan kept the previous a* (meaningful when plan_now)
 
 
-def plan_step(wc: Workcell, planning: str, approach: str, standoff_m: float, temperature_m, st: PlanState,
-              s_m, s_ok, goal_params: goal_lib.GoalParams, weights: ik.IKWeights, yaw_hold_m, pause_s, v_max_rad_s,
-              a_max_rad_s2, tick_s: float, tick_span_s) -> tuple[PlanState, Planned]:
+def plan_step(
+    wc: Workcell,
+    planning: str,
+    approach: str,
+    standoff_m: float,
+    temperature_m,
+    st: PlanState,
+    s_m,
+    s_ok,
+    goal_params: goal_lib.GoalParams,
+    weights: ik.IKWeights,
+    yaw_hold_m,
+    pause_s,
+    v_max_rad_s,
+    a_max_rad_s2,
+    tick_s: float,
+    tick_span_s,
+) -> tuple[PlanState, Planned]:
     """The plan stage of one tick (module docstring). tick_span_s: the execution time this
     tick adds to the segment clock; temperature_m: None, or the soft 2 cm rule's (relaxed loop)."""
     if planning not in PLANNING:
@@ -77,8 +101,16 @@ def plan_step(wc: Workcell, planning: str, approach: str, standoff_m: float, tem
     # (half a tick of margin against float error in sums of tick_s).
     may_plan = jnp.asarray(True) if planning == "parallel" else at_rest & (st.wait_s <= 0.5 * tick_s)
     plan_now = s_ok & ~st.have_next & may_plan
-    g = goal_lib.goal(st.y_goal_m, s_m, goal_params, temperature_m, a_prev=st.a_goal, yaw_hold_m=yaw_hold_m,
-                      standoff_m=standoff_m, approach=approach)
+    g = goal_lib.goal(
+        st.y_goal_m,
+        s_m,
+        goal_params,
+        temperature_m,
+        a_prev=st.a_goal,
+        yaw_hold_m=yaw_hold_m,
+        standoff_m=standoff_m,
+        approach=approach,
+    )
     q_prev = st.segment.q_goal
     r = ik.solve_one(wc, q_prev, g.y_m, g.a, weights, q_ref=q_prev, iterations=IK_ITERATIONS)
     q_next = jnp.where(plan_now, r.q, st.q_next)
@@ -92,9 +124,17 @@ def plan_step(wc: Workcell, planning: str, approach: str, standoff_m: float, tem
     a_next = jnp.where(plan_now, g.a, st.a_next)
     a_goal = jnp.where(boundary, a_next, st.a_goal)
     new = PlanState(
-        segment=segment, seg_t_s=seg_t + tick_span_s, wait_s=jnp.where(boundary, pause_s, jnp.maximum(wait_s, 0.0)),
-        y_goal_m=y_goal, a_goal=a_goal, q_next=q_next, y_next_m=y_next, a_next=a_next,
-        have_next=have_next & ~boundary, n_segments=st.n_segments + boundary.astype(jnp.int32),
+        segment=segment,
+        seg_t_s=seg_t + tick_span_s,
+        wait_s=jnp.where(boundary, pause_s, jnp.maximum(wait_s, 0.0)),
+        y_goal_m=y_goal,
+        a_goal=a_goal,
+        q_next=q_next,
+        y_next_m=y_next,
+        a_next=a_next,
+        have_next=have_next & ~boundary,
+        n_segments=st.n_segments + boundary.astype(jnp.int32),
     )
-    return new, Planned(seg_t0_s=seg_t, plan_now=plan_now, boundary=boundary, converged=r.converged,
-                        yaw_held=g.yaw_held)
+    return new, Planned(
+        seg_t0_s=seg_t, plan_now=plan_now, boundary=boundary, converged=r.converged, yaw_held=g.yaw_held
+    )

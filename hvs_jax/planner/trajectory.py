@@ -84,9 +84,7 @@ def _profile(c, p):
     return duration, frac
 
 
-def plan_segment(
-    q_start, q_goal, v_max, a_max, step_rad=STEP_RAD, n_max: int = N_MAX
-) -> Segment:
+def plan_segment(q_start, q_goal, v_max, a_max, step_rad=STEP_RAD, n_max: int = N_MAX) -> Segment:
     """Waypoints between q*_{k-1} and q*_k, timed under per-joint v_max, a_max, joints synchronised (Sec. 2.3)."""
     q_start = jnp.asarray(q_start, jnp.float32)
     q_goal = jnp.asarray(q_goal, jnp.float32)
@@ -126,7 +124,9 @@ def _sigma(tau, r):
     a_hat = v_hat / r
     up, down = tau < r, tau > 1.0 - r
     rest = 1.0 - tau
-    s = jnp.where(up, 0.5 * a_hat * tau * tau, jnp.where(down, 1.0 - 0.5 * a_hat * rest * rest, v_hat * (tau - 0.5 * r)))
+    s = jnp.where(
+        up, 0.5 * a_hat * tau * tau, jnp.where(down, 1.0 - 0.5 * a_hat * rest * rest, v_hat * (tau - 0.5 * r))
+    )
     ds = jnp.where(up, a_hat * tau, jnp.where(down, a_hat * rest, v_hat))
     dds = jnp.where(up, a_hat, jnp.where(down, -a_hat, 0.0))
     return s, ds, dds

@@ -20,8 +20,6 @@ def sunflower(n: int) -> np.ndarray:
     return np.stack([r * np.cos(theta), r * np.sin(theta)], axis=1).astype(np.float32)
 
 
-
-
 def bundle_dirs(cam_pos, aim_m, radius_m, pattern, angle_rad):
     """Ray directions from cam_pos through a disk of radius_m at aim_m, facing the camera.
 
@@ -69,6 +67,7 @@ def small_rotation(omega_rad):
     small = theta2 <= 1e-12
     a = jnp.where(small, 1.0 - theta2 / 6.0, jnp.sin(theta) / theta)
     b = jnp.where(small, 0.5 - theta2 / 24.0, (1.0 - jnp.cos(theta)) / (theta * theta))
-    K = jnp.array([[0.0, -omega_rad[2], omega_rad[1]], [omega_rad[2], 0.0, -omega_rad[0]],
-                   [-omega_rad[1], omega_rad[0], 0.0]])
+    K = jnp.array(
+        [[0.0, -omega_rad[2], omega_rad[1]], [omega_rad[2], 0.0, -omega_rad[0]], [-omega_rad[1], omega_rad[0], 0.0]]
+    )
     return jnp.eye(3) + a * K + b * (K @ K)

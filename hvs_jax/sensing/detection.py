@@ -31,8 +31,7 @@ def on_target(dist_m, hit_geom, target_geoms) -> jax.Array:
     return (dist_m > 0) & jnp.any(hit_geom[:, None] == ids[None, :], axis=1)
 
 
-def visible_points(dist_m, hit_geom, target_geoms, dirs, cam_pos, R_world_cam, tan_half_h, tan_half_v,
-                   near_m, far_m):
+def visible_points(dist_m, hit_geom, target_geoms, dirs, cam_pos, R_world_cam, tan_half_h, tan_half_v, near_m, far_m):
     """First hits of a bundle as 3D points: (world (R, 3), camera frame (R, 3), kept (R,), depth (R,)).
 
     Kept: the ray's first hit is on the target's segmented region and inside the frustum.

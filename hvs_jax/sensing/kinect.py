@@ -47,10 +47,14 @@ class KinectParams:
         fh, fv = np.radians(k.fov_h_deg), np.radians(k.fov_v_deg)
         f = lambda x: jnp.asarray(x, jnp.float32)
         return cls(
-            tan_half_h=f(np.tan(fh / 2)), tan_half_v=f(np.tan(fv / 2)),
-            range_min_m=f(k.range_min_m), range_max_m=f(k.range_max_m),
+            tan_half_h=f(np.tan(fh / 2)),
+            tan_half_v=f(np.tan(fv / 2)),
+            range_min_m=f(k.range_min_m),
+            range_max_m=f(k.range_max_m),
             pixel_sr=f(camera.pixel_solid_angle(fh, fv, k.width_px, k.height_px)),
-            min_pixels=f(k.min_pixels), depth_noise_mm=f(k.depth_noise_mm), edge_smear_m=f(k.edge_smear_m),
+            min_pixels=f(k.min_pixels),
+            depth_noise_mm=f(k.depth_noise_mm),
+            edge_smear_m=f(k.edge_smear_m),
             registration_trans_m=f(k.registration_trans_m),
             registration_rot_rad=f(np.radians(k.registration_rot_deg)),
             calibration_centre_m=f(k.calibration_centre_m),
@@ -89,13 +93,35 @@ def depth_sigma_m(p: KinectParams, depth_m):
     return jnp.maximum(a0 + a1 * depth_m + a2 * depth_m**2, 0.1) * 1e-3
 
 
-def detect(p: KinectParams, cam_pos, R_world_cam, dirs, dist_m, hit_geom, target_geoms,
-           edge_mask, bundle_radius_m, bundle_range_m, reg_R, reg_t, key) -> detection.Detection:
+def detect(
+    p: KinectParams,
+    cam_pos,
+    R_world_cam,
+    dirs,
+    dist_m,
+    hit_geom,
+    target_geoms,
+    edge_mask,
+    bundle_radius_m,
+    bundle_range_m,
+    reg_R,
+    reg_t,
+    key,
+) -> detection.Detection:
     """One Kinect's detection from its ray bundle (dirs (R, 3), first hits dist/geom (R,))."""
     k_noise, k_smear = jax.random.split(key)
     points, p_cam, keep, depth = detection.visible_points(
-        dist_m, hit_geom, target_geoms, dirs, cam_pos, R_world_cam, p.tan_half_h, p.tan_half_v,
-        p.range_min_m, p.range_max_m)
+        dist_m,
+        hit_geom,
+        target_geoms,
+        dirs,
+        cam_pos,
+        R_world_cam,
+        p.tan_half_h,
+        p.tan_half_v,
+        p.range_min_m,
+        p.range_max_m,
+    )
     # Axial noise along each ray, and silhouette pixels smeared towards the background.
     along = depth_sigma_m(p, depth) * jax.random.normal(k_noise, depth.shape)
     along = along + edge_mask * p.edge_smear_m * jax.random.uniform(k_smear, depth.shape)
@@ -105,7 +131,9 @@ def detect(p: KinectParams, cam_pos, R_world_cam, dirs, dist_m, hit_geom, target
     reported = apply_registration(reg_R, reg_t, p.calibration_centre_m, centroid)
     detected = (pixels >= p.min_pixels) & (n > 0)
     return detection.Detection(
-        position_m=jnp.where(detected, reported, 0.0), detected=detected, pixels=pixels,
+        position_m=jnp.where(detected, reported, 0.0),
+        detected=detected,
+        pixels=pixels,
         range_m=jnp.where(detected, jnp.linalg.norm(reported - cam_pos), detection.NOT_SEEN_RANGE_M),
         rays=n.astype(jnp.int32),
     )

@@ -32,8 +32,7 @@ def switch(mode, etoh_margin_m, einh_detected, einh_margin_m, hysteresis_m, kine
     return jnp.where(kinect_only, ETOH, nxt).astype(jnp.int32)
 
 
-def switch_soft(p_einh, etoh_margin_m, einh_detect_prob, einh_margin_m, hysteresis_m, temperature_m,
-                exit_margin_m=0.0):
+def switch_soft(p_einh, etoh_margin_m, einh_detect_prob, einh_margin_m, hysteresis_m, temperature_m, exit_margin_m=0.0):
     """Probability of EinH next, given probability p_einh now; -> `switch` as temperature -> 0."""
     t = jnp.maximum(temperature_m, 1e-6)
     enter = jax.nn.sigmoid((etoh_margin_m - hysteresis_m) / t)
@@ -59,8 +58,19 @@ class MasterState:
         return cls(mode=jnp.asarray(ETOH, jnp.int32), p_einh=jnp.asarray(0.0), s_m=s0_m, s_ok=jnp.array(False))
 
 
-def master_step(st: MasterState, etoh_m, etoh_ok, etoh_margin_m, einh_m, einh_ok, einh_margin_m, hysteresis_m,
-                kinect_only, temperature_m=None, exit_margin_m=0.0) -> tuple[MasterState, jax.Array]:
+def master_step(
+    st: MasterState,
+    etoh_m,
+    etoh_ok,
+    etoh_margin_m,
+    einh_m,
+    einh_ok,
+    einh_margin_m,
+    hysteresis_m,
+    kinect_only,
+    temperature_m=None,
+    exit_margin_m=0.0,
+) -> tuple[MasterState, jax.Array]:
     """The switch stage (Sec. 2.1): the source for this tick and the estimate s it gives.
 
     temperature_m None: the hard rule (`switch`); a value: the relaxation, EinH with
@@ -75,8 +85,15 @@ def master_step(st: MasterState, etoh_m, etoh_ok, etoh_margin_m, einh_m, einh_ok
         use_einh = (mode == EINH) & einh_ok
         s_new = jnp.where(use_einh, einh_m, s_etoh)
     else:
-        p_einh = switch_soft(st.p_einh, etoh_margin_m, einh_ok.astype(jnp.float32), einh_margin_m, hysteresis_m,
-                             temperature_m, exit_margin_m)
+        p_einh = switch_soft(
+            st.p_einh,
+            etoh_margin_m,
+            einh_ok.astype(jnp.float32),
+            einh_margin_m,
+            hysteresis_m,
+            temperature_m,
+            exit_margin_m,
+        )
         p_einh = jnp.where(kinect_only, 0.0, p_einh)
         mode = jnp.where(p_einh > 0.5, EINH, ETOH).astype(jnp.int32)
         use_einh = (mode == EINH) & einh_ok

@@ -40,8 +40,10 @@ import numpy as np
 
 MINVAL = mujoco.mjMINVAL  # 1e-15, mjx.ray's threshold on discriminants and directions
 GeomT = mujoco.mjtGeom
-SUPPORTED = tuple(int(t) for t in (GeomT.mjGEOM_PLANE, GeomT.mjGEOM_SPHERE, GeomT.mjGEOM_CAPSULE,
-                                    GeomT.mjGEOM_ELLIPSOID, GeomT.mjGEOM_BOX))  # mjx.ray's order
+SUPPORTED = tuple(
+    int(t)
+    for t in (GeomT.mjGEOM_PLANE, GeomT.mjGEOM_SPHERE, GeomT.mjGEOM_CAPSULE, GeomT.mjGEOM_ELLIPSOID, GeomT.mjGEOM_BOX)
+)  # mjx.ray's order
 # Groups a camera sees by default (workcell.xml): 0 cell and arm, 1 touch tool, 4 targets,
 # 5 operator.
 DEFAULT_GROUPS = (0, 1, 4, 5)
@@ -72,8 +74,9 @@ class RayScene:
 
     @property
     def ids(self) -> np.ndarray:
-        return np.concatenate([self.plane_ids, self.sphere_ids, self.capsule_ids,
-                               self.ellipsoid_ids, self.box_ids]).astype(np.int32)
+        return np.concatenate(
+            [self.plane_ids, self.sphere_ids, self.capsule_ids, self.ellipsoid_ids, self.box_ids]
+        ).astype(np.int32)
 
     @property
     def size(self) -> int:
@@ -109,8 +112,13 @@ def _resolve(m: mujoco.MjModel, kind, items, what: str) -> set:
     return out
 
 
-def ray_scene(wc, groups: Iterable[int] = DEFAULT_GROUPS, exclude_geoms: Iterable = (),
-              exclude_bodies: Iterable = (), include_static: bool = True) -> RayScene:
+def ray_scene(
+    wc,
+    groups: Iterable[int] = DEFAULT_GROUPS,
+    exclude_geoms: Iterable = (),
+    exclude_bodies: Iterable = (),
+    include_static: bool = True,
+) -> RayScene:
     """The geoms of workcell `wc` (or an `mujoco.MjModel`) that `cast` tests, built on the host.
 
     Same filter as `mjx.ray(m, d, pnt, vec, geomgroup=group_mask(groups),
@@ -131,19 +139,21 @@ def ray_scene(wc, groups: Iterable[int] = DEFAULT_GROUPS, exclude_geoms: Iterabl
     keep &= ~np.isin(m.geom_bodyid, list(bad_bodies))
     keep &= ~np.isin(np.arange(m.ngeom), list(bad_geoms))
     matid = m.geom_matid
-    alpha = np.where(matid >= 0, m.mat_rgba[np.maximum(matid, 0), 3] if m.nmat else 1.0,
-                     m.geom_rgba[:, 3])
+    alpha = np.where(matid >= 0, m.mat_rgba[np.maximum(matid, 0), 3] if m.nmat else 1.0, m.geom_rgba[:, 3])
     keep &= alpha != 0
 
     unsupported = [i for i in np.flatnonzero(keep) if int(m.geom_type[i]) not in SUPPORTED]
     if unsupported:
         desc = ", ".join(
             f"{mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, i) or f'geom {i}'} "
-            f"({GeomT(m.geom_type[i]).name[7:].lower()})" for i in unsupported)
+            f"({GeomT(m.geom_type[i]).name[7:].lower()})"
+            for i in unsupported
+        )
         raise ValueError(
             f"ray_scene: the analytic caster handles spheres, capsules, ellipsoids, boxes and "
             f"planes only; selected geoms of another type: {desc}. Rebuild them from those "
-            f"primitives, or leave them out with exclude_geoms or groups.")
+            f"primitives, or leave them out with exclude_geoms or groups."
+        )
 
     def of(t):
         return np.flatnonzero(keep & (m.geom_type == t)).astype(np.int32)
@@ -151,12 +161,19 @@ def ray_scene(wc, groups: Iterable[int] = DEFAULT_GROUPS, exclude_geoms: Iterabl
     size = np.asarray(m.geom_size, np.float64)  # cast to the rays' dtype where used
     P, S, C, E, B = (of(t) for t in SUPPORTED)
     return RayScene(
-        ngeom=int(m.ngeom), groups=groups,
-        plane_ids=P, plane_half_m=size[P, :2].reshape(-1, 2),
-        sphere_ids=S, sphere_radius_m=size[S, 0],
-        capsule_ids=C, capsule_radius_m=size[C, 0], capsule_half_length_m=size[C, 1],
-        ellipsoid_ids=E, ellipsoid_inv_size=(1.0 / size[E, :3]).reshape(-1, 3),
-        box_ids=B, box_half_m=size[B, :3].reshape(-1, 3),
+        ngeom=int(m.ngeom),
+        groups=groups,
+        plane_ids=P,
+        plane_half_m=size[P, :2].reshape(-1, 2),
+        sphere_ids=S,
+        sphere_radius_m=size[S, 0],
+        capsule_ids=C,
+        capsule_radius_m=size[C, 0],
+        capsule_half_length_m=size[C, 1],
+        ellipsoid_ids=E,
+        ellipsoid_inv_size=(1.0 / size[E, :3]).reshape(-1, 3),
+        box_ids=B,
+        box_half_m=size[B, :3].reshape(-1, 3),
     )
 
 
@@ -210,18 +227,19 @@ def _first_root(b, c, det):
 
 def _cross_sq(v, p):
     """|v x p|^2 for three (G, R) direction and three (G, 1) origin components."""
-    return (jnp.square(v[1] * p[2] - v[2] * p[1]) + jnp.square(v[2] * p[0] - v[0] * p[2])
-            + jnp.square(v[0] * p[1] - v[1] * p[0]))
+    return (
+        jnp.square(v[1] * p[2] - v[2] * p[1])
+        + jnp.square(v[2] * p[0] - v[0] * p[2])
+        + jnp.square(v[0] * p[1] - v[1] * p[0])
+    )
 
 
 def _frame(scene_ids, xpos, xmat, origin, d):
     """(p, v): the origin (3 x (G, 1)) and the directions (3 x (G, R)) in each geom frame."""
     M = xmat[scene_ids]  # (G, 3, 3), columns = geom axes in the world
     w = origin - xpos[scene_ids]  # (G, 3)
-    p = [(M[:, 0, j] * w[:, 0] + M[:, 1, j] * w[:, 1] + M[:, 2, j] * w[:, 2])[:, None]
-         for j in range(3)]
-    v = [M[:, 0, j, None] * d[0] + M[:, 1, j, None] * d[1] + M[:, 2, j, None] * d[2]
-         for j in range(3)]
+    p = [(M[:, 0, j] * w[:, 0] + M[:, 1, j] * w[:, 1] + M[:, 2, j] * w[:, 2])[:, None] for j in range(3)]
+    v = [M[:, 0, j, None] * d[0] + M[:, 1, j, None] * d[1] + M[:, 2, j, None] * d[2] for j in range(3)]
     return p, v
 
 
@@ -306,8 +324,7 @@ def _capsules(scene, xpos, xmat, origin, d, dd):
     for sign in (1.0, -1.0):
         b_q = bz - sign * h * v[2]
         # |v x (p - sign h z)|^2, the origin seen from the cap's centre
-        cross_q = (jnp.square(cross[0] - sign * h * v[1]) + jnp.square(cross[1] + sign * h * v[0])
-                   + cross[2] * cross[2])
+        cross_q = jnp.square(cross[0] - sign * h * v[1]) + jnp.square(cross[1] + sign * h * v[0]) + cross[2] * cross[2]
         det_q, ok_q = quadric(b_q, pp - 2.0 * sign * h * p[2], dd * r * r - cross_q)
         ok_q &= _u_sqrt_ge(sign * u, det_q, h * dd - sign * (p[2] * dd - b_q * v[2]))
         caps.append((ok_q, b_q, det_q))
@@ -344,8 +361,13 @@ def _boxes(scene, xpos, xmat, origin, d, dd):
     return _hit(valid, jnp.where(enter, ne, nf), jnp.where(enter, de, df))
 
 
-_TESTS = (("plane_ids", _planes), ("sphere_ids", _spheres), ("capsule_ids", _capsules),
-          ("ellipsoid_ids", _ellipsoids), ("box_ids", _boxes))
+_TESTS = (
+    ("plane_ids", _planes),
+    ("sphere_ids", _spheres),
+    ("capsule_ids", _capsules),
+    ("ellipsoid_ids", _ellipsoids),
+    ("box_ids", _boxes),
+)
 
 
 def _cast_one(scene: RayScene, geom_xpos, geom_xmat, origin, dirs):
@@ -372,17 +394,17 @@ def _cast_one(scene: RayScene, geom_xpos, geom_xmat, origin, dirs):
 
 def _prepare(scene, geom_xpos, geom_xmat, origin, dirs):
     dtype = jnp.result_type(geom_xpos, geom_xmat, origin, dirs, jnp.float32)
-    geom_xpos, geom_xmat, origin, dirs = (jnp.asarray(a, dtype)
-                                          for a in (geom_xpos, geom_xmat, origin, dirs))
+    geom_xpos, geom_xmat, origin, dirs = (jnp.asarray(a, dtype) for a in (geom_xpos, geom_xmat, origin, dirs))
     if geom_xmat.shape[-1] == 9:
         geom_xmat = geom_xmat.reshape(geom_xmat.shape[:-1] + (3, 3))
     g = scene.ngeom
     if geom_xpos.shape[-2:] != (g, 3) or geom_xmat.shape[-3:] != (g, 3, 3):
-        raise ValueError(f"cast: geom_xpos must be (..., {g}, 3) and geom_xmat (..., {g}, 3, 3) "
-                         f"or (..., {g}, 9); got {geom_xpos.shape} and {geom_xmat.shape}")
+        raise ValueError(
+            f"cast: geom_xpos must be (..., {g}, 3) and geom_xmat (..., {g}, 3, 3) "
+            f"or (..., {g}, 9); got {geom_xpos.shape} and {geom_xmat.shape}"
+        )
     if origin.shape[-1:] != (3,) or dirs.ndim < 2 or dirs.shape[-1] != 3:
-        raise ValueError(f"cast: origin must be (..., 3) and dirs (..., R, 3); "
-                         f"got {origin.shape} and {dirs.shape}")
+        raise ValueError(f"cast: origin must be (..., 3) and dirs (..., R, 3); got {origin.shape} and {dirs.shape}")
     return geom_xpos, geom_xmat, origin, dirs
 
 
@@ -403,8 +425,10 @@ def cast_many(scene: RayScene, geom_xpos, geom_xmat, origins, dirs):
     """`cast` for C cameras at once: origins (..., C, 3), dirs (..., C, R, 3) -> (..., C, R)."""
     geom_xpos, geom_xmat, origins, dirs = _prepare(scene, geom_xpos, geom_xmat, origins, dirs)
     if origins.ndim < 2 or dirs.ndim < 3 or origins.shape[-2] != dirs.shape[-3]:
-        raise ValueError(f"cast_many: origins must be (..., C, 3) and dirs (..., C, R, 3); "
-                         f"got {origins.shape} and {dirs.shape}")
+        raise ValueError(
+            f"cast_many: origins must be (..., C, 3) and dirs (..., C, R, 3); got {origins.shape} and {dirs.shape}"
+        )
     many = jax.vmap(lambda *a: _cast_one(scene, *a), in_axes=(None, None, 0, 0))
     return jnp.vectorize(many, signature="(g,k),(g,k,k),(c,k),(c,r,k)->(c,r),(c,r)")(
-        geom_xpos, geom_xmat, origins, dirs)
+        geom_xpos, geom_xmat, origins, dirs
+    )

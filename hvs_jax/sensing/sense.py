@@ -47,8 +47,13 @@ def sensing_setup(wc: Workcell, target: str, rays_per_camera: int = 16, fusion: 
     pattern = camera.sunflower(rays_per_camera)
     edge = (np.linalg.norm(pattern, axis=1) > EDGE_RING).astype(np.float32)
     return SensingSetup(
-        target=target_spec(wc, target), scene=scene, kinect_cams=wc.ids.kinect_cams, einh_cam=wc.ids.einh_cam,
-        pattern=pattern, edge_mask=edge, fusion=fusion or wc.config.master.fusion,
+        target=target_spec(wc, target),
+        scene=scene,
+        kinect_cams=wc.ids.kinect_cams,
+        einh_cam=wc.ids.einh_cam,
+        pattern=pattern,
+        edge_mask=edge,
+        fusion=fusion or wc.config.master.fusion,
     )
 
 
@@ -78,13 +83,15 @@ def sense_kinects(s: SensingSetup, p: kinect.KinectParams, reg: kinect.Registrat
     dist, geom = raycast.cast_many(s.scene, d.geom_xpos, d.geom_xmat, cam_pos, dirs)
     keys = jax.random.split(jax.random.fold_in(key, 1), len(s.kinect_cams))
     ranges = jnp.linalg.norm(aim - cam_pos, axis=1)
-    detect = lambda *a: kinect.detect(p, a[0], a[1], a[2], a[3], a[4], s.target.etoh_geoms,
-                                      jnp.asarray(s.edge_mask), radius, a[5], a[6], a[7], a[8])
+    detect = lambda *a: kinect.detect(
+        p, a[0], a[1], a[2], a[3], a[4], s.target.etoh_geoms, jnp.asarray(s.edge_mask), radius, a[5], a[6], a[7], a[8]
+    )
     return jax.vmap(detect)(cam_pos, cam_rot, dirs, dist, geom, ranges, reg.R, reg.t_m, keys)
 
 
-def sense_stereo(s: SensingSetup, p: stereo.StereoParams, he: stereo.HandEye, d: mjx.Data, key,
-                 dither: bool = False) -> Detection:
+def sense_stereo(
+    s: SensingSetup, p: stereo.StereoParams, he: stereo.HandEye, d: mjx.Data, key, dither: bool = False
+) -> Detection:
     """The EinH stereo's detection (camera pose from the arm's joints through FK); `dither`
     (static): the relaxed loop's smooth depth planes (stereo.dither_depth)."""
     cam_pos, cam_rot = d.cam_xpos[s.einh_cam], d.cam_xmat[s.einh_cam].reshape(3, 3)
@@ -93,8 +100,21 @@ def sense_stereo(s: SensingSetup, p: stereo.StereoParams, he: stereo.HandEye, d:
     angle = jax.random.uniform(jax.random.fold_in(key, 0), (), maxval=2 * jnp.pi)
     dirs = camera.bundle_dirs(cam_pos, aim, radius, jnp.asarray(s.pattern), angle)
     dist, geom = raycast.cast(s.scene, d.geom_xpos, d.geom_xmat, cam_pos, dirs)
-    return stereo.detect(p, cam_pos, cam_rot, dirs, dist, geom, s.target.einh_geoms, radius,
-                         jnp.linalg.norm(aim - cam_pos), s.target.glossy, he, jax.random.fold_in(key, 1), dither)
+    return stereo.detect(
+        p,
+        cam_pos,
+        cam_rot,
+        dirs,
+        dist,
+        geom,
+        s.target.einh_geoms,
+        radius,
+        jnp.linalg.norm(aim - cam_pos),
+        s.target.glossy,
+        he,
+        jax.random.fold_in(key, 1),
+        dither,
+    )
 
 
 def einh_margin_m(p: stereo.StereoParams, d: mjx.Data, s: SensingSetup, point_world) -> jax.Array:
@@ -120,9 +140,12 @@ class Schedule:
     def from_config(cls, cfg) -> Schedule:
         tick = cfg.sim.tick_s
         every = lambda rate_hz: max(1, int(round(1.0 / (rate_hz * tick))))  # noqa: E731
-        return cls(kinect_every=every(cfg.kinect.rate_hz), stereo_every=every(cfg.stereo.rate_hz),
-                   kinect_delay=int(round(cfg.kinect.latency_s / tick)),
-                   stereo_delay=int(round(cfg.stereo.latency_s / tick)))
+        return cls(
+            kinect_every=every(cfg.kinect.rate_hz),
+            stereo_every=every(cfg.stereo.rate_hz),
+            kinect_delay=int(round(cfg.kinect.latency_s / tick)),
+            stereo_delay=int(round(cfg.stereo.latency_s / tick)),
+        )
 
 
 @register_dataclass
@@ -135,8 +158,9 @@ class SenseState:
 
     @classmethod
     def init(cls, schedule: Schedule) -> SenseState:
-        return cls(kinect_buf=jnp.zeros((schedule.kinect_delay + 1, 4)),
-                   stereo_buf=jnp.zeros((schedule.stereo_delay + 1, 4)))
+        return cls(
+            kinect_buf=jnp.zeros((schedule.kinect_delay + 1, 4)), stereo_buf=jnp.zeros((schedule.stereo_delay + 1, 4))
+        )
 
 
 @register_dataclass
@@ -161,9 +185,19 @@ def push(buf, value):
     return buf[0], buf
 
 
-def sense(s: SensingSetup, schedule: Schedule, pk: kinect.KinectParams,
-          ps: stereo.StereoParams, reg: kinect.Registration, he: stereo.HandEye, st: SenseState, d: mjx.Data,
-          tick, key, dither: bool = False) -> tuple[SenseState, Sensed]:
+def sense(
+    s: SensingSetup,
+    schedule: Schedule,
+    pk: kinect.KinectParams,
+    ps: stereo.StereoParams,
+    reg: kinect.Registration,
+    he: stereo.HandEye,
+    st: SenseState,
+    d: mjx.Data,
+    tick,
+    key,
+    dither: bool = False,
+) -> tuple[SenseState, Sensed]:
     """The sense stage: all five cameras on scene `d`, each at its rate, through its latency.
 
     Kinects fire every kinect_every ticks (their four detections fused, Sec. 2.2), the stereo
@@ -186,8 +220,14 @@ def sense(s: SensingSetup, schedule: Schedule, pk: kinect.KinectParams,
         stereo_rays = jnp.where(st_fresh, stereo_rays, 0)
     einh, stereo_buf = push(st.stereo_buf, st_entry)
     out = Sensed(
-        etoh_m=etoh[:3], etoh_ok=etoh[3] > 0.5, einh_m=einh[:3], einh_ok=einh[3] > 0.5,
-        etoh_margin_m=einh_margin_m(ps, d, s, etoh[:3]), einh_margin_m=einh_margin_m(ps, d, s, einh[:3]),
-        kinects=kin_det, kinect_fresh=fresh, stereo_rays=stereo_rays,
+        etoh_m=etoh[:3],
+        etoh_ok=etoh[3] > 0.5,
+        einh_m=einh[:3],
+        einh_ok=einh[3] > 0.5,
+        etoh_margin_m=einh_margin_m(ps, d, s, etoh[:3]),
+        einh_margin_m=einh_margin_m(ps, d, s, einh[:3]),
+        kinects=kin_det,
+        kinect_fresh=fresh,
+        stereo_rays=stereo_rays,
     )
     return SenseState(kinect_buf=kinect_buf, stereo_buf=stereo_buf), out

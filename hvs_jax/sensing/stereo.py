@@ -44,12 +44,18 @@ class StereoParams:
         tv = th * s.height_px / s.width_px  # square pixels
         f = lambda x: jnp.asarray(x, jnp.float32)
         return cls(
-            tan_half_h=f(th), tan_half_v=f(tv), range_min_m=f(s.range_min_m), range_max_m=f(s.range_max_m),
+            tan_half_h=f(th),
+            tan_half_v=f(tv),
+            range_min_m=f(s.range_min_m),
+            range_max_m=f(s.range_max_m),
             depth_planes=f(s.depth_planes),
             pixel_sr=f((2 * th / s.width_px) * (2 * tv / s.height_px)),
-            min_pixels=f(s.min_pixels), point_noise_m=f(s.point_noise_m),
-            hand_eye_trans_m=f(s.hand_eye_trans_m), hand_eye_rot_rad=f(np.radians(s.hand_eye_rot_deg)),
-            glossy_probability=f(s.glossy_probability), glossy_depth_bias_m=f(s.glossy_depth_bias_m),
+            min_pixels=f(s.min_pixels),
+            point_noise_m=f(s.point_noise_m),
+            hand_eye_trans_m=f(s.hand_eye_trans_m),
+            hand_eye_rot_rad=f(np.radians(s.hand_eye_rot_deg)),
+            glossy_probability=f(s.glossy_probability),
+            glossy_depth_bias_m=f(s.glossy_depth_bias_m),
         )
 
 
@@ -97,16 +103,38 @@ def frustum_margin_m(p: StereoParams, cam_pos, R_world_cam, point_world):
     return camera.frustum_margin_m(p_cam, p.tan_half_h, p.tan_half_v, p.range_min_m, p.range_max_m)
 
 
-def detect(p: StereoParams, cam_pos, R_world_cam, dirs, dist_m, hit_geom, target_geoms,
-           bundle_radius_m, bundle_range_m, glossy, he: HandEye, key, dither: bool = False) -> detection.Detection:
+def detect(
+    p: StereoParams,
+    cam_pos,
+    R_world_cam,
+    dirs,
+    dist_m,
+    hit_geom,
+    target_geoms,
+    bundle_radius_m,
+    bundle_range_m,
+    glossy,
+    he: HandEye,
+    key,
+    dither: bool = False,
+) -> detection.Detection:
     """The stereo's detection from its ray bundle, in the world frame via the believed pose.
 
     `dither` (static) replaces the depth planes by `dither_depth`, for the relaxed loop.
     """
     k_noise, k_gloss = jax.random.split(key)
     points, p_cam, keep, depth = detection.visible_points(
-        dist_m, hit_geom, target_geoms, dirs, cam_pos, R_world_cam, p.tan_half_h, p.tan_half_v,
-        p.range_min_m, p.range_max_m)
+        dist_m,
+        hit_geom,
+        target_geoms,
+        dirs,
+        cam_pos,
+        R_world_cam,
+        p.tan_half_h,
+        p.tan_half_v,
+        p.range_min_m,
+        p.range_max_m,
+    )
     glossy_now = glossy & jax.random.bernoulli(k_gloss, p.glossy_probability)
     read = depth - jnp.where(glossy_now, p.glossy_depth_bias_m, 0.0)
     measured = dither_depth(p, read, jax.random.fold_in(key, 2)) if dither else quantize_depth(p, read)
@@ -118,7 +146,9 @@ def detect(p: StereoParams, cam_pos, R_world_cam, dirs, dist_m, hit_geom, target
     pixels = detection.pixel_count(n, dirs.shape[0], bundle_radius_m, bundle_range_m, p.pixel_sr)
     detected = (pixels >= p.min_pixels) & (n > 0)
     return detection.Detection(
-        position_m=jnp.where(detected, reported, 0.0), detected=detected, pixels=pixels,
+        position_m=jnp.where(detected, reported, 0.0),
+        detected=detected,
+        pixels=pixels,
         range_m=jnp.where(detected, jnp.linalg.norm(reported - cam_pos), detection.NOT_SEEN_RANGE_M),
         rays=n.astype(jnp.int32),
     )

@@ -55,7 +55,15 @@ def target_spec(wc: Workcell, name: str) -> TargetSpec:
     ec, er = _bounding_sphere(m, e_ids)
     ic, ir = _bounding_sphere(m, i_ids)
     return TargetSpec(
-        name=name, body=body, mocap=int(m.body_mocapid[body]), aim_site=wc.ids.target_sites[body_name],
-        etoh_geoms=e_ids, einh_geoms=i_ids, etoh_centre_body_m=ec, etoh_radius_m=er,
-        einh_centre_body_m=ic, einh_radius_m=ir, glossy=GLOSSY[name],
+        name=name,
+        body=body,
+        mocap=int(m.body_mocapid[body]),
+        aim_site=wc.ids.target_sites[body_name],
+        etoh_geoms=e_ids,
+        einh_geoms=i_ids,
+        etoh_centre_body_m=ec,
+        etoh_radius_m=er,
+        einh_centre_body_m=ic,
+        einh_radius_m=ir,
+        glossy=GLOSSY[name],
     )
