@@ -1,10 +1,10 @@
 """Process set-up that must happen before JAX initialises its CPU backend.
 
-XLA:CPU's fusion emitters (jax >= 0.7) make MJX 100-500x slower on CPU (README, "Speed on CPU"):
-the flag below restores the old emitters. It only takes effect if it is in XLA_FLAGS when the
-backend starts, so `import hvs_jax` sets it when jax has not yet been imported, and every entry
-point (CLI, sweeps/, paper_figs/, tests) imports hvs_jax first. A user who names the flag
-themselves in XLA_FLAGS keeps their own value.
+XLA:CPU's fusion emitters (jax >= 0.7) make MJX 100-500x slower on CPU (docs/design.md,
+"Measured facts"): the flag below restores the old emitters. It only takes effect if it is in
+XLA_FLAGS when the backend starts, so `import hvs_jax` sets it when jax has not yet been
+imported, and every entry point (CLI, sweeps/, paper_figs/, tests) imports hvs_jax first. A user
+who names the flag themselves in XLA_FLAGS keeps their own value.
 
 XLA aborts the process on a flag it does not know, and upstream XLA is retiring the legacy CPU
 emitters and their flag: each flag is set only when the installed jaxlib knows it (its name is
@@ -55,7 +55,7 @@ def host_device_count() -> int:
 def default_flags() -> dict[str, str]:
     """The XLA:CPU settings hvs_jax runs with, flag -> full setting.
 
-    - fusion emitters off: MJX 100-500x faster on CPU with jax >= 0.7 (README, "Speed on CPU").
+    - fusion emitters off: MJX 100-500x faster on CPU with jax >= 0.7 (docs/design.md).
     - one CPU device per core, each single-threaded (Eigen's thread pool off): XLA's intra-op
       threads slow MJX down
       (1024 arm rollouts: ~1.2e5 steps/s on 2 threaded cores, ~1.7e5 on one core alone),
@@ -99,8 +99,7 @@ def _scan(libraries: list[Path], names: list[str]) -> set[str]:
     for lib in libraries:
         try:
             with open(lib, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as m:
-                found.update(n for n in names
-                             if n not in found and m.find(b"\0" + n.lstrip("-").encode() + b"\0") >= 0)
+                found.update(n for n in names if n not in found and m.find(b"\0" + n.lstrip("-").encode() + b"\0") >= 0)
         except (OSError, ValueError):  # unreadable or empty file
             continue
     return found

@@ -25,20 +25,34 @@ import numpy as np
 from hvs_jax import _env, kinematics, parallel, physics
 from hvs_jax import workcell as workcell_lib
 
-PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-core", "mujoco-mjx", "optax", "numpy", "rerun-sdk",
-            "matplotlib", "torch", "pytorch-kinematics")
+PACKAGES = (
+    "jax",
+    "jaxlib",
+    "mujoco",
+    "mujoco-core",
+    "mujoco-mjx",
+    "optax",
+    "numpy",
+    "rerun-sdk",
+    "matplotlib",
+    "torch",
+    "pytorch-kinematics",
+)
 PK_MODULES = ("torch", "pytorch_kinematics")
+PK_REFERENCE = Path(__file__).resolve().parents[1] / "benchmarks" / "pk_reference.py"
 
 
 def pytorch_kinematics_missing() -> str | None:
     """None if the pytorch-kinematics oracle can run, else the note `hvs bench` prints."""
     import importlib.util
 
+    rows = "the pytorch-kinematics rows (kinematics_vs_pytorch_kinematics, ik_vs_pytorch_kinematics) are skipped"
     missing = [m for m in PK_MODULES if importlib.util.find_spec(m) is None]
-    if not missing:
-        return None
-    return (f"{' and '.join(missing)} not installed (the [test] extra): the pytorch-kinematics rows "
-            "(kinematics_vs_pytorch_kinematics, ik_vs_pytorch_kinematics) are skipped")
+    if missing:
+        return f"{' and '.join(missing)} not installed (the [test] extra): {rows}"
+    if not PK_REFERENCE.is_file():
+        return f"{PK_REFERENCE.relative_to(PK_REFERENCE.parents[1])} not found (not a checkout): {rows}"
+    return None
 
 
 def versions() -> dict:
@@ -193,9 +207,14 @@ def loop_throughput(batch: int, horizon_s: float, seed: int, repeats: int = 2) -
     jax.block_until_ready(g(q0, q_ref))
     physics_s = best_time(lambda: jax.block_until_ready(g(q0, q_ref)), repeats)
     robot_s = batch * task.n_ticks * task.wc.config.sim.tick_s
-    return {"loop_robot_s_per_wall_s": robot_s / loop_s, "loop_vs_physics_only": loop_s / physics_s,
-            "loop_wall_s": loop_s, "loop_physics_only_wall_s": physics_s, "loop_batch": batch,
-            "loop_horizon_s": task.n_ticks * task.wc.config.sim.tick_s}
+    return {
+        "loop_robot_s_per_wall_s": robot_s / loop_s,
+        "loop_vs_physics_only": loop_s / physics_s,
+        "loop_wall_s": loop_s,
+        "loop_physics_only_wall_s": physics_s,
+        "loop_batch": batch,
+        "loop_horizon_s": task.n_ticks * task.wc.config.sim.tick_s,
+    }
 
 
 def _compile_probe_main(batch: int, steps: int) -> None:
@@ -223,6 +242,20 @@ def compile_times(batch: int, steps: int) -> tuple[float, float]:
     return out[0], out[1]
 
 
+def pk_reference():
+    """benchmarks/pk_reference.py of this checkout (the pytorch-kinematics rows); ImportError
+    when the checkout's benchmarks/ is absent (an installed wheel) -- those rows are then skipped."""
+    import importlib
+    import sys
+
+    root = PK_REFERENCE.parents[1]
+    if not PK_REFERENCE.is_file():
+        raise ImportError("benchmarks/ not found: run `hvs bench` from a checkout (pip install -e .)")
+    if str(root) not in sys.path:
+        sys.path.append(str(root))
+    return importlib.import_module("benchmarks.pk_reference")
+
+
 def run(out_dir: Path, seed: int = 0, batch: int = 1024, steps: int = 200, progress=print) -> dict:
     """Run every benchmark and write out_dir/summary.json; returns the summary."""
     wc = workcell_lib.load()
@@ -247,18 +280,21 @@ def run(out_dir: Path, seed: int = 0, batch: int = 1024, steps: int = 200, progr
         notes.append(pk_note)
         progress(f"  MJX {mjx_kps:,.0f} /s; {pk_note}")
     else:
-        from hvs_jax import oracles
-
-        pk_kps = oracles.pk_throughput(wc, batch=kin_batch)
+        ref = pk_reference()
+        pk_kps = ref.pk_throughput(wc, batch=kin_batch)
         progress(f"  MJX {mjx_kps:,.0f} /s, pytorch-kinematics {pk_kps:,.0f} /s")
         progress("IK (Eq. 2) against pytorch-kinematics's batched IK, same problems and accuracy")
-        ik_stats = oracles.ik_throughput(wc, batch=parallel.padded_size(1024), seed=seed, repeats=30)
-        progress(f"  ours {ik_stats['jax_solves_per_s']:,.0f} /s, pytorch-kinematics {ik_stats['pk_solves_per_s']:,.0f} /s")
+        ik_stats = ref.ik_throughput(wc, batch=parallel.padded_size(1024), seed=seed, repeats=30)
+        progress(
+            f"  ours {ik_stats['jax_solves_per_s']:,.0f} /s, pytorch-kinematics {ik_stats['pk_solves_per_s']:,.0f} /s"
+        )
 
     progress("loop: ball touching, 1024 rollouts x 2 s, against physics only")
     loop_stats = loop_throughput(parallel.padded_size(1024), 2.0, seed)
-    progress(f"  {loop_stats['loop_robot_s_per_wall_s']:.1f} robot-s per wall-s, "
-             f"{loop_stats['loop_vs_physics_only']:.2f} x physics only")
+    progress(
+        f"  {loop_stats['loop_robot_s_per_wall_s']:.1f} robot-s per wall-s, "
+        f"{loop_stats['loop_vs_physics_only']:.2f} x physics only"
+    )
 
     progress("compile: cold and warm persistent cache, fresh processes")
     cold, warm = compile_times(batch, steps)

@@ -7,9 +7,9 @@ import json
 import sys
 from pathlib import Path
 
-import hvs_jax  # noqa: F401  (sets XLA flags before jax starts)
 import numpy as np
 
+import hvs_jax  # noqa: F401  (sets XLA flags before jax starts)
 from hvs_jax.config import ConfigError
 
 EXIT_USAGE = 2
@@ -61,7 +61,7 @@ def cmd_info(args) -> int:
 
     from hvs_jax import _env, _lock, bench, workcell
 
-    wc = workcell.load(args.config)
+    wc = workcell.load(_config(args))
     lock = _lock.lock_status()
     info = {
         "workcell": wc.summary(),
@@ -78,8 +78,10 @@ def cmd_info(args) -> int:
         return 0
     w, m = info["workcell"], info["machine"]
     print(f"hvs_jax {hvs_jax.__version__}: hybrid multi-camera visual servoing (IROS 2018)")
-    print(f"workcell  inverted UR10 at {w['mount_height_m']} m, tool '{w['tool']}', "
-          f"nq={w['nq']} nbody={w['nbody']} ngeom={w['ngeom']} nmocap={w['nmocap']}")
+    print(
+        f"workcell  inverted UR10 at {w['mount_height_m']} m, tool '{w['tool']}', "
+        f"nq={w['nq']} nbody={w['nbody']} ngeom={w['ngeom']} nmocap={w['nmocap']}"
+    )
     print(f"          cameras {', '.join(w['cameras'])}")
     print(f"          physics dt {w['timestep_s'] * 1e3:g} ms, {w['integrator']}")
     print("versions  " + ", ".join(f"{k} {v}" for k, v in info["versions"].items() if v))
@@ -100,11 +102,17 @@ def cmd_bench(args) -> int:
     from hvs_jax import bench
 
     out = out_dir(args.out)
-    s = bench.run(out, seed=args.seed, batch=args.batch, steps=args.steps,
-                  progress=_status)
-    for key in ("mjx_vs_native_physics", "kinematics_vs_pytorch_kinematics", "sensing_vs_physics_tick",
-                "loop_robot_s_per_wall_s", "loop_vs_physics_only", "ik_vs_pytorch_kinematics",
-                "compile_cold_s", "compile_warm_s"):
+    s = bench.run(out, seed=args.seed, batch=args.batch, steps=args.steps, progress=_status)
+    for key in (
+        "mjx_vs_native_physics",
+        "kinematics_vs_pytorch_kinematics",
+        "sensing_vs_physics_tick",
+        "loop_robot_s_per_wall_s",
+        "loop_vs_physics_only",
+        "ik_vs_pytorch_kinematics",
+        "compile_cold_s",
+        "compile_warm_s",
+    ):
         v = s.get(key)
         print(f"{key:36s} {v:.3f}" if v is not None else f"{key:36s} n/a")
     for note in s.get("notes", []):
@@ -113,10 +121,17 @@ def cmd_bench(args) -> int:
     return 0
 
 
-def _load_workcell(config_path):
+def _config(args):
+    """The config a command was given: its file (or the defaults) with each --set applied, checked alike."""
+    from hvs_jax import config as config_lib
+
+    return config_lib.with_sets(config_lib.load(args.config), args.set)
+
+
+def _load_workcell(args):
     from hvs_jax import workcell
 
-    return workcell.load(config_path)
+    return workcell.load(_config(args))
 
 
 def _status(msg: str) -> None:
@@ -128,8 +143,7 @@ def _config_experiment(cfg, seed: int):
     """The experiment a config's [experiment] section names, at its repeats, built for `seed`."""
     from hvs_jax.experiments import servo
 
-    e = cfg.experiment
-    return servo.build(e.name, cfg, repeats=int(e.repeats), seed=seed)
+    return servo.from_config(cfg, seed)
 
 
 def _write_json(path: Path, obj) -> None:
@@ -145,7 +159,7 @@ def cmd_tracking(args) -> int:
     from hvs_jax.experiments import tracking
 
     out = out_dir(args.out)
-    wc = _load_workcell(args.config)
+    wc = _load_workcell(args)
     _status(f"Sec. 3.1 tracking: {args.rollouts} rollouts, seed {args.seed}")
     r = tracking.run(wc, jax.random.PRNGKey(args.seed), n_rollouts=args.rollouts)
     with open(out / "tracking_errors.csv", "w", newline="") as f:
@@ -188,17 +202,21 @@ def cmd_calibrate(args) -> int:
     from hvs_jax.experiments import calibrate
 
     out = out_dir(args.out)
-    wc = _load_workcell(args.config)
+    wc = _load_workcell(args)
 
     def progress(name, h):
         if h["step"] % 10 == 0 or h["step"] == args.steps - 1:
             _status(f"{name} step {h['step']:3d}  scale {h['scale']:.3f}  median {h['median_mm']:.1f} mm")
 
-    res = calibrate.fit(wc, jax.random.PRNGKey(args.seed), n_rollouts=args.rollouts, steps=args.steps, progress=progress)
+    res = calibrate.fit(
+        wc, jax.random.PRNGKey(args.seed), n_rollouts=args.rollouts, steps=args.steps, progress=progress
+    )
     res["seed"] = args.seed
     _write_json(out / "summary.json", res)
-    lines = [f"{k.split('.')[1]} = {v}  # {k.split('.')[0]}; fitted by `hvs calibrate --seed {args.seed}`"
-             for k, v in res["fitted"].items()]
+    lines = [
+        f"{k.split('.')[1]} = {v}  # {k.split('.')[0]}; fitted by `hvs calibrate --seed {args.seed}`"
+        for k, v in res["fitted"].items()
+    ]
     (out / "fitted.toml").write_text("\n".join(lines) + "\n")
     for k, v in res["fitted"].items():
         print(f"{k} = {v}")
@@ -213,15 +231,26 @@ def cmd_table1(args) -> int:
     from hvs_jax.experiments import table1
 
     out = out_dir(args.out)
-    cfg = config_lib.load(args.config)
+    cfg = _config(args)
     t0 = time.perf_counter()
-    rows = table1.run(cfg, seed=args.seed, rollouts=args.rollouts,
-                      progress=lambda m: _status(f"{m}  ({time.perf_counter() - t0:.0f} s)"))
+    rows = table1.run(
+        cfg,
+        seed=args.seed,
+        rollouts=args.rollouts,
+        progress=lambda m: _status(f"{m}  ({time.perf_counter() - t0:.0f} s)"),
+    )
     table1.write(rows, out)
-    _write_json(out / "summary.json", {
-        "experiment": "table1 (paper Table 1, Sec. 3.4-3.5)", "rows": rows, "seed": args.seed,
-        "rollouts": args.rollouts, "wall_s": time.perf_counter() - t0, "config": config_lib.to_dict(cfg),
-    })
+    _write_json(
+        out / "summary.json",
+        {
+            "experiment": "table1 (paper Table 1, Sec. 3.4-3.5)",
+            "rows": rows,
+            "seed": args.seed,
+            "rollouts": args.rollouts,
+            "wall_s": time.perf_counter() - t0,
+            "config": config_lib.to_dict(cfg),
+        },
+    )
     print((out / "table1.md").read_text(), end="")
     print(f"wrote {out / 'summary.json'}, table1.csv, table1.md")
     return 0
@@ -233,18 +262,22 @@ def cmd_run(args) -> int:
     from hvs_jax.experiments import servo, table1
 
     out = out_dir(args.out)
-    cfg = config_lib.load(args.config)
+    cfg = _config(args)
     exp = _config_experiment(cfg, args.seed)
     modes = servo.MODES if args.mode == "both" else (args.mode,)
     _status(f"{exp.name}: {len(exp.labels)} rollouts x {len(modes)} modes")
     metrics = servo.run(exp, modes=modes)
     rows = table1.rows_for(exp.name, metrics, modes)
     table1.write(rows, out)
-    per = [{"mode": m, "label": lab,
-            **{k: v[i][j].item() for k, v in metrics.items() if k not in loop.INTERNAL_METRICS}}
-           for i, m in enumerate(modes) for j, lab in enumerate(exp.labels)]
-    _write_json(out / "summary.json", {"experiment": exp.name, "rows": rows, "rollouts": per, "seed": args.seed,
-                                       "config": config_lib.to_dict(cfg)})
+    per = [
+        {"mode": m, "label": lab, **{k: v[i][j].item() for k, v in metrics.items() if k not in loop.INTERNAL_METRICS}}
+        for i, m in enumerate(modes)
+        for j, lab in enumerate(exp.labels)
+    ]
+    _write_json(
+        out / "summary.json",
+        {"experiment": exp.name, "rows": rows, "rollouts": per, "seed": args.seed, "config": config_lib.to_dict(cfg)},
+    )
     print((out / "table1.md").read_text(), end="")
     print(f"wrote {out / 'summary.json'}")
     return 0
@@ -253,10 +286,9 @@ def cmd_run(args) -> int:
 def cmd_record(args) -> int:
     import os
 
-    from hvs_jax import config as config_lib
     from hvs_jax import record
 
-    cfg = config_lib.load(args.config)
+    cfg = _config(args)
     out = Path(args.out)
     if out.suffix != ".rrd" or out.is_dir():
         raise UsageError(f"--out {args.out}: expected a .rrd file")
@@ -274,8 +306,10 @@ def cmd_record(args) -> int:
         raise UsageError(f"--rollout {args.rollout}: {exp.name} has rollouts 0..{len(exp.labels) - 1}")
     _status(f"{exp.name} rollout {args.rollout} ({exp.labels[args.rollout]}), {args.mode}")
     m = record.record(exp, args.rollout, args.mode, out, seed=args.seed, spawn=spawn)
-    print(f"success {bool(m['success'])}  time_to_goal_s {float(m['time_to_goal_s']):.1f}  "
-          f"final_distance_m {float(m['final_distance_m']):.3f}  einh_ticks {int(m['einh_ticks'])}")
+    print(
+        f"success {bool(m['success'])}  time_to_goal_s {float(m['time_to_goal_s']):.1f}  "
+        f"final_distance_m {float(m['final_distance_m']):.3f}  einh_ticks {int(m['einh_ticks'])}"
+    )
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
     return 0
 
@@ -283,7 +317,7 @@ def cmd_record(args) -> int:
 def cmd_sweep(args) -> int:
     from hvs_jax import sweep
 
-    spec = sweep.load_spec(args.sweep)
+    spec = sweep.load_spec(args.sweep, sets=args.set)
     out = out_dir(args.out)
     summary = sweep.run(spec, out, progress=_status)
     for name, e in summary["experiments"].items():
@@ -297,17 +331,22 @@ def cmd_sweep(args) -> int:
 def cmd_tune(args) -> int:
     from hvs_jax import tune
 
-    spec = tune.load_spec(args.tune)
+    spec = tune.load_spec(args.tune, sets=args.set)
     out = out_dir(args.out)
     s = tune.run(spec, out, progress=_status)
     check = s["gradient_check"]
     print(f"gradient check {'passed' if check['passed'] else 'FAILED'} (rtol {check['rtol']})")
     print(f"tuned at step {s['tuned_step']}: " + ", ".join(f"{k}={v:.4g}" for k, v in s["tuned"].items()))
     for r in s["held_out"]:
-        print(f"  held-out {r['setting']:<9} success {r['success_rate']:.3f} [{r['ci95_lo']:.2f}, {r['ci95_hi']:.2f}]"
-              f" over {r['rollouts']} rollouts  ({', '.join(f'{k}={v:.4g}' for k, v in r['params'].items())})")
+        print(
+            f"  held-out {r['setting']:<9} success {r['success_rate']:.3f} [{r['ci95_lo']:.2f}, {r['ci95_hi']:.2f}]"
+            f" over {r['rollouts']} rollouts  ({', '.join(f'{k}={v:.4g}' for k, v in r['params'].items())})"
+        )
     print(f"wrote {out / 'summary.json'} and {out / 'history.csv'}")
     return 0
+
+
+SET_HELP = "override one config key, e.g. --set goal.alpha=0.7 (repeatable; checked as the file is)"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -346,8 +385,12 @@ def build_parser() -> argparse.ArgumentParser:
     t1.add_argument("--out", required=True, help="output folder")
     t1.add_argument("--config", help="TOML config (default: the built-in defaults)")
     t1.add_argument("--seed", type=seed_int, default=0)
-    t1.add_argument("--rollouts", type=positive_int, default=None,
-                    help="rollouts per experiment and mode (default: the paper's protocol sizes)")
+    t1.add_argument(
+        "--rollouts",
+        type=positive_int,
+        default=None,
+        help="rollouts per experiment and mode (default: the paper's protocol sizes)",
+    )
     t1.set_defaults(fn=cmd_table1)
 
     r = sub.add_parser("run", help="one experiment from a config (its [experiment] section)")
@@ -363,8 +406,11 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--rollout", type=int, default=0, help="rollout index, as in `hvs run`'s summary (default 0)")
     rec.add_argument("--mode", choices=("hybrid", "kinect_only"), default="hybrid")
     rec.add_argument("--seed", type=seed_int, default=0)
-    rec.add_argument("--spawn", action="store_true",
-                     help="also stream to a rerun viewer (without a display: saves only, with a note)")
+    rec.add_argument(
+        "--spawn",
+        action="store_true",
+        help="also stream to a rerun viewer (without a display: saves only, with a note)",
+    )
     rec.set_defaults(fn=cmd_record)
 
     sw = sub.add_parser("sweep", help="grid or random sweep of loop parameters; resumable")
@@ -376,6 +422,8 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("tune", help="tune TOML, e.g. sweeps/tune_alpha_hysteresis.toml")
     tu.add_argument("--out", required=True, help="output folder")
     tu.set_defaults(fn=cmd_tune)
+    for cmd in (info, t, c, t1, r, rec, sw, tu):  # every command that takes a config
+        cmd.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help=SET_HELP)
     return p
 
 

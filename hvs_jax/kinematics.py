@@ -9,7 +9,7 @@ are the local axes expressed in the world.
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -22,7 +22,7 @@ def batched(fn: Callable, q: jax.Array, core_ndim: int = 1):
     """Apply `fn` (defined on one joint vector) over the leading batch dims of `q`."""
     q = jnp.asarray(q)
     batch = q.shape[: q.ndim - core_ndim]
-    flat = q.reshape((-1,) + q.shape[q.ndim - core_ndim:])
+    flat = q.reshape((-1,) + q.shape[q.ndim - core_ndim :])
     out = jax.vmap(fn)(flat)
     return jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), out)
 
@@ -82,16 +82,7 @@ def site_jacobian(wc: Workcell, q, site: int | None = None):
     Rows are [linear velocity; angular velocity] in the world frame (as mj_jacSite), so
     [v; w] = J @ qdot.
     """
-    site = wc.ids.flange_site if site is None else site
-    m = wc.mjx_model
-    body = int(wc.mj_model.site_bodyid[site])
-
-    def one(qi):
-        d = mjx.com_pos(m, mjx_kinematics(wc, qi))
-        jacp, jacr = mjx.jac(m, d, d.site_xpos[site], body)
-        return jnp.concatenate([jacp.T, jacr.T], axis=0)[:, :6]
-
-    return batched(one, _check_q(q))
+    return pose_and_jacobian(wc, q, site)[2]
 
 
 def pose_and_jacobian(wc: Workcell, q, site: int | None = None):

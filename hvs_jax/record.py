@@ -29,11 +29,11 @@ one row per `sim.tick_s`, the scene at the tick's start). Entities (world frame,
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import sys
 from pathlib import Path
 
+import jax
 import mujoco
 import numpy as np
 import rerun as rr
@@ -44,6 +44,7 @@ from hvs_jax.experiments import servo
 from hvs_jax.experiments.servo import Experiment
 from hvs_jax.planner import trajectory
 from hvs_jax.sensing import master
+from hvs_jax.vec import quat_to_mat
 from hvs_jax.workcell import PARK_Z_M, TARGET_GEOM_GROUP, TOOL_GEOM_GROUP, Workcell
 
 APP_ID = "hvs_jax"
@@ -52,8 +53,14 @@ PLAN_SAMPLES = 32  # points along a segment's tip path
 POINT_RADIUS_M = 0.012
 MODE_NAMES = {master.ETOH: "EtoH", master.EINH: "EinH"}
 COLORS = {  # RGB of the points and lines
-    "target": (40, 200, 80), "tip": (255, 255, 255), "goal": (255, 150, 0), "plan": (255, 150, 0),
-    "fused": (255, 230, 0), "etoh": (60, 120, 255), "einh": (230, 60, 230), "kinect": (120, 200, 255),
+    "target": (40, 200, 80),
+    "tip": (255, 255, 255),
+    "goal": (255, 150, 0),
+    "plan": (255, 150, 0),
+    "fused": (255, 230, 0),
+    "etoh": (60, 120, 255),
+    "einh": (230, 60, 230),
+    "kinect": (120, 200, 255),
 }
 
 
@@ -72,8 +79,9 @@ def scene_poses(wc: Workcell, qpos, mocap_pos_m, mocap_quat) -> dict:
     rows = []
     for q, mp, mq in zip(qpos, mocap_pos_m, mocap_quat):
         _set_scene(wc, d, q, mp, mq)
-        rows.append((d.xpos.copy(), d.xmat.reshape(-1, 3, 3).copy(),
-                     d.cam_xpos.copy(), d.cam_xmat.reshape(-1, 3, 3).copy()))
+        rows.append(
+            (d.xpos.copy(), d.xmat.reshape(-1, 3, 3).copy(), d.cam_xpos.copy(), d.cam_xmat.reshape(-1, 3, 3).copy())
+        )
     keys = ("body_pos_m", "R_world_body", "cam_pos_m", "R_world_cam")
     return {k: np.stack(v) for k, v in zip(keys, zip(*rows))}
 
@@ -87,12 +95,6 @@ def planned_tip_path_m(wc: Workcell, segment: trajectory.Segment, samples: int =
         _set_scene(wc, d, qi)
         tips.append(d.site_xpos[wc.ids.tip_site].copy())
     return np.stack(tips)
-
-
-def _quat_to_mat(quat_wxyz) -> np.ndarray:
-    R = np.zeros(9)
-    mujoco.mju_quat2Mat(R, np.asarray(quat_wxyz, float))
-    return R.reshape(3, 3)
 
 
 def _geom_shape(m: mujoco.MjModel, g: int):
@@ -119,8 +121,12 @@ def _drawn_geoms(task: loop.Task) -> list[int]:
     """Geoms as simulated: the cell, the arm, the configured tool (not the others), the task's target, the operator."""
     m, ids = task.wc.mj_model, task.wc.ids
     other_tools = set(TOOL_GEOM_GROUP.values()) - {ids.tool_geom_group}
-    return [g for g in range(m.ngeom) if m.geom_group[g] not in other_tools
-            and (m.geom_group[g] != TARGET_GEOM_GROUP or m.geom_bodyid[g] == task.sensing.target.body)]
+    return [
+        g
+        for g in range(m.ngeom)
+        if m.geom_group[g] not in other_tools
+        and (m.geom_group[g] != TARGET_GEOM_GROUP or m.geom_bodyid[g] == task.sensing.target.body)
+    ]
 
 
 def _times(t_s) -> rr.TimeColumn:
@@ -151,7 +157,7 @@ def log_workcell(rec: rr.RecordingStream, task: loop.Task, t_s, poses: dict) -> 
         for g in (g for g in geoms if m.geom_bodyid[g] == b):
             shape = _geom_shape(m, g)
             if shape is not None:
-                pose = rr.Transform3D(translation=m.geom_pos[g], mat3x3=_quat_to_mat(m.geom_quat[g]))
+                pose = rr.Transform3D(translation=m.geom_pos[g], mat3x3=quat_to_mat(m.geom_quat[g]))
                 rec.log(f"{parent}/{m.geom(g).name}", pose, shape, static=True)
 
 
@@ -163,78 +169,110 @@ def log_cameras(rec: rr.RecordingStream, wc: Workcell, p: loop.LoopParams, t_s, 
         path = f"world/cameras/{wc.mj_model.cam(cam).name}"
         _log_pose(rec, path, t_s, poses["cam_pos_m"][:, cam], poses["R_world_cam"][:, cam])
         focal_px = (0.5 * c.width_px / float(sp.tan_half_h), 0.5 * c.height_px / float(sp.tan_half_v))
-        rec.log(path, rr.Pinhole(focal_length=focal_px, width=c.width_px, height=c.height_px,
-                                 camera_xyz=rr.ViewCoordinates.RUB,  # MuJoCo cameras look along -z, y up
-                                 image_plane_distance=c.range_max_m), static=True)
+        rec.log(
+            path,
+            rr.Pinhole(
+                focal_length=focal_px,
+                width=c.width_px,
+                height=c.height_px,
+                camera_xyz=rr.ViewCoordinates.RUB,  # MuJoCo cameras look along -z, y up
+                image_plane_distance=c.range_max_m,
+            ),
+            static=True,
+        )
 
 
 def _log_points(rec: rr.RecordingStream, path: str, t_s, pos_m, ok, color) -> None:
     """One point per tick (T, 3) where ok (T,), none where not."""
     ok = np.broadcast_to(ok, len(t_s)).astype(bool)
     k = int(ok.sum())
-    cols = rr.Points3D.columns(positions=pos_m[ok], colors=np.tile(color, (k, 1)).astype(np.uint8),
-                               radii=np.full(k, POINT_RADIUS_M, np.float32))
+    cols = rr.Points3D.columns(
+        positions=pos_m[ok],
+        colors=np.tile(color, (k, 1)).astype(np.uint8),
+        radii=np.full(k, POINT_RADIUS_M, np.float32),
+    )
     rec.send_columns(path, indexes=[_times(t_s)], columns=cols.partition(ok.astype(np.int32)))
 
 
-def log_estimates(rec: rr.RecordingStream, task: loop.Task, t_s, tr: dict) -> None:
+def log_estimates(rec: rr.RecordingStream, task: loop.Task, t_s, tr: loop.Trace) -> None:
     """The true target, the tip, y*, and every estimate (per-Kinect, fused EtoH, EinH, s) per tick."""
     c = COLORS
-    _log_points(rec, "world/target", t_s, tr["target_m"], True, c["target"])
-    _log_points(rec, "world/tip", t_s, tr["tip_m"], True, c["tip"])
-    _log_points(rec, "world/goal", t_s, tr["y_goal_m"], True, c["goal"])
-    _log_points(rec, "world/estimate/fused", t_s, tr["s_m"], True, c["fused"])
-    _log_points(rec, "world/estimate/etoh", t_s, tr["etoh_m"], tr["etoh_ok"], c["etoh"])
-    _log_points(rec, "world/estimate/einh", t_s, tr["einh_m"], tr["einh_ok"], c["einh"])
-    sampled = np.arange(len(t_s)) % task.kinect_every == 0  # the Kinects' own rate
+    _log_points(rec, "world/target", t_s, tr.target_m, True, c["target"])
+    _log_points(rec, "world/tip", t_s, tr.tip_m, True, c["tip"])
+    _log_points(rec, "world/goal", t_s, tr.y_goal_m, True, c["goal"])
+    _log_points(rec, "world/estimate/fused", t_s, tr.s_m, True, c["fused"])
+    _log_points(rec, "world/estimate/etoh", t_s, tr.etoh_m, tr.etoh_ok, c["etoh"])
+    _log_points(rec, "world/estimate/einh", t_s, tr.einh_m, tr.einh_ok, c["einh"])
+    sampled = np.arange(len(t_s)) % task.schedule.kinect_every == 0  # the Kinects' own rate
     for k, cam in enumerate(task.sensing.kinect_cams):
-        _log_points(rec, f"world/estimate/{task.wc.mj_model.cam(cam).name}", t_s[sampled], tr["kinect_m"][sampled, k],
-                    tr["kinect_ok"][sampled, k], c["kinect"])
+        _log_points(
+            rec,
+            f"world/estimate/{task.wc.mj_model.cam(cam).name}",
+            t_s[sampled],
+            tr.kinect_m[sampled, k],
+            tr.kinect_ok[sampled, k],
+            c["kinect"],
+        )
 
 
-def _segment_at(tr: dict, i: int) -> trajectory.Segment:
-    """The segment running at tick i, from the trace's flat "segment.<field>" arrays."""
-    return trajectory.Segment(**{f.name: tr[f"segment.{f.name}"][i] for f in dataclasses.fields(trajectory.Segment)})
+def _segment_at(tr: loop.Trace, i: int) -> trajectory.Segment:
+    """The segment running at tick i."""
+    return jax.tree.map(lambda x: x[i], tr.segment)
 
 
-def log_loop(rec: rr.RecordingStream, wc: Workcell, t_s, tr: dict) -> None:
+def log_loop(rec: rr.RecordingStream, wc: Workcell, t_s, tr: loop.Trace) -> None:
     """Distance, mode and segment count as plots; switches and boundaries as text; the plan at each boundary."""
     times = [_times(t_s)]
-    segments = np.cumsum(tr["boundary"])
-    rec.send_columns("plots/distance_m", indexes=times, columns=rr.Scalars.columns(scalars=tr["distance_m"]))
-    rec.send_columns("plots/mode", indexes=times, columns=rr.Scalars.columns(scalars=tr["mode"]))
+    segments = np.cumsum(tr.boundary)
+    rec.send_columns("plots/distance_m", indexes=times, columns=rr.Scalars.columns(scalars=tr.distance_m))
+    rec.send_columns("plots/mode", indexes=times, columns=rr.Scalars.columns(scalars=tr.mode))
     rec.send_columns("plots/segments", indexes=times, columns=rr.Scalars.columns(scalars=segments))
     for i, t in enumerate(t_s):
-        switched = i > 0 and tr["mode"][i] != tr["mode"][i - 1]
-        if not (i == 0 or switched or tr["boundary"][i]):
+        switched = i > 0 and tr.mode[i] != tr.mode[i - 1]
+        if not (i == 0 or switched or tr.boundary[i]):
             continue
         rec.set_time(TIMELINE, duration=float(t))
         if i == 0 or switched:
-            rec.log("events", rr.TextLog(f"Master: {MODE_NAMES[int(tr['mode'][i])]}", level="INFO"))
-        if i == 0 or tr["boundary"][i]:
+            rec.log("events", rr.TextLog(f"Master: {MODE_NAMES[int(tr.mode[i])]}", level="INFO"))
+        if i == 0 or tr.boundary[i]:
             seg = _segment_at(tr, i)
-            if tr["boundary"][i]:
-                y = ", ".join(f"{v:.3f}" for v in tr["y_goal_m"][i])
-                rec.log("events", rr.TextLog(f"segment {segments[i]} starts: y* = ({y}) m, "
-                                             f"{float(seg.duration_s):.2f} s", level="DEBUG"))
-            rec.log("world/plan", rr.LineStrips3D([planned_tip_path_m(wc, seg)], colors=[COLORS["plan"]],
-                                                  radii=[0.004]))
+            if tr.boundary[i]:
+                y = ", ".join(f"{v:.3f}" for v in tr.y_goal_m[i])
+                rec.log(
+                    "events",
+                    rr.TextLog(
+                        f"segment {segments[i]} starts: y* = ({y}) m, {float(seg.duration_s):.2f} s", level="DEBUG"
+                    ),
+                )
+            rec.log(
+                "world/plan", rr.LineStrips3D([planned_tip_path_m(wc, seg)], colors=[COLORS["plan"]], radii=[0.004])
+            )
 
 
 def _rollout_document(exp: Experiment, index: int, mode: str, metrics: dict, seed: int | None) -> str:
-    lines = [f"# {exp.name}, rollout {index}: {exp.labels[index]}", "",
-             f"mode **{mode}**" + (f", seed {seed}" if seed is not None else ""), "",
-             "| metric | value |", "|---|---|"]
-    lines += [f"| {k} | {v.item():.4g} |" if v.dtype.kind == "f" else f"| {k} | {v.item()} |"
-              for k, v in metrics.items() if k not in loop.INTERNAL_METRICS]
+    lines = [
+        f"# {exp.name}, rollout {index}: {exp.labels[index]}",
+        "",
+        f"mode **{mode}**" + (f", seed {seed}" if seed is not None else ""),
+        "",
+        "| metric | value |",
+        "|---|---|",
+    ]
+    lines += [
+        f"| {k} | {v.item():.4g} |" if v.dtype.kind == "f" else f"| {k} | {v.item()} |"
+        for k, v in metrics.items()
+        if k not in loop.INTERNAL_METRICS
+    ]
     return "\n".join(lines)
 
 
 def blueprint() -> rrb.Blueprint:
     """The workcell in 3D beside the loop's plots, events and the rollout's summary."""
-    side = rrb.Vertical(rrb.TimeSeriesView(origin="/plots", name="loop"),
-                        rrb.TextLogView(origin="/events", name="events"),
-                        rrb.TextDocumentView(origin="/rollout", name="rollout"))
+    side = rrb.Vertical(
+        rrb.TimeSeriesView(origin="/plots", name="loop"),
+        rrb.TextLogView(origin="/events", name="events"),
+        rrb.TextDocumentView(origin="/rollout", name="rollout"),
+    )
     workcell = rrb.Spatial3DView(origin="/world", name="workcell")
     return rrb.Blueprint(rrb.Horizontal(workcell, side, column_shares=[3, 1]))
 
@@ -244,15 +282,23 @@ def display_available() -> bool:
     return not sys.platform.startswith("linux") or bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
-def record(exp: Experiment, index: int, mode: str, path: str | Path, *, seed: int | None = None,
-           params: loop.LoopParams | None = None, spawn: bool = False) -> dict:
+def record(
+    exp: Experiment,
+    index: int,
+    mode: str,
+    path: str | Path,
+    *,
+    seed: int | None = None,
+    params: loop.LoopParams | None = None,
+    spawn: bool = False,
+) -> dict:
     """Run rollout `index` of `exp` in `mode`, write its recording to `path` (and stream it to a
     spawned viewer if `spawn`); returns the rollout's metrics. `seed` is only noted in the recording."""
     wc = exp.task.wc
     p = params or loop.default_params(wc.config)
     metrics, tr = servo.trace_rollout(exp, index, mode, p)
     t_s = np.arange(exp.task.n_ticks) * wc.config.sim.tick_s
-    poses = scene_poses(wc, tr["qpos"], tr["mocap_pos_m"], tr["mocap_quat"])
+    poses = scene_poses(wc, tr.qpos, tr.mocap_pos_m, tr.mocap_quat)
 
     rec = rr.RecordingStream(APP_ID)
     if spawn:
@@ -262,8 +308,11 @@ def record(exp: Experiment, index: int, mode: str, path: str | Path, *, seed: in
         rec.save(path, default_blueprint=blueprint())
     rec.send_recording_name(f"{exp.name} rollout {index} ({exp.labels[index]}), {mode}")
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-    rec.log("rollout", rr.TextDocument(_rollout_document(exp, index, mode, metrics, seed), media_type="text/markdown"),
-            static=True)
+    rec.log(
+        "rollout",
+        rr.TextDocument(_rollout_document(exp, index, mode, metrics, seed), media_type="text/markdown"),
+        static=True,
+    )
     log_workcell(rec, exp.task, t_s, poses)
     log_cameras(rec, wc, p, t_s, poses)
     log_estimates(rec, exp.task, t_s, tr)

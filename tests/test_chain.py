@@ -7,18 +7,17 @@ another mount height; and MuJoCo C on a model whose hinges were given a tilted a
 off-origin anchor and a nonzero qpos0, for the general branches the UR10 does not use.
 """
 
-import hvs_jax  # noqa: F401  (must precede any jax import)
-
 import copy
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import oracles
 import pytest
 
+import hvs_jax  # noqa: F401  (must precede any jax import)
 from hvs_jax import config as config_lib
 from hvs_jax import kinematics as kin
-from hvs_jax import oracles
 from hvs_jax import workcell
 from hvs_jax.planner import chain as chain_lib
 from hvs_jax.planner import ik
@@ -75,8 +74,14 @@ def test_mount_height_moves_the_root_only(wc, wc_high):
     np.testing.assert_allclose(a.root_pos - b.root_pos, [0.0, 0.0, dz], atol=1e-12)
     np.testing.assert_array_equal(a.link_pos, b.link_pos)
     np.testing.assert_array_equal(a.link_rot, b.link_rot)
-    assert a.body_names == ("shoulder_link", "upper_arm_link", "forearm_link", "wrist_1_link",
-                            "wrist_2_link", "wrist_3_link")
+    assert a.body_names == (
+        "shoulder_link",
+        "upper_arm_link",
+        "forearm_link",
+        "wrist_1_link",
+        "wrist_2_link",
+        "wrist_3_link",
+    )
     assert a.q_index.tolist() == list(range(6))
 
 

@@ -88,10 +88,13 @@ def test_jaxlib_without_the_fusion_flag_imports_and_warns_once(tmp_path):
     key = _env.flag_cache_key(_env._jaxlib_libraries())
     (tmp_path / "hvs_jax").mkdir()
     (tmp_path / "hvs_jax" / _env.FLAG_CACHE_FILE).write_text(
-        json.dumps({key: {"checked": flags, "known": [f for f in flags if f != _env.FUSION_FLAG]}}))
-    code = ("import hvs_jax, hvs_jax._env as e, os, jax, jax.numpy as jnp; import hvs_jax._env; "
-            "print(float(jnp.arange(4.0).sum())); print(os.environ['XLA_FLAGS']); "
-            "print(e.FLAG_STATUS[e.FUSION_FLAG])")
+        json.dumps({key: {"checked": flags, "known": [f for f in flags if f != _env.FUSION_FLAG]}})
+    )
+    code = (
+        "import hvs_jax, hvs_jax._env as e, os, jax, jax.numpy as jnp; import hvs_jax._env; "
+        "print(float(jnp.arange(4.0).sum())); print(os.environ['XLA_FLAGS']); "
+        "print(e.FLAG_STATUS[e.FUSION_FLAG])"
+    )
     res = _run(code, XDG_CACHE_HOME=str(tmp_path), HVS_JAX_CACHE_DIR=str(tmp_path / "jaxcache"))
     total, flags_line, fate = res.stdout.strip().splitlines()[-3:]
     assert total == "6.0"

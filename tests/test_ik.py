@@ -2,11 +2,9 @@
 
 References: MuJoCo C (float64 FK and mj_jacSite of the same model) for the goals and the
 Jacobian, and a closed-form UR10 reachability condition worked from the DH numbers of
-DESIGN.md (`analytic_reachable` below) for the reachability mask. Every jitted function is
+docs/design.md (`analytic_reachable` below) for the reachability mask. Every jitted function is
 a module fixture, so each compiles once (a few s each on 2 cores).
 """
-
-import hvs_jax  # noqa: F401  (must precede any jax import)
 
 import math
 
@@ -16,6 +14,7 @@ import mujoco
 import numpy as np
 import pytest
 
+import hvs_jax  # noqa: F401  (must precede any jax import)
 from hvs_jax.planner import ik, reach
 
 JAC_TOL = 1e-4  # float32 MJX against float64 MuJoCo C, m/rad and rad/rad
@@ -71,9 +70,9 @@ def problems(wc):
     y, a = c_tip(wc, q_goal)
     q_init = (q_goal + rng.uniform(-0.25, 0.25, (n, 6))).astype(np.float32)
     k = N_REACHABLE
-    y[k:k + N_UNREACHABLE] = [(3.0, 0.0, 1.47), (0.0, -3.0, 0.5)]
-    a[k:k + N_UNREACHABLE] = (0.0, 1.0, 0.0)
-    a[k + N_UNREACHABLE:] = 0.0
+    y[k : k + N_UNREACHABLE] = [(3.0, 0.0, 1.47), (0.0, -3.0, 0.5)]
+    a[k : k + N_UNREACHABLE] = (0.0, 1.0, 0.0)
+    a[k + N_UNREACHABLE :] = 0.0
     return q_init, y.astype(np.float32), a.astype(np.float32), q_goal
 
 
@@ -221,7 +220,7 @@ def test_weights_are_a_pytree():
 
 # ------------------------------------------------------------------------ reachability
 
-# UR10 numbers (DESIGN.md DH and URDF offsets) for the closed-form reachability condition.
+# UR10 numbers (docs/design.md DH and URDF offsets) for the closed-form reachability condition.
 D4 = 0.163941  # joints 2-4 axes' offset from the base axis, along those axes
 D5 = 0.1157  # wrist_2 -> wrist_3 along the wrist_2 axis
 D6 = 0.0922  # wrist_3 axis point -> flange along the tool axis

@@ -1,19 +1,25 @@
-"""Smoke test of the IK throughput benchmark (hvs_jax.oracles.ik_throughput) on a tiny batch.
+"""Smoke test of the IK throughput benchmark (benchmarks.pk_reference.ik_throughput) on a tiny batch.
 
 Only that it runs end to end on both solvers and that both solve these easy warm-started
 problems; the throughput numbers themselves are `hvs bench`'s business.
 """
 
-import hvs_jax  # noqa: F401  (must precede any jax import)
-
 import math
 
+import oracles
 import pytest
 
-from hvs_jax import oracles
+import hvs_jax  # noqa: F401  (must precede any jax import)
 
-KEYS = ("jax_solves_per_s", "pk_solves_per_s", "ratio", "jax_converged_fraction",
-        "pk_converged_fraction", "jax_iterations", "pk_iterations")
+KEYS = (
+    "jax_solves_per_s",
+    "pk_solves_per_s",
+    "ratio",
+    "jax_converged_fraction",
+    "pk_converged_fraction",
+    "jax_iterations",
+    "pk_iterations",
+)
 
 
 def test_ik_throughput_smoke(wc):

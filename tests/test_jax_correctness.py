@@ -41,4 +41,5 @@ def test_jit_agrees_with_eager_on_the_upstream_reproducer():
         assert float(jitted) == float(eager), (
             f"jax {metadata.version('jax')} / jaxlib {metadata.version('jaxlib')} "
             f"miscompiles on CPU (jax-ml/jax#39103): jit {jitted} != eager {eager} for {dtype} at n={n}; "
-            "install the locked versions (requirements.lock)")
+            "install the locked versions (requirements.lock)"
+        )

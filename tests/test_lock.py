@@ -13,8 +13,22 @@ def test_installed_versions_equal_the_lock():
 
 def test_lock_pins_every_runtime_and_test_package():
     pins = _lock.read_lock()
-    for name in ("jax", "jaxlib", "mujoco", "mujoco-core", "mujoco-mjx", "mujoco-studio", "optax", "numpy",
-                 "rerun-sdk", "matplotlib", "torch", "pytorch-kinematics", "pytest", "hypothesis"):
+    for name in (
+        "jax",
+        "jaxlib",
+        "mujoco",
+        "mujoco-core",
+        "mujoco-mjx",
+        "mujoco-studio",
+        "optax",
+        "numpy",
+        "rerun-sdk",
+        "matplotlib",
+        "torch",
+        "pytorch-kinematics",
+        "pytest",
+        "hypothesis",
+    ):
         assert name in pins, name
     assert pins["jax"] == pins["jaxlib"]
     assert pins["jax"] != "0.10.2", "jax 0.10.2 miscompiles on CPU (jax-ml/jax#39103)"
@@ -22,18 +36,25 @@ def test_lock_pins_every_runtime_and_test_package():
     assert pins["mujoco-core"] == pins["mujoco"] == pins["mujoco-studio"]
 
 
-@pytest.mark.parametrize("mujoco, mjx, ok", [
-    ("4.1.0", "4.1.0", True), ("4.0.1", "3.17.0", True), ("4.1.0", "3.17.0", False),
-    ("4.0.1", "4.1.0", False), ("3.17.0", "3.17.0", True), ("4.1.0+local", "4.1.0", True),
-])
+@pytest.mark.parametrize(
+    "mujoco, mjx, ok",
+    [
+        ("4.1.0", "4.1.0", True),
+        ("4.0.1", "3.17.0", True),
+        ("4.1.0", "3.17.0", False),
+        ("4.0.1", "4.1.0", False),
+        ("3.17.0", "3.17.0", True),
+        ("4.1.0+local", "4.1.0", True),
+    ],
+)
 def test_mjx_pair_rule(mujoco, mjx, ok):
     assert _lock.mjx_pair_supported(mujoco, mjx) is ok
 
 
 def test_lock_status_names_what_differs(tmp_path):
     lock = tmp_path / "requirements.lock"
-    lock.write_text("# a comment\nnumpy==0.0.1\nno-such-package-hvs==1.0\ntorch==%s\n"
-                    % _lock.public(_lock.installed("torch") or "0"))
+    torch = _lock.public(_lock.installed("torch") or "0")
+    lock.write_text(f"# a comment\nnumpy==0.0.1\nno-such-package-hvs==1.0\ntorch=={torch}\n")
     status = _lock.lock_status(lock)
     assert not status["matches"]
     assert set(status["differ"]) == {"numpy", "no-such-package-hvs"}
@@ -69,7 +90,7 @@ def test_readme_commands_and_ci_install_the_lock():
 
     root = Path(__file__).resolve().parents[1]
     readme = (root / "README.md").read_text()
-    section = readme[readme.index("## The two commands"):readme.index("## The package lock")]
+    section = readme[readme.index("## The two commands") : readme.index("## The package lock")]
     commands = re.findall(r"```bash\n(.+?)\n```", section)
     assert len(commands) == 2 and all("\n" not in c for c in commands), commands
     for c in commands:

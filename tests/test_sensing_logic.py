@@ -47,8 +47,13 @@ def test_small_rotation_is_a_rotation_and_nan_free():
 def _dets(ranges, detected):
     ranges = jnp.asarray(ranges, jnp.float32)
     pos = jnp.stack([jnp.full(3, float(i)) for i in range(4)])
-    return Detection(position_m=pos, detected=jnp.asarray(detected), pixels=jnp.full(4, 100.0), range_m=ranges,
-                     rays=jnp.full(4, 100, jnp.int32))
+    return Detection(
+        position_m=pos,
+        detected=jnp.asarray(detected),
+        pixels=jnp.full(4, 100.0),
+        range_m=ranges,
+        rays=jnp.full(4, 100, jnp.int32),
+    )
 
 
 def test_fusion_closest_two():
@@ -128,3 +133,10 @@ def test_soft_switch_tends_to_the_hard_rule(p_einh):
         soft = np.asarray(master.switch_soft(p_einh, a, b.astype(float), c, 0.05, t))
         errs.append(np.abs(soft - hard).mean())
     assert errs[0] > errs[1] > errs[2] and errs[2] < 1e-3
+
+
+def test_exit_margin_leaves_einh_earlier():
+    """master.exit_margin_m: EinH is left once the target is less than the margin inside the frustum."""
+    stay = master.switch(master.EINH, 0.2, True, 0.03, 0.05, False, 0.0)
+    leave = master.switch(master.EINH, 0.2, True, 0.03, 0.05, False, 0.04)
+    assert int(stay) == master.EINH and int(leave) == master.ETOH

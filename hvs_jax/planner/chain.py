@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from hvs_jax.vec import quat_to_mat
 from hvs_jax.workcell import Workcell
 
 _SNAP = 1e-12  # host constants this close to 0 or +-1 are taken as exactly that
@@ -63,12 +64,6 @@ class Chain:
 # ------------------------------------------------------------------------ host side
 
 
-def _quat2mat(quat) -> np.ndarray:
-    mat = np.zeros(9)
-    mujoco.mju_quat2Mat(mat, np.asarray(quat, np.float64))
-    return mat.reshape(3, 3)
-
-
 def _snap(x: np.ndarray) -> np.ndarray:
     x = np.array(x, np.float64)
     for v in (0.0, 1.0, -1.0):
@@ -92,7 +87,7 @@ def _compose(m: mujoco.MjModel, bodies) -> tuple[np.ndarray, np.ndarray]:
         if m.body_jntnum[b] != 0 or m.body_mocapid[b] >= 0:
             raise ValueError(f"body {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b)!r} is not fixed")
         pos = pos + rot @ m.body_pos[b]
-        rot = rot @ _quat2mat(m.body_quat[b])
+        rot = rot @ quat_to_mat(m.body_quat[b])
     return pos, rot
 
 
@@ -123,9 +118,9 @@ def chain_from_model(m: mujoco.MjModel, arm_qpos, sites) -> Chain:
     prev = first - 1
     for b in hinge_bodies:
         k = path.index(b)
-        pos, rot = _compose(m, path[prev + 1:k])  # jointless bodies in between
+        pos, rot = _compose(m, path[prev + 1 : k])  # jointless bodies in between
         link_pos.append(pos + rot @ m.body_pos[b])
-        link_rot.append(rot @ _quat2mat(m.body_quat[b]))
+        link_rot.append(rot @ quat_to_mat(m.body_quat[b]))
         prev = k
     joints = [int(m.body_jntadr[b]) for b in hinge_bodies]
     qposadr = np.array([m.jnt_qposadr[j] for j in joints], np.int32)
@@ -142,18 +137,24 @@ def chain_from_model(m: mujoco.MjModel, arm_qpos, sites) -> Chain:
         sub = _path_to_world(m, int(m.site_bodyid[s]))[::-1]
         if last not in sub:
             raise ValueError(f"site {s} is not below the chain's last hinge body {name(last)!r}")
-        pos, rot = _compose(m, sub[sub.index(last) + 1:])
+        pos, rot = _compose(m, sub[sub.index(last) + 1 :])
         site_link[s] = len(hinge_bodies) - 1
         site_pos[s] = _snap(pos + rot @ m.site_pos[s])
-        site_rot[s] = _snap(rot @ _quat2mat(m.site_quat[s]))
+        site_rot[s] = _snap(rot @ quat_to_mat(m.site_quat[s]))
 
     return Chain(
-        root_pos=_snap(root_pos), root_rot=_snap(root_rot),
-        link_pos=_snap(np.array(link_pos)), link_rot=_snap(np.array(link_rot)),
-        jnt_pos=_snap(np.array([m.jnt_pos[j] for j in joints], np.float64)), jnt_axis=_snap(axis),
-        jnt_qposadr=qposadr, q_index=q_index,
+        root_pos=_snap(root_pos),
+        root_rot=_snap(root_rot),
+        link_pos=_snap(np.array(link_pos)),
+        link_rot=_snap(np.array(link_rot)),
+        jnt_pos=_snap(np.array([m.jnt_pos[j] for j in joints], np.float64)),
+        jnt_axis=_snap(axis),
+        jnt_qposadr=qposadr,
+        q_index=q_index,
         qpos0=np.array([m.qpos0[a] for a in qposadr], np.float64),
-        site_link=site_link, site_pos=site_pos, site_rot=site_rot,
+        site_link=site_link,
+        site_pos=site_pos,
+        site_rot=site_rot,
         body_names=tuple(name(b) for b in hinge_bodies),
     )
 
@@ -260,7 +261,7 @@ def _forward(chain: Chain, q: jax.Array, site: int, with_jac: bool):
     axis = jnp.stack(axes)  # (last + 1, 3)
     lin = jnp.cross(axis, p_site - jnp.stack(anchors))
     jac = jnp.concatenate([lin.T, axis.T])  # (6, last + 1), columns in chain order
-    cols = [int(c) for c in chain.q_index[:last + 1]]
+    cols = [int(c) for c in chain.q_index[: last + 1]]
     if cols != list(range(n)):  # to the order of q; joints beyond the site's body: zero
         where = {c: i for i, c in enumerate(cols)}
         zero = jnp.zeros(6, jnp.float32)

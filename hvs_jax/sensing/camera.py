@@ -6,9 +6,10 @@ along the optical axis.
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
+
+from hvs_jax.vec import safe_normalize
 
 
 def sunflower(n: int) -> np.ndarray:
@@ -17,13 +18,6 @@ def sunflower(n: int) -> np.ndarray:
     r = np.sqrt(k / n)
     theta = k * np.pi * (3.0 - np.sqrt(5.0))
     return np.stack([r * np.cos(theta), r * np.sin(theta)], axis=1).astype(np.float32)
-
-
-def safe_normalize(v: jax.Array, eps: float = 1e-9) -> jax.Array:
-    """v / |v| along the last axis; a zero vector stays zero (no NaN, finite gradient)."""
-    n2 = jnp.sum(v * v, axis=-1, keepdims=True)
-    safe = jnp.where(n2 > eps * eps, n2, 1.0)
-    return jnp.where(n2 > eps * eps, v / jnp.sqrt(safe), 0.0)
 
 
 def bundle_dirs(cam_pos, aim_m, radius_m, pattern, angle_rad):
@@ -73,6 +67,7 @@ def small_rotation(omega_rad):
     small = theta2 <= 1e-12
     a = jnp.where(small, 1.0 - theta2 / 6.0, jnp.sin(theta) / theta)
     b = jnp.where(small, 0.5 - theta2 / 24.0, (1.0 - jnp.cos(theta)) / (theta * theta))
-    K = jnp.array([[0.0, -omega_rad[2], omega_rad[1]], [omega_rad[2], 0.0, -omega_rad[0]],
-                   [-omega_rad[1], omega_rad[0], 0.0]])
+    K = jnp.array(
+        [[0.0, -omega_rad[2], omega_rad[1]], [omega_rad[2], 0.0, -omega_rad[0]], [-omega_rad[1], omega_rad[0], 0.0]]
+    )
     return jnp.eye(3) + a * K + b * (K @ K)
