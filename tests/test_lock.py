@@ -13,22 +13,7 @@ def test_installed_versions_equal_the_lock():
 
 def test_lock_pins_every_runtime_and_test_package():
     pins = _lock.read_lock()
-    for name in (
-        "jax",
-        "jaxlib",
-        "mujoco",
-        "mujoco-core",
-        "mujoco-mjx",
-        "mujoco-studio",
-        "optax",
-        "numpy",
-        "rerun-sdk",
-        "matplotlib",
-        "torch",
-        "pytorch-kinematics",
-        "pytest",
-        "hypothesis",
-    ):
+    for name in (*bench.PACKAGES, "mujoco-studio", "pytest", "hypothesis", "ruff"):
         assert name in pins, name
     assert pins["jax"] == pins["jaxlib"]
     assert pins["jax"] != "0.10.2", "jax 0.10.2 miscompiles on CPU (jax-ml/jax#39103)"
