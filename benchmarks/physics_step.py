@@ -19,7 +19,6 @@ measured in the same process, best of 3.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 from pathlib import Path
 
@@ -45,13 +44,16 @@ def workcell_at(dt_s: float, control_125_hz: bool = True):
     rounded to a whole number of steps (0.096 s at 8 ms) only to satisfy the config's check;
     without the 125 Hz reference the control period is the step."""
     cfg = config_lib.load(None)
-    sim = dataclasses.replace(
-        cfg.sim,
-        timestep_s=dt_s,
-        control_dt_s=cfg.sim.control_dt_s if control_125_hz else dt_s,
-        tick_s=dt_s * max(1, round(cfg.sim.tick_s / dt_s)),
+    return workcell.load(
+        config_lib.replace(
+            cfg,
+            {
+                "sim.timestep_s": dt_s,
+                "sim.control_dt_s": cfg.sim.control_dt_s if control_125_hz else dt_s,
+                "sim.tick_s": dt_s * max(1, round(cfg.sim.tick_s / dt_s)),
+            },
+        )
     )
-    return workcell.load(dataclasses.replace(cfg, sim=sim))
 
 
 def segments(wc, n: int, seed: int) -> trajectory.Segment:

@@ -14,7 +14,6 @@ import subprocess
 import sys
 import tempfile
 import time
-from importlib import metadata
 from pathlib import Path
 
 import jax
@@ -22,7 +21,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from hvs_jax import _env, kinematics, parallel, physics
+from hvs_jax import _env, _lock, kinematics, parallel, physics
 from hvs_jax import workcell as workcell_lib
 
 PACKAGES = (
@@ -56,13 +55,7 @@ def pytorch_kinematics_missing() -> str | None:
 
 
 def versions() -> dict:
-    out = {"python": platform.python_version()}
-    for p in PACKAGES:
-        try:
-            out[p] = metadata.version(p)
-        except metadata.PackageNotFoundError:
-            out[p] = None
-    return out
+    return {"python": platform.python_version(), **{p: _lock.installed(p) for p in PACKAGES}}
 
 
 def machine() -> dict:
@@ -243,14 +236,12 @@ def compile_times(batch: int, steps: int) -> tuple[float, float]:
 
 
 def pk_reference():
-    """benchmarks/pk_reference.py of this checkout (the pytorch-kinematics rows); ImportError
-    when the checkout's benchmarks/ is absent (an installed wheel) -- those rows are then skipped."""
+    """benchmarks/pk_reference.py of this checkout (the pytorch-kinematics rows). Call it only when
+    `pytorch_kinematics_missing()` is None: that says when the file, torch or pytorch-kinematics is absent."""
     import importlib
     import sys
 
     root = PK_REFERENCE.parents[1]
-    if not PK_REFERENCE.is_file():
-        raise ImportError("benchmarks/ not found: run `hvs bench` from a checkout (pip install -e .)")
     if str(root) not in sys.path:
         sys.path.append(str(root))
     return importlib.import_module("benchmarks.pk_reference")
