@@ -1,11 +1,10 @@
 """Every allowed value of every enum-valued config key makes a working rollout.
 
-Each value is traced through a whole rollout (`jax.eval_shape`: every stage, no compile),
-where a value that cannot work fails (the inverse-variance fusion once raised there), and
-gives Metrics of the right shapes. The values of the keys the loop branches on at run
-time or that caused that failure -- master.mode (traced) and master.fusion -- also run a
-four-tick rollout for real with finite metrics; compiling a loop for every static value
-(~20 compiles, minutes each on 2 cores) would dwarf the rest of the suite.
+Each value runs a four-tick rollout for real (every stage runs, the Kinects fire, a plan is
+made) and gives finite metrics of the right shapes; a value that cannot work fails here (the
+inverse-variance fusion once raised while tracing, `sim.integrator = implicit` at put_model).
+Static values compile a loop each (~30 s cold on 2 cores, then the persistent cache);
+master.mode is traced, so the fusion test runs both modes in one batch.
 """
 
 from __future__ import annotations
@@ -41,16 +40,25 @@ def _experiment(key, value):
     return cfg, servo.from_config(cfg)
 
 
-@pytest.mark.parametrize("key, value", CASES, ids=[f"{k}={v}" for k, v in CASES])
-def test_each_enum_value_traces_a_rollout(key, value):
-    cfg, exp = _experiment(key, value)
-    sc = jax.tree.map(lambda x: x[0], exp.scenarios)
-    out = jax.eval_shape(lambda p: loop.rollout(exp.task, p, sc), loop.default_params(cfg))
-    assert out.success.shape == () and out.success.dtype == bool and out.time_to_goal_s.dtype == np.float32
-
-
 FUSIONS = C.field_meta("master.fusion")["choices"]
 MODES = C.field_meta("master.mode")["choices"]
+# master.mode and master.fusion run below, every pair of them; the default of a static key is
+# the program every other test compiles, so only the other values need a compile of their own.
+STATIC_CASES = [
+    (k, v) for k, v in CASES if k not in ("master.mode", "master.fusion") and v != C.get(C.Config(), k)
+]
+
+
+@pytest.mark.parametrize("key, value", STATIC_CASES, ids=[f"{k}={v}" for k, v in STATIC_CASES])
+def test_each_static_enum_value_runs_a_rollout(key, value):
+    cfg, exp = _experiment(key, value)
+    assert C.get(cfg, key) == value
+    sc = jax.tree.map(lambda x: x[:1], exp.scenarios)
+    m = loop.run_batch(exp.task, *loop.cross([loop.default_params(cfg)], sc))
+    assert m["success"].shape == (1,) and m["success"].dtype == bool
+    for name, v in m.items():
+        assert np.all(np.isfinite(np.asarray(v, float))), (key, value, name)
+    assert exp.task.n_ticks == 4 and int(m["einh_ticks"][0]) <= 4
 
 
 @pytest.mark.parametrize("fusion", FUSIONS)
