@@ -181,6 +181,13 @@ def cmd_tracking(args) -> int:
         "paper_einh_median_mm": tracking.PAPER_EINH_MEDIAN_MM,
         "etoh_relative_diff": rel(r["etoh_median_mm"], tracking.PAPER_ETOH_MEDIAN_MM),
         "einh_relative_diff": rel(r["einh_median_mm"], tracking.PAPER_EINH_MEDIAN_MM),
+        "einh_static_median_mm": r["einh_static_median_mm"],
+        "paper_einh_static_mm": tracking.PAPER_EINH_STATIC_MM,
+        "registration_mean_mm": r["registration_mean_mm"],
+        "registration_corner_mm": r["registration_corner_mm"],
+        "registration_corner_p95_mm": r["registration_corner_p95_mm"],
+        "paper_registration_mean_mm": tracking.PAPER_REGISTRATION_MEAN_MM,
+        "paper_registration_corner_max_mm": tracking.PAPER_REGISTRATION_CORNER_MAX_MM,
         "etoh_detection_rate": float(r["etoh_ok"].mean()),
         "einh_detection_rate": float(r["einh_ok"].mean()),
         "etoh_samples": int(r["etoh_ok"].size),
@@ -192,6 +199,14 @@ def cmd_tracking(args) -> int:
     _write_json(out / "summary.json", summary)
     for s in ("etoh", "einh"):
         print(f"{s}_median_mm {summary[f'{s}_median_mm']:.1f}   paper {summary[f'paper_{s}_median_mm']:.0f}")
+    print(f"einh_static_median_mm {summary['einh_static_median_mm']:.1f}   paper ~{tracking.PAPER_EINH_STATIC_MM:.0f}")
+    print(
+        f"registration_mean_mm {summary['registration_mean_mm']:.1f}   paper ~{tracking.PAPER_REGISTRATION_MEAN_MM:.0f}"
+    )
+    print(
+        f"registration_corner_mm {summary['registration_corner_mm']:.1f} (95th percentile "
+        f"{summary['registration_corner_p95_mm']:.1f})   paper up to {tracking.PAPER_REGISTRATION_CORNER_MAX_MM:.0f}"
+    )
     print(f"wrote {out / 'summary.json'} and {out / 'tracking_errors.csv'}")
     return 0
 
@@ -206,7 +221,7 @@ def cmd_calibrate(args) -> int:
 
     def progress(name, h):
         if h["step"] % 10 == 0 or h["step"] == args.steps - 1:
-            _status(f"{name} step {h['step']:3d}  scale {h['scale']:.3f}  median {h['median_mm']:.1f} mm")
+            _status(f"{name} step {h['step']:3d}  scale {h['scale']:.3f}  statistic {h['stat_mm']:.1f} mm")
 
     res = calibrate.fit(
         wc, jax.random.PRNGKey(args.seed), n_rollouts=args.rollouts, steps=args.steps, progress=progress
@@ -240,11 +255,14 @@ def cmd_table1(args) -> int:
         progress=lambda m: _status(f"{m}  ({time.perf_counter() - t0:.0f} s)"),
     )
     table1.write(rows, out)
+    mard, n_numbers = table1.mean_abs_relative_difference(rows)
     _write_json(
         out / "summary.json",
         {
             "experiment": "table1 (paper Table 1, Sec. 3.4-3.5)",
             "rows": rows,
+            "mean_abs_relative_difference": mard,
+            "paper_numbers": n_numbers,
             "seed": args.seed,
             "rollouts": args.rollouts,
             "wall_s": time.perf_counter() - t0,
@@ -252,6 +270,7 @@ def cmd_table1(args) -> int:
         },
     )
     print((out / "table1.md").read_text(), end="")
+    print(f"mean |relative difference| over the paper's {n_numbers} numbers: {mard:.3f}")
     print(f"wrote {out / 'summary.json'}, table1.csv, table1.md")
     return 0
 

@@ -194,11 +194,29 @@ class KinectConfig:
     edge_smear_m: float = param(
         0.02, "m", "assumed: over-smoothing pulls silhouette pixels back (paper Sec. 3.3)", 0.0, 0.2, role=TRACED
     )
+    temporal_noise_m: float = param(
+        0.02599,
+        "m",
+        "temporal noise (Sec. 3.3) fitted to Sec. 3.1's 38 mm by `hvs calibrate` (docs/fidelity.md F-3.1-etoh-median)",
+        0.0,
+        0.2,
+        role=TRACED,
+    )
     registration_trans_m: float = param(
-        0.02928, "m", "fitted to paper Sec. 3.1 by `hvs calibrate --seed 2018` (optax)", 0.0, 0.2, role=TRACED
+        0.01376,
+        "m",
+        "fitted to Sec. 2.1's ~3 cm mean residual by `hvs calibrate` (docs/fidelity.md F-2.1-registration-residual)",
+        0.0,
+        0.2,
+        role=TRACED,
     )
     registration_rot_deg: float = param(
-        1.9523, "deg", "fitted to paper Sec. 3.1 by `hvs calibrate --seed 2018` (optax)", 0.0, 10.0, role=TRACED
+        0.9179,
+        "deg",
+        "assumed ratio to registration_trans_m, scaled with it (docs/fidelity.md F-2.1-registration-residual)",
+        0.0,
+        10.0,
+        role=TRACED,
     )
     calibration_centre_m: tuple = param(
         _vec(0.0, 0.0, 0.5), "m", "assumed: registration is best at the cell centre", -3.0, 3.0, length=3, role=TRACED
@@ -218,12 +236,32 @@ class StereoConfig:
     rate_hz: float = param(10.0, "Hz", "paper Sec. 3: EinH detections at ~10 Hz", 0.1, 100.0, role=STATIC)
     latency_s: float = param(0.1, "s", "assumed", 0.0, 2.0, role=STATIC)
     min_pixels: float = param(40.0, "px", "assumed: segmentation threshold", 0.0, 1e6, role=TRACED)
-    point_noise_m: float = param(0.002, "m", "assumed: per-point stereo matching noise", 0.0, 0.1, role=TRACED)
+    point_noise_m: float = param(
+        0.002, "m", "assumed: per-point stereo matching noise, along depth before the planes", 0.0, 0.1, role=TRACED
+    )
+    depth_noise_m: float = param(
+        0.01867,
+        "m",
+        "per-frame disparity noise fitted to Sec. 3.1's 18 mm by `hvs calibrate` (docs/fidelity.md F-3.1-einh-median)",
+        0.0,
+        0.2,
+        role=TRACED,
+    )
     hand_eye_trans_m: float = param(
-        0.00814, "m", "fitted to paper Sec. 3.1 by `hvs calibrate --seed 2018` (optax)", 0.0, 0.1, role=TRACED
+        0.00361,
+        "m",
+        "fitted to Sec. 2.1's ~1 cm static EinH error by `hvs calibrate` (docs/fidelity.md F-2.1-einh-static)",
+        0.0,
+        0.1,
+        role=TRACED,
     )
     hand_eye_rot_deg: float = param(
-        1.3561, "deg", "fitted to paper Sec. 3.1 by `hvs calibrate --seed 2018` (optax)", 0.0, 10.0, role=TRACED
+        0.6009,
+        "deg",
+        "assumed ratio to hand_eye_trans_m, scaled with it (docs/fidelity.md F-2.1-einh-static)",
+        0.0,
+        10.0,
+        role=TRACED,
     )
     glossy_probability: float = param(
         0.1, "-", "assumed: paper Sec. 3.2 failures from glossy-ball depth", 0.0, 1.0, role=TRACED
@@ -295,6 +333,13 @@ class PlannerConfig:
     )
     stop_and_go_pause_s: float = param(
         0.7, "s", "assumed: gives the ~1 Hz cycle of paper Conclusions 3", 0.0, 10.0, role=TRACED
+    )
+    path: str = param(
+        "cartesian",
+        "-",
+        "paper Sec. 2.3: MoveIt's Cartesian path, the tip on a straight line (docs/fidelity.md F-2.3-moveit)",
+        choices=("cartesian", "joint"),
+        role=STATIC,
     )
     execution: str = param(
         "physics",

@@ -79,11 +79,13 @@ class Task:
     relax: Relaxation | None = None  # None: the paper's hard rules; set: the relaxation for gradients
     execution: str | None = None  # physics | kinematic; None: planner.execution
     planning: str | None = None  # parallel | stop_and_go; None: planner.planning
+    path: str | None = None  # cartesian | joint; None: planner.path
 
     def __post_init__(self):
         cfg = self.wc.config.planner
         object.__setattr__(self, "execution", self.execution or cfg.execution)
         object.__setattr__(self, "planning", self.planning or cfg.planning)
+        object.__setattr__(self, "path", self.path or cfg.path)
 
     @property
     def steps_per_tick(self) -> int:
@@ -230,6 +232,7 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
     plan_st, planned = segments.plan_step(
         wc,
         task.planning,
+        task.path,
         task.approach,
         task.standoff_m,
         None if relax is None else relax.discount_temperature_m,

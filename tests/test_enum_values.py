@@ -30,6 +30,7 @@ def test_the_enum_keys_are_the_ones_covered():
         "master.mode",
         "master.fusion",
         "planner.planning",
+        "planner.path",
         "planner.execution",
         "experiment.name",
     }
@@ -44,9 +45,7 @@ FUSIONS = C.field_meta("master.fusion")["choices"]
 MODES = C.field_meta("master.mode")["choices"]
 # master.mode and master.fusion run below, every pair of them; the default of a static key is
 # the program every other test compiles, so only the other values need a compile of their own.
-STATIC_CASES = [
-    (k, v) for k, v in CASES if k not in ("master.mode", "master.fusion") and v != C.get(C.Config(), k)
-]
+STATIC_CASES = [(k, v) for k, v in CASES if k not in ("master.mode", "master.fusion") and v != C.get(C.Config(), k)]
 
 
 @pytest.mark.parametrize("key, value", STATIC_CASES, ids=[f"{k}={v}" for k, v in STATIC_CASES])

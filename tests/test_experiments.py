@@ -59,6 +59,18 @@ def test_rows_put_the_paper_beside_ours():
     assert rows[0]["time_to_goal_s"] == 5.0 and rows[0]["diff_time_to_goal_s"] == pytest.approx(-4.0)
 
 
+def test_mean_abs_relative_difference_by_hand():
+    """Ball rows: hybrid success 0.75 vs 0.95 (0.2 / 0.95), time 5 vs 9 s (4 / 9), iterations
+    0 vs 11 (1); Kinect-only 0.25 vs 0.68, 5 vs 10.2 s, 0 vs 12."""
+    m = {k: np.zeros((2, 4)) for k in ("time_to_goal_s", "iterations", "accuracy_m")}
+    m["success"] = np.array([[True, True, True, False], [True, False, False, False]])
+    m["failed"] = np.zeros((2, 4), bool)
+    m["time_to_goal_s"][:] = 5.0
+    mard, n = table1.mean_abs_relative_difference(table1.rows_for("ball", m))
+    hand = np.mean([0.2 / 0.95, 4 / 9, 1.0, 0.43 / 0.68, 5.2 / 10.2, 1.0])
+    assert n == 6 and mard == pytest.approx(hand)
+
+
 def test_hvs_run_end_to_end(tmp_path, capsys):
     cfg = tmp_path / "tiny.toml"
     cfg.write_text('[experiment]\nname = "bullseye"\nhorizon_s = 1.0\n[planner]\nexecution = "kinematic"\n')

@@ -35,19 +35,22 @@ def _f32(x):
 
 
 def perfect_params(p: loop.LoopParams) -> loop.LoopParams:
-    """No registration / hand-eye error, no smear, no glossy reads, ToF noise at its 0.1 mm floor; Kinect only."""
+    """No registration / hand-eye error, no smear, no temporal or stereo noise, no glossy reads, ToF noise at its
+    0.1 mm floor; Kinect only."""
     kin = dataclasses.replace(
         p.kinect,
         registration_trans_m=_f32(0.0),
         registration_rot_rad=_f32(0.0),
         depth_noise_mm=jnp.zeros(3, jnp.float32),
         edge_smear_m=_f32(0.0),
+        temporal_noise_m=_f32(0.0),
     )
     st = dataclasses.replace(
         p.stereo,
         hand_eye_trans_m=_f32(0.0),
         hand_eye_rot_rad=_f32(0.0),
         point_noise_m=_f32(0.0),
+        depth_noise_m=_f32(0.0),
         glossy_probability=_f32(0.0),
     )
     return loop.with_mode(p.replace(kinect=kin, stereo=st), "kinect_only")

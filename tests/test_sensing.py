@@ -1,5 +1,7 @@
 """The camera models on the workcell: detections from ray geometry, no NaN when nothing is seen."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -9,8 +11,8 @@ from hvs_jax import kinematics
 from hvs_jax.sensing import fusion, kinect, sense, stereo
 from hvs_jax.workcell import PARK_Z_M
 
-# Registration draws are set to zero here, so the remaining errors come from the geometry,
-# ToF noise, smear and quantisation: a few cm at most for the Kinects (the centroid sits
+# Registration draws and the frame noises (Kinect temporal, stereo disparity) are set to
+# zero here, so the remaining errors come from the geometry, ToF noise, smear and quantisation: a few cm at most for the Kinects (the centroid sits
 # toward each camera by up to 2/3 of the ball radius, plus up to 2 cm of silhouette smear),
 # and for the stereo the same front-surface bias (2/3 r = 2.3 cm: pixels sample the sphere
 # uniformly in image area) plus about one depth plane (0.69 cm) and the point noise.
@@ -23,7 +25,9 @@ GAP_M = 0.08  # ball centre ahead of the touch tip, inside the stereo's frustum
 def sensed(wc):
     s = sense.sensing_setup(wc, "ball")
     kp = kinect.KinectParams.from_config(wc.config)
+    kp = dataclasses.replace(kp, temporal_noise_m=jnp.zeros_like(kp.temporal_noise_m))
     sp = stereo.StereoParams.from_config(wc.config)
+    sp = dataclasses.replace(sp, depth_noise_m=jnp.zeros_like(sp.depth_noise_m))
     zeros = jnp.zeros((4, 3))
     reg = kinect.registration(kp, zeros, zeros)
     he = stereo.hand_eye(sp, jnp.zeros(3), jnp.zeros(3))

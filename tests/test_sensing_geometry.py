@@ -183,7 +183,9 @@ BUNDLE_OVERSIZE = 1.25  # the bundle disk is 1.25 r: 1/1.25^2 = 64 % of the rays
 @pytest.fixture(scope="module")
 def kinect_quiet():
     p = kinect.KinectParams.from_config(config_lib.Config())
-    return dataclasses.replace(p, depth_noise_mm=jnp.zeros(3), edge_smear_m=jnp.asarray(0.0))
+    return dataclasses.replace(
+        p, depth_noise_mm=jnp.zeros(3), edge_smear_m=jnp.asarray(0.0), temporal_noise_m=jnp.asarray(0.0)
+    )
 
 
 @functools.cache
@@ -253,7 +255,7 @@ STEREO_D_M = 0.30  # camera to sphere centre: the front cap at 0.25-0.30 m, insi
 @pytest.fixture(scope="module")
 def stereo_quiet():
     p = stereo.StereoParams.from_config(config_lib.Config())
-    return dataclasses.replace(p, point_noise_m=jnp.asarray(0.0))
+    return dataclasses.replace(p, point_noise_m=jnp.asarray(0.0), depth_noise_m=jnp.asarray(0.0))
 
 
 @functools.cache
@@ -309,6 +311,27 @@ def test_flat_face_reads_its_depth_plane(tiny, stereo_quiet):
     det, _, geom, _ = _stereo(tiny, stereo_quiet, cam_z, aim, 0.04, [tiny["occluder"]])
     assert bool(jnp.all(geom == tiny["occluder"])) and bool(det.detected)
     assert cam_z - float(det.position_m[2]) == pytest.approx(0.20 + 7 * STEP_M, abs=1e-5)
+
+
+FRAMES = 24  # still frames of one pose
+
+
+def test_still_face_reads_several_planes_with_frame_noise(tiny, stereo_quiet):
+    """Noise before the planes (issue 12): a still flat face at 0.25 m reads one plane for
+    ever without noise, and with the frame's disparity noise its reads spread over planes
+    whose mean comes back towards the true depth (a dither), within the noise's standard error."""
+    cam_z = OCCLUDER_TOP_Z_M + 0.25
+    aim = (-0.06, 0.0, OCCLUDER_TOP_Z_M)
+    noisy = dataclasses.replace(stereo_quiet, depth_noise_m=jnp.asarray(0.01))
+    depths = {}
+    for name, p in (("quiet", stereo_quiet), ("noisy", noisy)):
+        dets = [_stereo(tiny, p, cam_z, aim, 0.04, [tiny["occluder"]], seed=k)[0] for k in range(FRAMES)]
+        depths[name] = np.array([cam_z - float(d.position_m[2]) for d in dets])
+    assert len(np.unique(np.round(depths["quiet"] / STEP_M))) == 1
+    planes = np.unique(np.round((depths["noisy"] - 0.20) / STEP_M))
+    assert len(planes) >= 3
+    assert np.allclose((depths["noisy"] - 0.20) / STEP_M, np.round((depths["noisy"] - 0.20) / STEP_M), atol=1e-3)
+    assert abs(depths["noisy"].mean() - 0.25) < 3 * 0.01 / np.sqrt(FRAMES) + STEP_M / np.sqrt(12 * FRAMES)
 
 
 def test_frustum_margin_signs_by_hand(stereo_quiet):
@@ -469,7 +492,9 @@ def test_carried_item_occludes_the_palm_circle(gripper):
     itself survives, 5365 of 5849 px >> 40).
     """
     g = gripper
-    p = dataclasses.replace(stereo.StereoParams.from_config(g["wc"].config), point_noise_m=jnp.asarray(0.0))
+    p = dataclasses.replace(
+        stereo.StereoParams.from_config(g["wc"].config), point_noise_m=jnp.asarray(0.0), depth_noise_m=jnp.asarray(0.0)
+    )
     tan_h, tan_v = float(p.tan_half_h), float(p.tan_half_v)
     corners = _item_in_camera(g)
     assert np.all(corners[:, 2] < 0)  # in front of the camera

@@ -44,15 +44,20 @@ def test_small_rotation_is_a_rotation_and_nan_free():
     assert np.all(np.isfinite(g))
 
 
-def _dets(ranges, detected):
+def _dets(ranges, detected, in_view=None, sigma_m=None):
+    """Four Kinect detections: camera i reports (i, i, i); ranges double as the view ranges."""
     ranges = jnp.asarray(ranges, jnp.float32)
     pos = jnp.stack([jnp.full(3, float(i)) for i in range(4)])
+    detected = jnp.asarray(detected)
     return Detection(
         position_m=pos,
-        detected=jnp.asarray(detected),
+        detected=detected,
         pixels=jnp.full(4, 100.0),
-        range_m=ranges,
+        range_m=jnp.where(detected, ranges, 1e3),
         rays=jnp.full(4, 100, jnp.int32),
+        in_view=jnp.ones(4, bool) if in_view is None else jnp.asarray(in_view),
+        view_range_m=ranges,
+        sigma_m=jnp.full(4, 0.01) if sigma_m is None else jnp.asarray(sigma_m, jnp.float32),
     )
 
 
@@ -64,14 +69,25 @@ def test_fusion_closest_two():
     assert bool(ok)
 
 
-def test_fusion_skips_cameras_that_do_not_see_it():
-    d = _dets([2.0, 1.0, 3.0, 1.5], [True, False, True, False])
-    np.testing.assert_allclose(fusion.fusion_weights(d), [0.5, 0, 0.5, 0])
+def test_fusion_closest_two_among_those_with_it_in_view():
+    """Sec. 2.2: the two closest "that ... have it in their field of view": camera 1 is the
+    closest but does not have the target in view, so cameras 3 and 0 are the pair."""
+    d = _dets([2.0, 1.0, 3.0, 1.5], [True, False, True, True], in_view=[True, False, True, True])
+    np.testing.assert_allclose(fusion.fusion_weights(d), [0.5, 0, 0, 0.5])
 
 
-def test_fusion_falls_back_to_all_that_see_it():
+def test_fusion_uses_all_four_when_detection_fails():
+    """Sec. 2.2: "The data from all four Kinects is used if target detection fails": camera 1
+    has the target in view but fails to segment it (occluded), so every detecting Kinect is averaged."""
+    d = _dets([2.0, 1.0, 3.0, 1.5], [True, False, True, True])
+    np.testing.assert_allclose(fusion.fusion_weights(d), [1 / 3, 0, 1 / 3, 1 / 3], rtol=1e-6)
     d = _dets([2.0, 1.0, 3.0, 1.5], [False, False, True, False])
     np.testing.assert_allclose(fusion.fusion_weights(d), [0, 0, 1, 0])
+
+
+def test_fusion_with_one_camera_in_view_falls_back():
+    d = _dets([2.0, 1.0, 3.0, 1.5], [True, True, False, False], in_view=[False, True, False, False])
+    np.testing.assert_allclose(fusion.fusion_weights(d), [0.5, 0.5, 0, 0])
 
 
 def test_fusion_with_no_detection_is_a_value_not_nan():
@@ -79,14 +95,14 @@ def test_fusion_with_no_detection_is_a_value_not_nan():
     pos, ok = fusion.fuse(d)
     assert not bool(ok) and np.all(np.isfinite(pos))
     for method in fusion.METHODS:
-        w = fusion.fusion_weights(d, method, sigma_m=jnp.ones(4))
+        w = fusion.fusion_weights(d, method)
         assert np.all(np.isfinite(w)) and float(w.sum()) == 0.0
 
 
 def test_fusion_all_and_inverse_variance():
-    d = _dets([2.0, 1.0, 3.0, 1.5], [True, True, True, False])
+    d = _dets([2.0, 1.0, 3.0, 1.5], [True, True, True, False], sigma_m=[0.01, 0.02, 0.02, 0.01])
     np.testing.assert_allclose(fusion.fusion_weights(d, "all"), [1 / 3, 1 / 3, 1 / 3, 0], rtol=1e-6)
-    w = fusion.fusion_weights(d, "inverse_variance", sigma_m=jnp.array([0.01, 0.02, 0.02, 0.01]))
+    w = fusion.fusion_weights(d, "inverse_variance")
     np.testing.assert_allclose(w, [4 / 6, 1 / 6, 1 / 6, 0], rtol=1e-5)
 
 

@@ -10,7 +10,7 @@ import pytest
 
 from hvs_jax import cli
 from hvs_jax.experiments import tracking
-from hvs_jax.sensing import kinect
+from hvs_jax.sensing import camera, kinect
 
 N_ROLLOUTS = 2
 FD_REL_TOL = 0.05  # median is piecewise linear in log k; a small step stays on one piece
@@ -49,6 +49,35 @@ def test_same_seed_same_numbers(wc, result):
         np.testing.assert_array_equal(again[k], result[k])
 
 
+REGISTRATION_TOL_M = 1e-6  # float32 rotations of a point ~1 m from the centre
+
+
+def test_registration_residual_by_hand():
+    """A rotation theta about z at the calibration centre moves a marker r away in the
+    x-y plane by the chord 2 r sin(theta / 2); a translation t alone by |t| everywhere."""
+    theta, r = np.radians(2.0), 0.8
+    centre = jnp.array([0.0, 0.0, 0.5])
+    R = jnp.stack([camera.small_rotation(jnp.array([0.0, 0.0, theta]))] + [jnp.eye(3)] * 3)
+    t = jnp.zeros((4, 3)).at[1].set(jnp.array([0.01, -0.02, 0.02]))
+    markers = jnp.array([[r, 0.0, 0.5], [0.0, -r, 0.5], [0.0, 0.0, 0.5]])
+    res = np.asarray(kinect.registration_residual_m(R, t, centre, markers))
+    np.testing.assert_allclose(res[0], [2 * r * np.sin(theta / 2)] * 2 + [0.0], atol=REGISTRATION_TOL_M)
+    np.testing.assert_allclose(res[1], [0.03] * 3, atol=REGISTRATION_TOL_M)
+    np.testing.assert_allclose(res[2:], 0.0, atol=REGISTRATION_TOL_M)
+
+
+def test_far_corner_is_the_diagonal_one():
+    cams = np.array([[1.2, 1.2, 1.8], [-1.2, 1.2, 1.8], [-1.2, -1.2, 1.8], [1.2, -1.2, 1.8]])
+    far = kinect.far_corners_m(cams, (-0.9, -0.9, 0.2), (0.9, 0.9, 1.2))
+    np.testing.assert_allclose(far, -cams * [0.75, 0.75, 0] + [0, 0, 0.2], atol=1e-6)
+
+
+def test_held_frame_by_hand():
+    """Frames every 2 ticks reach the Master 1 tick late: tick i holds frame (i - 1) // 2."""
+    ticks, frame = tracking.held_frame(10, every=2, delay=1)
+    assert list(ticks) == list(range(1, 10)) and list(frame) == [0, 0, 1, 1, 2, 2, 3, 3, 4]
+
+
 def test_median_of_detected_matches_numpy():
     rng = np.random.default_rng(0)
     for n in (1, 2, 7, 10):
@@ -84,6 +113,9 @@ def test_hvs_tracking_writes_summary(tmp_path, capsys):
     assert cli.main(["tracking", "--out", str(tmp_path), "--rollouts", str(N_ROLLOUTS)]) == 0
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["paper_etoh_median_mm"] == 38 and s["paper_einh_median_mm"] == 18
-    assert s["etoh_median_mm"] > 0 and s["einh_median_mm"] > 0
+    assert s["etoh_median_mm"] > 0 and s["einh_median_mm"] > 0 and s["einh_static_median_mm"] > 0
+    # Sec. 2.1's registration residual statistics: a mean, and larger at the far corners
+    assert 0 < s["registration_mean_mm"] < s["registration_corner_p95_mm"]
+    assert s["paper_registration_mean_mm"] == 30 and s["paper_registration_corner_max_mm"] == 50
     rows = (tmp_path / "tracking_errors.csv").read_text().splitlines()
     assert rows[0] == "sensor,rollout,sample,error_mm,detected" and len(rows) > 100

@@ -67,6 +67,19 @@ def rows_for(name: str, metrics: dict, modes=servo.MODES) -> list[dict]:
     return rows
 
 
+def mean_abs_relative_difference(rows: list[dict]) -> tuple[float | None, int]:
+    """Mean over every number the paper reports of |ours - paper| / |paper|, and how many
+    numbers that is (a row's missing value, e.g. no success at all, counts as a difference of 1)."""
+    diffs = []
+    for r in rows:
+        for m in METRICS:
+            paper = r[f"paper_{m}"]
+            if paper is None:
+                continue
+            diffs.append(1.0 if r[m] is None else abs(r[m] - paper) / abs(paper))
+    return (float(np.mean(diffs)) if diffs else None), len(diffs)
+
+
 def run(
     cfg: config_lib.Config, seed: int = 0, rollouts: int | None = None, experiments=servo.EXPERIMENTS, progress=None
 ) -> list[dict]:

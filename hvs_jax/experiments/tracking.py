@@ -1,15 +1,27 @@
-"""Sec. 3.1, tracking accuracy: EtoH on a ball carried by the tooltip, EinH on a static bulls-eye.
+"""Sec. 3.1, tracking accuracy (EtoH on a ball carried by the tooltip, EinH on a static
+bulls-eye), and Sec. 2.1's measures of the calibration (the registration residual, the
+static EinH error).
 
-EtoH: the red ball is fixed to the tooltip and the arm moves it along a predefined path
-at ~10 cm/s; the reference is the tooltip pose from the joint angles; the paper's median
-error is 38 mm. EinH: the bulls-eye sits at known placements and the arm puts the stereo
-in front of it, inside its 45 deg view and 20-40 cm depth range; median 18 mm. Each
-rollout draws its own registration and hand-eye errors; errors are compared at capture
-time (the paper's reference is the synchronised joint readout).
+EtoH: "The red ball target was attached directly to the tooltip and moved along a
+predefined trajectory at ~10 cm/s speed. The difference between reference and estimated
+positions (median distance) was 38 mm." The reference is the tooltip pose from the joint
+angles at each loop tick; the estimate is what the Master holds at that tick: the fused
+detection of the last Kinect frame (~5 Hz) after its latency, so the lag of rate and
+latency at 10 cm/s is part of the error, as on the real cell.
+EinH: "The bulls-eye target was placed at a known reference position and the arm placed the
+stereo sensor in front of it within the extent of both the viewing angle (45 deg) and depth
+range (20-40 cm) of the sensor. Median error distance was 18 mm." -- per detection, over
+frames of still poses. The static error ("In the static case the combined EinH error of ~1
+cm", Sec. 2.1) is read as what remains of it once the frame-to-frame noise is averaged
+away: the same poses with the frame and point noise off and the depth planes' rounding,
+whose error averages to zero over noisy frames, taken out (`static_params`) -- the hand-eye
+error and the centroid's geometric bias. Each rollout draws its own registration and
+hand-eye errors.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import jax
@@ -23,6 +35,10 @@ from hvs_jax.workcell import PARK_Z_M, Workcell
 
 PAPER_ETOH_MEDIAN_MM = 38.0  # paper Sec. 3.1
 PAPER_EINH_MEDIAN_MM = 18.0  # paper Sec. 3.1
+PAPER_REGISTRATION_MEAN_MM = 30.0  # paper Sec. 2.1: marker residual "~3 cm on average"
+PAPER_REGISTRATION_CORNER_MAX_MM = 50.0  # paper Sec. 4: "up to 5 cm error in the far corners of the table"
+PAPER_EINH_STATIC_MM = 10.0  # paper Sec. 2.1: "In the static case the combined EinH error of ~1 cm"
+REGISTRATION_DRAWS = 1024  # registration draws for the Sec. 2.1 statistics
 BALL_SPEED_M_S = 0.10  # paper Sec. 3.1: ~10 cm/s
 TOWARD_OPERATOR = np.array(workcell.TOWARD_OPERATOR, np.float32)
 # The EtoH path: a rectangle in the x-z plane at y = 0.1 m, tool pointing at +y (assumed).
@@ -38,8 +54,10 @@ EINH_DETECTIONS_PER_POSE = 10
 class TrackingSetup:
     """Host-side: the joint path and poses, solved once by IK."""
 
-    etoh_q: np.ndarray  # (T, 6) arm path, sampled at the Kinect rate
+    etoh_q: np.ndarray  # (T, 6) arm path, sampled at the loop's tick
     etoh_dt_s: float
+    kinect_every: int  # ticks between Kinect frames (~5 Hz)
+    kinect_delay: int  # ticks from a frame to its estimate reaching the Master
     einh_q: np.ndarray  # (P, 6) stereo poses
     einh_target_m: np.ndarray  # (P, 3) bulls-eye position of each pose
 
@@ -68,11 +86,13 @@ def _ik_path(wc: Workcell, q0, tips_m):
     return np.asarray(qs), np.asarray(errs)
 
 
-def setup(wc: Workcell, rate_hz: float | None = None) -> TrackingSetup:
-    """IK for the EtoH path and the EinH stereo poses; raises if a point is not reachable."""
-    rate = rate_hz or wc.config.kinect.rate_hz
+def setup(wc: Workcell) -> TrackingSetup:
+    """IK for the EtoH path (one point per loop tick) and the EinH stereo poses; raises if a
+    point is not reachable."""
+    tick_s = wc.config.sim.tick_s
+    schedule = sense.Schedule.from_config(wc.config)
     ball_r = float(wc.mj_model.geom("ball").size[0])
-    tips = rectangle_path(PATH_CORNERS_M, BALL_SPEED_M_S / rate) - ball_r * TOWARD_OPERATOR
+    tips = rectangle_path(PATH_CORNERS_M, BALL_SPEED_M_S * tick_s) - ball_r * TOWARD_OPERATOR
     etoh_q, errs = _ik_path(wc, wc.home_q, tips)
     if errs.max() > 1e-3:
         raise RuntimeError(f"EtoH path not reachable (IK error {errs.max():.4f} m)")
@@ -83,7 +103,21 @@ def setup(wc: Workcell, rate_hz: float | None = None) -> TrackingSetup:
     einh_q, errs = _ik_path(wc, wc.home_q, targets + offsets)
     if errs.max() > 1e-3:
         raise RuntimeError(f"EinH stereo poses not reachable (IK error {errs.max():.4f} m)")
-    return TrackingSetup(etoh_q=etoh_q, etoh_dt_s=1.0 / rate, einh_q=einh_q, einh_target_m=targets)
+    return TrackingSetup(
+        etoh_q=etoh_q,
+        etoh_dt_s=tick_s,
+        kinect_every=schedule.kinect_every,
+        kinect_delay=schedule.kinect_delay,
+        einh_q=einh_q,
+        einh_target_m=targets,
+    )
+
+
+def held_frame(n_ticks: int, every: int, delay: int) -> tuple[np.ndarray, np.ndarray]:
+    """(ticks, frame index) for the ticks at which an estimate is held: at tick i the Master
+    holds the frame taken at tick every * floor((i - delay) / every), i >= delay (static)."""
+    ticks = np.arange(delay, n_ticks)
+    return ticks, (ticks - delay) // every
 
 
 def _parked_mocap(wc: Workcell):
@@ -92,31 +126,51 @@ def _parked_mocap(wc: Workcell):
 
 
 def etoh_errors_m(wc, ts: TrackingSetup, kp: kinect.KinectParams, key, n_rollouts: int, method: str = "closest2"):
-    """(n_rollouts, T) EtoH fused error [m] on the tooltip ball (NaN-free; lost -> detected False)."""
+    """(n_rollouts, T') EtoH error [m] at each tick of the path: the fused estimate the Master
+    holds (last frame, after latency) against the tooltip ball now (NaN-free; lost -> False)."""
     s = sense.sensing_setup(wc, "ball")
     mocap0 = _parked_mocap(wc)
     ball_r = float(wc.mj_model.geom("ball").size[0])
     qs = jnp.asarray(ts.etoh_q)
+    ticks, frame = held_frame(qs.shape[0], ts.kinect_every, ts.kinect_delay)
+    frame_q = qs[:: ts.kinect_every]
 
-    def one_tick(q, reg, k):
+    def ball_at(q):
         tip, rot = kinematics.tip_pose(wc, q, "touch")
-        ball = tip + ball_r * rot[:, 2]
-        d = sense.scene_kinematics(wc, q, mocap0.at[s.target.mocap].set(ball))
-        dets = sense.sense_kinects(s, kp, reg, d, k)
-        est, ok = fusion.fuse(dets, method)
-        return jnp.linalg.norm(est - ball), ok
+        return tip + ball_r * rot[:, 2]
+
+    def one_frame(q, reg, k):
+        d = sense.scene_kinematics(wc, q, mocap0.at[s.target.mocap].set(ball_at(q)))
+        return fusion.fuse(sense.sense_kinects(s, kp, reg, d, k), method)
+
+    reference = jax.vmap(ball_at)(qs[ticks])
 
     def one_rollout(k):
         k_reg, k_ticks = jax.random.split(k)
         reg = kinect.registration(kp, *kinect.registration_noise(k_reg))
-        keys = jax.random.split(k_ticks, qs.shape[0])
-        return jax.vmap(lambda q, kk: one_tick(q, reg, kk))(qs, keys)
+        keys = jax.random.split(k_ticks, frame_q.shape[0])
+        est, ok = jax.vmap(lambda q, kk: one_frame(q, reg, kk))(frame_q, keys)
+        return jnp.linalg.norm(est[frame] - reference, axis=-1), ok[frame]
 
     return jax.vmap(one_rollout)(jax.random.split(key, n_rollouts))
 
 
-def einh_errors_m(wc, ts: TrackingSetup, sp: stereo.StereoParams, key, n_rollouts: int):
-    """(n_rollouts, P * EINH_DETECTIONS_PER_POSE) EinH error [m] on the static bulls-eye."""
+def registration_stats(wc: Workcell, kp: kinect.KinectParams, key, draws: int = REGISTRATION_DRAWS) -> dict:
+    """Sec. 2.1 / Sec. 4 statistics [m] of the Kinects' registration residual over `draws`
+    registrations: mean over workspace markers, mean and 95th percentile at the far corners."""
+    cfg = wc.config
+    cams = np.asarray(cfg.workcell.kinect_positions_m, np.float32)
+    box_min, box_max = cfg.workspace.box_min_m, cfg.workspace.box_max_m
+    eps_rot, eps_trans = jax.vmap(kinect.registration_noise)(jax.random.split(key, draws))
+    return kinect.registration_stats(
+        kp, eps_rot, eps_trans, kinect.marker_grid_m(box_min, box_max), kinect.far_corners_m(cams, box_min, box_max)
+    )
+
+
+def einh_diffs_m(wc, ts: TrackingSetup, sp: stereo.StereoParams, key, n_rollouts: int, dither: bool = False):
+    """EinH estimate minus the true bulls-eye centre, world [m] (n_rollouts, P, F, 3), and
+    detected (n_rollouts, P, F): F = EINH_DETECTIONS_PER_POSE frames of each of P still poses.
+    `dither`: the depth planes as their smooth stand-in (stereo.dither_depth), for gradients."""
     s = sense.sensing_setup(wc, "bullseye")
     mocap0 = _parked_mocap(wc)
     site_off = jnp.asarray(wc.mj_model.site("bullseye_centre").pos)
@@ -124,19 +178,45 @@ def einh_errors_m(wc, ts: TrackingSetup, sp: stereo.StereoParams, key, n_rollout
     def one_pose(q, centre, he, k):
         d = sense.scene_kinematics(wc, q, mocap0.at[s.target.mocap].set(centre))
         keys = jax.random.split(k, EINH_DETECTIONS_PER_POSE)
-        det = jax.vmap(lambda kk: sense.sense_stereo(s, sp, he, d, kk))(keys)
-        return jnp.linalg.norm(det.position_m - (centre + site_off), axis=-1), det.detected
+        det = jax.vmap(lambda kk: sense.sense_stereo(s, sp, he, d, kk, dither=dither))(keys)
+        return det.position_m - (centre + site_off), det.detected
 
     def one_rollout(k):
         k_he, k_poses = jax.random.split(k)
         he = stereo.hand_eye(sp, *stereo.hand_eye_noise(k_he))
         keys = jax.random.split(k_poses, ts.einh_q.shape[0])
-        err, ok = jax.vmap(lambda q, c, kk: one_pose(q, c, he, kk))(
+        return jax.vmap(lambda q, c, kk: one_pose(q, c, he, kk))(
             jnp.asarray(ts.einh_q), jnp.asarray(ts.einh_target_m), keys
         )
-        return err.reshape(-1), ok.reshape(-1)
 
     return jax.vmap(one_rollout)(jax.random.split(key, n_rollouts))
+
+
+STATIC_DEPTH_PLANES = 1e6  # planes ~0.2 um apart: the rounding gone, as averaged over noisy frames
+
+
+def static_params(sp: stereo.StereoParams) -> stereo.StereoParams:
+    """The stereo with its frame-to-frame noise averaged away (module docstring): no frame or
+    point noise, depth planes too fine to round."""
+    zero = jnp.zeros_like(sp.depth_noise_m)
+    return dataclasses.replace(
+        sp, depth_noise_m=zero, point_noise_m=zero, depth_planes=jnp.full_like(sp.depth_planes, STATIC_DEPTH_PLANES)
+    )
+
+
+def einh_errors_m(diff_m, ok):
+    """Per-detection EinH error [m] (n_rollouts, P * F) and detected, from `einh_diffs_m` (Sec. 3.1)."""
+    n = diff_m.shape[0]
+    return jnp.linalg.norm(diff_m, axis=-1).reshape(n, -1), ok.reshape(n, -1)
+
+
+def einh_static_errors_m(diff_m, ok):
+    """The static error of each still pose [m] (n_rollouts, P) from `einh_diffs_m` run with
+    `static_params`: the error of its frames' mean (detected frames only; they differ only by
+    where the ray bundle samples the disc), and whether any frame detected (Sec. 2.1)."""
+    w = ok.astype(diff_m.dtype)
+    mean = jnp.sum(diff_m * w[..., None], axis=-2) / jnp.maximum(jnp.sum(w, axis=-1), 1.0)[..., None]
+    return jnp.linalg.norm(mean, axis=-1), jnp.any(ok, axis=-1)
 
 
 def median_of_detected(err, ok):
@@ -150,17 +230,38 @@ def median_of_detected(err, ok):
 
 
 def run(wc: Workcell, key, n_rollouts: int = 32) -> dict:
-    """The Sec. 3.1 experiment: error samples and medians of both sensors (host-side numpy)."""
+    """The Sec. 3.1 experiment and the Sec. 2.1 calibration measures (host-side numpy):
+    error samples and medians of both sensors, the static EinH error, and the registration
+    residual statistics."""
     ts = setup(wc)
     kp = kinect.KinectParams.from_config(wc.config)
     sp = stereo.StereoParams.from_config(wc.config)
-    k_etoh, k_einh = jax.random.split(key)
+    k_etoh, k_einh, k_reg = jax.random.split(key, 3)
     e_etoh, ok_etoh = jax.jit(lambda k: etoh_errors_m(wc, ts, kp, k, n_rollouts, wc.config.master.fusion))(k_etoh)
-    e_einh, ok_einh = jax.jit(lambda k: einh_errors_m(wc, ts, sp, k, n_rollouts))(k_einh)
+    diff, ok = jax.jit(lambda k: einh_diffs_m(wc, ts, sp, k, n_rollouts))(k_einh)
+    e_einh, ok_einh = einh_errors_m(diff, ok)
+    diff, ok = jax.jit(lambda k: einh_diffs_m(wc, ts, static_params(sp), k, n_rollouts))(k_einh)
+    e_static, ok_static = einh_static_errors_m(diff, ok)
+    reg = jax.jit(lambda k: registration_stats(wc, kp, k))(k_reg)
     out = {
         name: np.asarray(x)
-        for name, x in dict(etoh_err_m=e_etoh, etoh_ok=ok_etoh, einh_err_m=e_einh, einh_ok=ok_einh).items()
+        for name, x in dict(
+            etoh_err_m=e_etoh,
+            etoh_ok=ok_etoh,
+            einh_err_m=e_einh,
+            einh_ok=ok_einh,
+            einh_static_err_m=e_static,
+            einh_static_ok=ok_static,
+        ).items()
     }
-    out["etoh_median_mm"] = float(np.median(out["etoh_err_m"][out["etoh_ok"]]) * 1e3) if out["etoh_ok"].any() else None
-    out["einh_median_mm"] = float(np.median(out["einh_err_m"][out["einh_ok"]]) * 1e3) if out["einh_ok"].any() else None
+
+    def median_mm(err, ok):
+        return float(np.median(err[ok]) * 1e3) if ok.any() else None
+
+    out["etoh_median_mm"] = median_mm(out["etoh_err_m"], out["etoh_ok"])
+    out["einh_median_mm"] = median_mm(out["einh_err_m"], out["einh_ok"])
+    out["einh_static_median_mm"] = median_mm(out["einh_static_err_m"], out["einh_static_ok"])
+    out["registration_mean_mm"] = float(reg["mean_m"]) * 1e3
+    out["registration_corner_mm"] = float(reg["corner_mean_m"]) * 1e3
+    out["registration_corner_p95_mm"] = float(reg["corner_p95_m"]) * 1e3
     return out

@@ -2,7 +2,8 @@
 
 The next segment is planned from the expected end state of the running one (its q*, y*)
 with the current estimate s: Eq. 1 (`goal.goal`) -> Eq. 2 (`ik.solve_one`) -> a timed joint
-trajectory (`trajectory.plan_segment`), at most one IK per tick. Parallel (Fig. 3): as soon
+trajectory through waypoints on the tip's straight line (MoveIt's Cartesian path,
+`cartesian.plan_segment`), at most one plan per tick. Parallel (Fig. 3): as soon
 as a segment starts, the next is planned while it executes. Stop-and-go (the ~1 Hz cycle
 the real arm showed, Conclusions 3): only once the arm has stopped and waited `pause_s`.
 """
@@ -17,7 +18,7 @@ import jax.numpy as jnp
 from jax.tree_util import register_dataclass
 
 from hvs_jax import goal as goal_lib
-from hvs_jax.planner import ik, trajectory
+from hvs_jax.planner import cartesian, ik, trajectory
 from hvs_jax.workcell import Workcell
 
 IK_ITERATIONS = 10  # warm-started from the previous plan: converges in <= 10 (tests/test_ik.py)
@@ -76,6 +77,7 @@ class Planned:
 def plan_step(
     wc: Workcell,
     planning: str,
+    path: str,
     approach: str,
     standoff_m: float,
     temperature_m,
@@ -91,8 +93,9 @@ def plan_step(
     tick_s: float,
     tick_span_s,
 ) -> tuple[PlanState, Planned]:
-    """The plan stage of one tick (module docstring). tick_span_s: the execution time this
-    tick adds to the segment clock; temperature_m: None, or the soft 2 cm rule's (relaxed loop)."""
+    """The plan stage of one tick (module docstring). path: cartesian | joint, the waypoints'
+    line (planner.cartesian); tick_span_s: the execution time this tick adds to the segment
+    clock; temperature_m: None, or the soft 2 cm rule's (relaxed loop)."""
     if planning not in PLANNING:
         raise ValueError(f"unknown planning {planning!r} (known: {', '.join(PLANNING)})")
     at_rest = st.seg_t_s >= st.segment.duration_s
@@ -117,7 +120,7 @@ def plan_step(
     y_next = jnp.where(plan_now, g.y_m, st.y_next_m)
     have_next = st.have_next | plan_now
     boundary = at_rest & have_next
-    new_seg = trajectory.plan_segment(st.segment.q_goal, q_next, v_max_rad_s, a_max_rad_s2)
+    new_seg = cartesian.plan_segment(wc, st.segment.q_goal, q_next, v_max_rad_s, a_max_rad_s2, weights, path)
     segment = jax.tree.map(lambda a, b: jnp.where(boundary, a, b), new_seg, st.segment)
     seg_t = jnp.where(boundary, 0.0, st.seg_t_s)
     y_goal = jnp.where(boundary, y_next, st.y_goal_m)

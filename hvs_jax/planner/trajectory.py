@@ -4,10 +4,12 @@ The paper interpolates "several joint space waypoints (depending on the distance
 q*_{k-1} and q*_k and limits the joint velocity and acceleration; the executed plan is a
 fine list of waystates Theta = [q, qd, qdd] (Sec. 2.4). Here:
 
-- n = clip(ceil(max_j |dq_j| / step_rad), 1, n_max) waypoint intervals, on the straight
-  line in joint space (collinear, evenly spaced); they are kept in the `Segment`, and
-  `sample` follows the polyline through them, so a later planner can curve them (it then
-  needs blends at the corners, which a straight line does not have);
+- n = clip(ceil(max_j |dq_j| / step_rad), 1, n_max) waypoint intervals, evenly spaced in
+  path fraction: on the straight line in joint space (`joint_waypoints`), or solved by IK
+  onto the tip's straight line, MoveIt's Cartesian path (`planner.cartesian`); they are
+  kept in the `Segment`, and `sample` follows the polyline through them. A curved polyline
+  has small corners at the waypoints, where the joint velocity changes direction within
+  the limits but without a blend (approximated: MoveIt's time parameterisation smooths them);
 - one path parameter sigma in [0, 1] shared by all joints (so they are synchronised: every
   joint is at the same fraction of its motion at every t), with the time-optimal
   trapezoidal velocity profile under per-joint limits |qd_j| <= v_j and |qdd_j| <= a_j;
@@ -84,28 +86,45 @@ def _profile(c, p):
     return duration, frac
 
 
-def plan_segment(q_start, q_goal, v_max, a_max, step_rad=STEP_RAD, n_max: int = N_MAX) -> Segment:
-    """Waypoints between q*_{k-1} and q*_k, timed under per-joint v_max, a_max, joints synchronised (Sec. 2.3)."""
-    q_start = jnp.asarray(q_start, jnp.float32)
-    q_goal = jnp.asarray(q_goal, jnp.float32)
-    if q_start.shape[-1:] != (6,) or q_goal.shape[-1:] != (6,):
-        raise ValueError(f"joint vectors must have shape (..., 6), got {q_start.shape} and {q_goal.shape}")
-    v_max = jnp.asarray(v_max, jnp.float32)
-    a_max = jnp.asarray(a_max, jnp.float32)
-    q_start, q_goal = jnp.broadcast_arrays(q_start, q_goal)
+def waypoint_fractions(n, n_max: int = N_MAX) -> jax.Array:
+    """Path fraction of waypoint i, min(i / n, 1), (..., n_max + 1): evenly spaced, the last
+    n_max + 1 - n repeating the goal."""
+    return jnp.minimum(jnp.arange(n_max + 1, dtype=jnp.float32) / n[..., None].astype(jnp.float32), 1.0)
 
-    n = n_intervals(q_start, q_goal, step_rad, n_max)
-    # Waypoint i at fraction min(i / n, 1); lerp form, so [0] is q_start and [n:] q_goal exactly.
-    f = jnp.minimum(jnp.arange(n_max + 1, dtype=jnp.float32) / n[..., None].astype(jnp.float32), 1.0)
-    f = f[..., None]
-    waypoints = q_start[..., None, :] * (1.0 - f) + q_goal[..., None, :] * f
 
+def joint_waypoints(q_start, q_goal, n, n_max: int = N_MAX) -> jax.Array:
+    """Waypoints on the straight line in joint space, (..., n_max + 1, 6); lerp form, so [0]
+    is q_start and [n:] q_goal exactly."""
+    f = waypoint_fractions(n, n_max)[..., None]
+    return q_start[..., None, :] * (1.0 - f) + q_goal[..., None, :] * f
+
+
+def time_segment(q_start, q_goal, waypoints, n, v_max, a_max) -> Segment:
+    """The segment through given waypoints (..., n_max + 1, 6), with n intervals in use, timed
+    by the shortest shared trapezoid under per-joint v_max, a_max (module docstring)."""
     # D_j = max over intervals of |dq_j / dsigma|: the same differences `sample` differentiates.
     d_dsigma = jnp.max(jnp.abs(_interval_slopes(waypoints, n)), axis=-2)
     c = jnp.max(d_dsigma / v_max, axis=-1)
     p = jnp.max(d_dsigma / a_max, axis=-1)
     duration, frac = _profile(c, p)
     return Segment(q_start, q_goal, waypoints, n, duration, frac)
+
+
+def _check_joints(q_start, q_goal, v_max, a_max):
+    q_start = jnp.asarray(q_start, jnp.float32)
+    q_goal = jnp.asarray(q_goal, jnp.float32)
+    if q_start.shape[-1:] != (6,) or q_goal.shape[-1:] != (6,):
+        raise ValueError(f"joint vectors must have shape (..., 6), got {q_start.shape} and {q_goal.shape}")
+    q_start, q_goal = jnp.broadcast_arrays(q_start, q_goal)
+    return q_start, q_goal, jnp.asarray(v_max, jnp.float32), jnp.asarray(a_max, jnp.float32)
+
+
+def plan_segment(q_start, q_goal, v_max, a_max, step_rad=STEP_RAD, n_max: int = N_MAX) -> Segment:
+    """Waypoints between q*_{k-1} and q*_k on the joint-space line, timed under per-joint
+    v_max, a_max, joints synchronised (Sec. 2.3); `planner.cartesian` puts them on the tip's line."""
+    q_start, q_goal, v_max, a_max = _check_joints(q_start, q_goal, v_max, a_max)
+    n = n_intervals(q_start, q_goal, step_rad, n_max)
+    return time_segment(q_start, q_goal, joint_waypoints(q_start, q_goal, n, n_max), n, v_max, a_max)
 
 
 def _interval_slopes(waypoints, n):

@@ -23,6 +23,9 @@ class Detection:
     pixels: jax.Array  # (...,) estimated segmented pixel count
     range_m: jax.Array  # (...,) camera to the estimate
     rays: jax.Array  # (...,) int32: bundle rays kept on the target (the estimate's discrete part)
+    in_view: jax.Array  # (...,) bool: the target is in the field of view (occluded or not), Sec. 2.2
+    view_range_m: jax.Array  # (...,) camera to the target's centre [m], detected or not (fusion's ranking)
+    sigma_m: jax.Array  # (...,) the estimate's expected frame-to-frame error per axis [m] (inverse-variance fusion)
 
 
 def on_target(dist_m, hit_geom, target_geoms) -> jax.Array:
@@ -41,6 +44,16 @@ def visible_points(dist_m, hit_geom, target_geoms, dirs, cam_pos, R_world_cam, t
     inside = camera.frustum_margin_m(p_cam, tan_half_h, tan_half_v, near_m, far_m) > 0
     keep = on_target(dist_m, hit_geom, target_geoms) & inside
     return points, p_cam, keep, -p_cam[:, 2]
+
+
+def in_view(dirs, R_world_cam, tan_half_h, tan_half_v, range_m, near_m, far_m) -> jax.Array:
+    """The target is in the camera's field of view: some ray of its bundle (R, 3) lies inside
+    the image's angular extent and the target's range is inside the depth range; occlusion
+    does not matter ("have it in their field of view", Sec. 2.2). bool ()."""
+    d_cam = dirs @ R_world_cam
+    ahead = jnp.maximum(-d_cam[:, 2], 1e-6)
+    lateral = (jnp.abs(d_cam[:, 0]) <= tan_half_h * ahead) & (jnp.abs(d_cam[:, 1]) <= tan_half_v * ahead)
+    return jnp.any(lateral & (d_cam[:, 2] < 0)) & (range_m >= near_m) & (range_m <= far_m)
 
 
 def masked_mean(points, mask) -> tuple[jax.Array, jax.Array]:

@@ -1,4 +1,11 @@
-"""EtoH fusion of the four Kinects' estimates (paper Sec. 2.2)."""
+"""EtoH fusion of the four Kinects' estimates (paper Sec. 2.2).
+
+"A 3D target position is estimated for each active EtoH sensor and then averaged to get a
+more precise location of the target (because of errors in the global registration of the
+four Kinect sensors). Normally the fusion uses only the 3D positions from the two Kinects
+that are closest to the target and have it in their field of view. The data from all four
+Kinects is used if target detection fails." (Sec. 2.2)
+"""
 
 from __future__ import annotations
 
@@ -10,42 +17,51 @@ from hvs_jax.sensing.detection import Detection
 METHODS = ("closest2", "all", "inverse_variance")
 
 
-def closest_ranks(range_m, detected) -> jax.Array:
-    """Rank of each camera by range among those that detect (0 = closest); ties by index."""
-    r = jnp.where(detected, range_m, jnp.inf)
+def closest_ranks(range_m, candidate) -> jax.Array:
+    """Rank of each camera by range among the candidates (0 = closest); ties by index."""
+    r = jnp.where(candidate, range_m, jnp.inf)
     idx = jnp.arange(r.shape[-1])
     closer = (r[None, :] < r[:, None]) | ((r[None, :] == r[:, None]) & (idx[None, :] < idx[:, None]))
-    return jnp.sum(closer & detected[None, :], axis=1)
+    return jnp.sum(closer & candidate[None, :], axis=1)
 
 
-def fusion_weights(dets: Detection, method: str = "closest2", sigma_m=None) -> jax.Array:
+def closest2_selection(dets: Detection) -> jax.Array:
+    """The Kinects Sec. 2.2's rule averages, (4,) bool.
+
+    The two closest to the target among those that have it in their field of view
+    (`in_view`, occluded or not; ranked by `view_range_m`); if either of them fails to
+    detect it ("if target detection fails"), every Kinect that detects it -- the data of
+    all four, of which only detections carry a position.
+    """
+    pick = dets.in_view & (closest_ranks(dets.view_range_m, dets.in_view) < 2)
+    both_detect = (jnp.sum(pick) == 2) & jnp.all(jnp.where(pick, dets.detected, True))
+    return jnp.where(both_detect, pick, dets.detected)
+
+
+def fusion_weights(dets: Detection, method: str = "closest2") -> jax.Array:
     """Per-camera weights (4,) summing to 1 over the cameras used, 0 if none detects.
 
-    closest2: the mean of the two Kinects closest to the target that see it; if fewer than
-    two see it, every Kinect that does ("all four if that fails", Sec. 2.2). all: every
-    detecting Kinect. inverse_variance: weights 1 / sigma_m^2 over detecting Kinects.
+    closest2: the mean of `closest2_selection` (Sec. 2.2). all: every detecting Kinect.
+    inverse_variance: weights 1 / sigma_m^2 over the detecting Kinects (each detection's
+    expected frame-to-frame error, `Detection.sigma_m`).
     """
     det = dets.detected
-    n = jnp.sum(det)
     if method == "closest2":
-        use = jnp.where(n >= 2, det & (closest_ranks(dets.range_m, det) < 2), det)
-        w = use.astype(jnp.float32)
+        w = closest2_selection(dets).astype(jnp.float32)
     elif method == "all":
         w = det.astype(jnp.float32)
     elif method == "inverse_variance":
-        if sigma_m is None:
-            raise ValueError("inverse_variance fusion needs sigma_m")
-        w = jnp.where(det, 1.0 / jnp.maximum(sigma_m, 1e-4) ** 2, 0.0)
+        w = jnp.where(det, 1.0 / jnp.maximum(dets.sigma_m, 1e-4) ** 2, 0.0)
     else:
         raise ValueError(f"unknown fusion method {method!r} (known: {', '.join(METHODS)})")
     return w / jnp.maximum(jnp.sum(w), 1e-12)
 
 
-def fuse(dets: Detection, method: str = "closest2", sigma_m=None) -> tuple[jax.Array, jax.Array]:
+def fuse(dets: Detection, method: str = "closest2") -> tuple[jax.Array, jax.Array]:
     """The fused EtoH estimate (3,) world [m] and whether any Kinect detected the target (Sec. 2.2).
 
-    dets: the four Kinects' detections (fields (4, ...): position_m (4, 3) world, detected (4,),
-    range_m (4,)); method: closest2 | all | inverse_variance (which needs sigma_m (4,) [m]).
+    dets: the four Kinects' detections (fields (4, ...): position_m (4, 3) world, detected,
+    in_view (4,), view_range_m, sigma_m (4,) [m]); method: closest2 | all | inverse_variance.
     """
-    w = fusion_weights(dets, method, sigma_m)
+    w = fusion_weights(dets, method)
     return jnp.sum(w[:, None] * dets.position_m, axis=0), jnp.any(dets.detected)

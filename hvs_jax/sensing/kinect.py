@@ -1,12 +1,23 @@
-"""Kinect v2 (EtoH) model: ray-cast visible surface, ToF noise, over-smoothing, registration.
+"""Kinect v2 (EtoH) model: ray-cast visible surface, ToF noise, over-smoothing, temporal noise, registration.
 
-Per camera and detection (paper Sec. 2.2, 3.1; Conclusions 1): rays from the camera sample
-the target's visible surface, so occlusion and the centroid's bias toward the camera come
-out of the geometry; each kept point gets axial ToF noise (Fankhauser et al. 2015), points
-at the silhouette are smeared backwards (depth over-smoothing, Sec. 3.3); the centroid is
-then moved by the camera's registration error, a rigid transform about the calibration
-centre, drawn once per rollout, whose effect grows away from that centre (~3 cm mean,
-up to ~5 cm in the far corners, Sec. 2.1 and 4).
+The error is split as the paper names it: "the Kinect system suffered from depth
+over-smoothing, temporal noise and residual calibration errors" (Sec. 3.3). Per camera and
+detection (Sec. 2.2, 3.1; Conclusions 1):
+
+- rays from the camera sample the target's visible surface, so occlusion and the
+  centroid's bias toward the camera come out of the geometry; each kept point gets axial
+  ToF noise (Fankhauser et al. 2015);
+- depth over-smoothing: points at the silhouette are smeared backwards (`edge_smear_m`);
+- temporal noise: the segmented centroid jitters from frame to frame (colour thresholding,
+  morphology, RGB-depth registration), an isotropic Gaussian of `temporal_noise_m` per axis,
+  drawn per camera and frame;
+- residual calibration (registration) error: a rigid transform about the calibration centre
+  per camera, drawn once per rollout, whose effect grows away from that centre. Its size is
+  fitted to what Sec. 2.1 measured of it -- "The residual distance of the corresponding
+  marker center points after the registration was ~3 cm on average and increased towards
+  the corners of the workcell" -- and checked against Sec. 4's "up to 5 cm error in the far
+  corners of the table" (`registration_residual_m`, `registration_stats`); the temporal
+  noise is then fitted to Sec. 3.1's 38 mm (experiments/calibrate.py).
 """
 
 from __future__ import annotations
@@ -37,6 +48,7 @@ class KinectParams:
     min_pixels: jax.Array
     depth_noise_mm: jax.Array  # (3,) a0, a1, a2
     edge_smear_m: jax.Array
+    temporal_noise_m: jax.Array
     registration_trans_m: jax.Array
     registration_rot_rad: jax.Array
     calibration_centre_m: jax.Array  # (3,)
@@ -55,6 +67,7 @@ class KinectParams:
             min_pixels=f(k.min_pixels),
             depth_noise_mm=f(k.depth_noise_mm),
             edge_smear_m=f(k.edge_smear_m),
+            temporal_noise_m=f(k.temporal_noise_m),
             registration_trans_m=f(k.registration_trans_m),
             registration_rot_rad=f(np.radians(k.registration_rot_deg)),
             calibration_centre_m=f(k.calibration_centre_m),
@@ -87,6 +100,49 @@ def apply_registration(reg_R, reg_t, centre, point):
     return centre + reg_R @ (point - centre) + reg_t
 
 
+def registration_residual_m(reg_R, reg_t, centre_m, points_m) -> jax.Array:
+    """Residual |registered - true| [m] of marker centres points_m (P, 3) for each camera, (4, P).
+
+    Sec. 2.1's measure of the registration: "a spherical marker is placed in different
+    locations across the workspace ... The residual distance of the corresponding marker
+    center points after the registration was ~3 cm on average".
+    """
+    moved = jax.vmap(lambda R, t: jax.vmap(lambda x: apply_registration(R, t, centre_m, x))(points_m))(reg_R, reg_t)
+    return jnp.linalg.norm(moved - points_m[None], axis=-1)
+
+
+def marker_grid_m(box_min_m, box_max_m, n: tuple = (5, 5, 3)) -> np.ndarray:
+    """Marker locations across the workspace box (Sec. 2.1 "different locations across the
+    workspace"; the box of Sec. 2.3 is assumed to be that workspace): an even n grid, (P, 3)."""
+    axes = [np.linspace(lo, hi, k) for lo, hi, k in zip(box_min_m, box_max_m, n)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3).astype(np.float32)
+
+
+def far_corners_m(cam_pos_m, box_min_m, box_max_m) -> np.ndarray:
+    """For each camera (4, 3), the table corner farthest from it (4, 3): the lower corners
+    of the workspace box (Sec. 4, "in the far corners of the table")."""
+    lo, hi = np.asarray(box_min_m, np.float32), np.asarray(box_max_m, np.float32)
+    corners = np.array([[x, y, lo[2]] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])], np.float32)
+    d = np.linalg.norm(np.asarray(cam_pos_m, np.float32)[:, None, :2] - corners[None, :, :2], axis=-1)
+    return corners[np.argmax(d, axis=1)]
+
+
+def registration_stats(p: KinectParams, eps_rot, eps_trans, markers_m, far_corners) -> dict:
+    """Sec. 2.1 / Sec. 4 statistics of the registration residual over draws (D, 4, 3) of the
+    standard normals: the mean over cameras, draws and workspace markers, and the mean and
+    95th percentile at each camera's far table corner [m]. Differentiable in p."""
+    reg = jax.vmap(lambda er, et: registration(p, er, et))(eps_rot, eps_trans)
+    res = jax.vmap(lambda R, t: registration_residual_m(R, t, p.calibration_centre_m, jnp.asarray(markers_m)))(
+        reg.R, reg.t_m
+    )
+    corner = jax.vmap(
+        lambda R, t: jax.vmap(
+            lambda R1, t1, c: jnp.linalg.norm(apply_registration(R1, t1, p.calibration_centre_m, c) - c)
+        )(R, t, jnp.asarray(far_corners))
+    )(reg.R, reg.t_m)
+    return {"mean_m": jnp.mean(res), "corner_mean_m": jnp.mean(corner), "corner_p95_m": jnp.percentile(corner, 95.0)}
+
+
 def depth_sigma_m(p: KinectParams, depth_m):
     """Axial ToF noise sigma_z(z) = a0 + a1 z + a2 z^2 [mm] -> m (Fankhauser et al. 2015)."""
     a0, a1, a2 = p.depth_noise_mm
@@ -109,7 +165,7 @@ def detect(
     key,
 ) -> detection.Detection:
     """One Kinect's detection from its ray bundle (dirs (R, 3), first hits dist/geom (R,))."""
-    k_noise, k_smear = jax.random.split(key)
+    k_noise, k_smear, k_temporal = jax.random.split(key, 3)
     points, p_cam, keep, depth = detection.visible_points(
         dist_m,
         hit_geom,
@@ -127,13 +183,22 @@ def detect(
     along = along + edge_mask * p.edge_smear_m * jax.random.uniform(k_smear, depth.shape)
     points = points + along[:, None] * dirs
     centroid, n = detection.masked_mean(points, keep)
+    centroid = centroid + p.temporal_noise_m * jax.random.normal(k_temporal, (3,))  # temporal noise (Sec. 3.3)
     pixels = detection.pixel_count(n, dirs.shape[0], bundle_radius_m, bundle_range_m, p.pixel_sr)
     reported = apply_registration(reg_R, reg_t, p.calibration_centre_m, centroid)
     detected = (pixels >= p.min_pixels) & (n > 0)
+    view = detection.in_view(
+        dirs, R_world_cam, p.tan_half_h, p.tan_half_v, bundle_range_m, p.range_min_m, p.range_max_m
+    )
+    # What a frame's estimate is expected to scatter by: temporal noise and the ToF noise of its mean.
+    sigma = jnp.sqrt(p.temporal_noise_m**2 + depth_sigma_m(p, bundle_range_m) ** 2 / jnp.maximum(n, 1.0))
     return detection.Detection(
         position_m=jnp.where(detected, reported, 0.0),
         detected=detected,
         pixels=pixels,
         range_m=jnp.where(detected, jnp.linalg.norm(reported - cam_pos), detection.NOT_SEEN_RANGE_M),
         rays=n.astype(jnp.int32),
+        in_view=view,
+        view_range_m=jnp.asarray(bundle_range_m, jnp.float32),
+        sigma_m=sigma,
     )

@@ -205,9 +205,7 @@ def sense(
     """
     k_kin, k_st = jax.random.split(key)
     kin_det = sense_kinects(s, pk, reg, d, k_kin)
-    # inverse_variance: each Kinect weighted by its axial ToF noise at its range (Sec. 2.2)
-    sigma_m = kinect.depth_sigma_m(pk, kin_det.range_m) if s.fusion == "inverse_variance" else None
-    etoh_now, etoh_ok_now = fusion.fuse(kin_det, s.fusion, sigma_m)
+    etoh_now, etoh_ok_now = fusion.fuse(kin_det, s.fusion)
     fresh = (tick % schedule.kinect_every) == 0
     kin_entry = jnp.where(fresh, jnp.append(etoh_now, etoh_ok_now.astype(jnp.float32)), st.kinect_buf[-1])
     etoh, kinect_buf = push(st.kinect_buf, kin_entry)

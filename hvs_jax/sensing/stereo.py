@@ -1,9 +1,15 @@
 """EinH stereo model (paper Sec. 2, 2.2, 3.1-3.2, 3.5; Honegger et al. 2017).
 
 The camera pose comes from the arm's joint angles (FK) with a hand-eye calibration error
-(~1 cm static, Sec. 2.1); a 45 deg frustum bounded at 0.20 and 0.40 m; depth snapped to
-30 planes (~7 mm, Conclusions 2); glossy targets read short with a probability (Sec. 3.2);
-the carried item occludes the palm circle through the ray geometry (Sec. 3.5).
+drawn once per rollout ("In the static case the combined EinH error of ~1 cm", Sec. 2.1); a
+45 deg frustum bounded at 0.20 and 0.40 m; the depth of each frame is the true depth plus
+the frame's disparity noise (`depth_noise_m`, common to the segmented region) and each
+point's matching noise (`point_noise_m`), *then* snapped to the 30 planes (~7 mm,
+Conclusions 2), so a still target does not read one plane forever; glossy targets read
+short with a probability (Sec. 3.2); the carried item occludes the palm circle through the
+ray geometry (Sec. 3.5). Fitted (experiments/calibrate.py): the hand-eye size to the ~1 cm
+static error, read as the error of a pose's frame-averaged estimate, and the frame noise
+to Sec. 3.1's 18 mm median per detection.
 """
 
 from __future__ import annotations
@@ -32,6 +38,7 @@ class StereoParams:
     pixel_sr: jax.Array
     min_pixels: jax.Array
     point_noise_m: jax.Array
+    depth_noise_m: jax.Array
     hand_eye_trans_m: jax.Array
     hand_eye_rot_rad: jax.Array
     glossy_probability: jax.Array
@@ -52,6 +59,7 @@ class StereoParams:
             pixel_sr=f((2 * th / s.width_px) * (2 * tv / s.height_px)),
             min_pixels=f(s.min_pixels),
             point_noise_m=f(s.point_noise_m),
+            depth_noise_m=f(s.depth_noise_m),
             hand_eye_trans_m=f(s.hand_eye_trans_m),
             hand_eye_rot_rad=f(np.radians(s.hand_eye_rot_deg)),
             glossy_probability=f(s.glossy_probability),
@@ -122,7 +130,7 @@ def detect(
 
     `dither` (static) replaces the depth planes by `dither_depth`, for the relaxed loop.
     """
-    k_noise, k_gloss = jax.random.split(key)
+    k_noise, k_gloss, k_frame = jax.random.split(key, 3)
     points, p_cam, keep, depth = detection.visible_points(
         dist_m,
         hit_geom,
@@ -136,19 +144,31 @@ def detect(
         p.range_max_m,
     )
     glossy_now = glossy & jax.random.bernoulli(k_gloss, p.glossy_probability)
+    # Noise first (the frame's disparity noise, then each point's matching noise), planes last.
     read = depth - jnp.where(glossy_now, p.glossy_depth_bias_m, 0.0)
+    read = (
+        read
+        + p.depth_noise_m * jax.random.normal(k_frame, ())
+        + p.point_noise_m * jax.random.normal(k_noise, depth.shape)
+    )
     measured = dither_depth(p, read, jax.random.fold_in(key, 2)) if dither else quantize_depth(p, read)
     scale = measured / jnp.maximum(depth, 1e-6)
-    p_cam = p_cam * scale[:, None] + p.point_noise_m * jax.random.normal(k_noise, p_cam.shape)
+    p_cam = p_cam * scale[:, None]
     centroid_cam, n = detection.masked_mean(p_cam, keep)
     believed_cam = he.R @ centroid_cam + he.t_m
     reported = cam_pos + R_world_cam @ believed_cam
     pixels = detection.pixel_count(n, dirs.shape[0], bundle_radius_m, bundle_range_m, p.pixel_sr)
     detected = (pixels >= p.min_pixels) & (n > 0)
+    view = detection.in_view(
+        dirs, R_world_cam, p.tan_half_h, p.tan_half_v, bundle_range_m, p.range_min_m, p.range_max_m
+    )
     return detection.Detection(
         position_m=jnp.where(detected, reported, 0.0),
         detected=detected,
         pixels=pixels,
         range_m=jnp.where(detected, jnp.linalg.norm(reported - cam_pos), detection.NOT_SEEN_RANGE_M),
         rays=n.astype(jnp.int32),
+        in_view=view,
+        view_range_m=jnp.asarray(bundle_range_m, jnp.float32),
+        sigma_m=jnp.sqrt(p.depth_noise_m**2 + plane_step_m(p) ** 2 / 12.0),
     )
