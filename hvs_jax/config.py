@@ -288,13 +288,28 @@ class PlannerConfig:
     planning: str = param(
         "stop_and_go",
         "-",
-        "paper Conclusions 3: the real arm stopped before each new plan (~1 Hz), which Table 1's times "
-        "reflect; 'parallel' is the design of Fig. 3",
+        "paper Conclusions 3: the real arm stopped before each new plan, a ~1 Hz cycle (planner.cycle_s); "
+        "'parallel': Fig. 3 / Sec. 2.4, the next segment starts once execution and planning are complete",
         choices=("parallel", "stop_and_go"),
         role=STATIC,
     )
-    stop_and_go_pause_s: float = param(
-        0.7, "s", "assumed: gives the ~1 Hz cycle of paper Conclusions 3", 0.0, 10.0, role=TRACED
+    planning_s: float = param(
+        0.03,
+        "s",
+        "paper Sec. 2.4: 'The planner typically takes about 30ms per segment'; a segment starts no sooner "
+        "than this after its plan began",
+        0.0,
+        1.0,
+        role=TRACED,
+    )
+    cycle_s: float = param(
+        1.0,
+        "s",
+        "paper Conclusions 3: 'limits the servoing cycle to ~1 Hz in practice'; stop_and_go: a segment "
+        "starts at least this after the previous one started",
+        0.0,
+        10.0,
+        role=TRACED,
     )
     execution: str = param(
         "physics",

@@ -239,10 +239,10 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
         p.goal,
         p.weights,
         v.goal.yaw_hold_m,
-        v.planner.stop_and_go_pause_s,
+        v.planner.planning_s,
+        v.planner.cycle_s,
         v.arm.max_velocity_rad_s,
         v.arm.max_acceleration_rad_s2,
-        tick_s,
         task.steps_per_tick * dt,
     )
     qpos, qvel = physics.execute(

@@ -22,7 +22,7 @@ from _common import plt
 import hvs_jax  # noqa: F401  (must precede any jax import)
 
 NAME = "timeline"
-DEFAULT_WAYPOINT = 15  # seed 0, Hybrid: EinH, EtoH, EinH from 6.6 s; alpha -> 1 at 8.9 s; touch at 9.1 s
+DEFAULT_WAYPOINT = 15  # seed 0, Hybrid, before the 1 s planning cycle: EinH, EtoH, EinH from 6.6 s; touch at 9.1 s
 TRACE_KEYS = (
     "tip_m",
     "target_m",
@@ -91,13 +91,12 @@ def inputs(runs: Path, waypoint=DEFAULT_WAYPOINT, mode="hybrid", seed=0, horizon
 def plan_ticks(tr: dict) -> np.ndarray:
     """Ticks at which the loop planned a segment (Eq. 1 -> Eq. 2), rebuilt from the trace.
 
-    As hvs_jax.loop.tick: an estimate must exist (s_ok); stop-and-go plans at rest, and the
-    new segment starts that tick (a boundary); parallel plans whenever no planned segment waits.
+    As hvs_jax.planner.segments.plan_step, in both planning modes: an estimate must exist
+    (s_ok) and no planned segment may be waiting; a plan waits until its segment starts (a
+    boundary), so the next plan is made on the tick after each boundary.
     """
     have = np.where(tr["mode"] == EINH, tr["einh_ok"], False) | tr["etoh_ok"]
     s_ok = np.logical_or.accumulate(have)
-    if tr["planning"] == "stop_and_go":
-        return np.flatnonzero(tr["boundary"] & s_ok)
     ticks, waiting = [], False
     for j in range(len(s_ok)):
         now = s_ok[j] and not waiting

@@ -1,6 +1,6 @@
 """The servo loop (hvs_jax.loop): the law of Eq. 1 closed around the sensing, and the loop's
 properties (determinism, no recompiles over parameter values, physics ~ kinematic
-execution, no NaN without a target, stop-and-go pauses); paper Sec. 2.3-2.4, Fig. 3.
+execution, no NaN without a target, the stop-and-go cycle); paper Sec. 2.3-2.4, Fig. 3.
 
 Compiles of the loop take ~30-40 s on 2 CPU cores, so the tests share three compiled
 functions (module fixtures): kinematic/parallel, physics/parallel, kinematic/stop-and-go.
@@ -202,7 +202,8 @@ def test_new_parameter_values_do_not_recompile(kin, setup):
         with_alpha(p, a),
         {  # noqa: E731
             "master.hysteresis_m": 0.03,
-            "planner.stop_and_go_pause_s": 0.4,
+            "planner.planning_s": 0.05,
+            "planner.cycle_s": 0.6,
             "goal.yaw_hold_m": 0.02,
             "master.mode": "hybrid" if bool(p.kinect_only) else "kinect_only",
         },
@@ -289,32 +290,39 @@ def test_parked_target_gives_finite_metrics_and_no_motion(kin, setup, wc):
 # --- 6. stop-and-go ------------------------------------------------------------------------
 
 
-def test_stop_and_go_pauses_between_segments(wc, setup, kin, single_inputs):
+def test_stop_and_go_keeps_the_cycle_between_segments(wc, setup, kin, single_inputs):
     _, f = compiled(wc, setup["sensing"], "kinematic", "stop_and_go")
     m, tr = to_np(f(*single_inputs))
     tick_s = wc.config.sim.tick_s
-    pause_ticks = float(setup["perfect"].values.planner.stop_and_go_pause_s) / tick_s
+    cycle_ticks = float(setup["perfect"].values.planner.cycle_s) / tick_s
     b_sg = np.flatnonzero(tr.boundary[0])
     b_par = np.flatnonzero(np.asarray(kin["trace"].boundary)[PERFECT_08])
     assert len(b_sg) >= 3
     assert len(b_sg) < len(b_par)
-    gaps = np.diff(b_sg)
-    assert gaps.min() >= pause_ticks - 1e-6, gaps
-    # The arm stands still before each new segment starts (kinematic execution: the tip is
-    # exactly constant), i.e. the pause is a pause, not a slow segment. tip_m is sampled at
-    # tick starts and the arm arrives inside a tick, so n still intervals between samples
-    # mean a rest in [n, n + 1) ticks. The loop tests the pause left before decrementing it,
-    # so the arm rests at least pause_s: n >= pause_ticks still intervals.
+    # Starts are at least cycle_s apart (Conclusions 3). A start lies inside its boundary tick
+    # [b, b + 1) * tick_s, so start gaps >= cycle_s give boundary gaps > cycle_ticks - 1, i.e.
+    # >= cycle_ticks for a whole number of ticks; parallel, by contrast, starts closer.
+    assert np.diff(b_sg).min() >= round(cycle_ticks), np.diff(b_sg)
+    assert np.diff(b_par).min() < round(cycle_ticks), np.diff(b_par)
+    # The arm has stopped before each new segment starts, then waits out the cycle (kinematic
+    # execution: the tip is exactly constant once the previous segment ended). The previous
+    # segment started inside tick bp, so it has ended by tick bp + 1 + ceil(T / tick_s).
     tip = tr.tip_m[0]
-    n = int(round(pause_ticks))
-    for bk in b_sg[1:]:
-        still = tip[bk - n : bk + 1]
+    waited = 0
+    for bp, bk in zip(b_sg[:-1], b_sg[1:]):
+        T = tr.segment.duration_s[0, bp]
+        assert bp * tick_s + T <= bk * tick_s + 1e-6  # ended by the start
+        end = min(bp + 1 + int(np.ceil(T / tick_s)), bk)
+        still = tip[end : bk + 1]
         assert np.abs(still - still[0]).max() < 1e-6, bk
-        assert np.abs(tip[bk - n - 2] - still[0]).max() > 1e-6, bk  # ... and not longer than pause_s + 1 tick
-    # Eq. 1 holds in stop-and-go too: there the plan is made on the boundary tick itself.
+        waited += bk - end
+    assert waited > 0  # some segments were shorter than the cycle: the arm stood still, waiting
+    # Eq. 1 holds in stop-and-go too: the plan is made on the tick after the previous boundary
+    # (Fig. 3: while that segment runs, from its expected end y*), and waits for its start.
     y, s = tr.y_goal_m[0], tr.s_m[0]
     for bk, prev in zip(b_sg[1:], b_sg[:-1]):
-        d_prev = np.linalg.norm(s[bk] - y[prev])
+        s_plan = s[prev + 1]
+        d_prev = np.linalg.norm(s_plan - y[prev])
         a = 1.0 if d_prev < NEAR_M else ALPHA_FAST
-        np.testing.assert_allclose(y[bk], y[prev] + a * (s[bk] - y[prev]), atol=2e-5)
+        np.testing.assert_allclose(y[bk], y[prev] + a * (s_plan - y[prev]), atol=2e-5)
     assert m.success[0]

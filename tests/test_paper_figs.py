@@ -194,12 +194,12 @@ def test_make_all_reports_a_figure_it_cannot_make(tmp_path, capsys):
 
 
 def synthetic_trace(planning="stop_and_go") -> dict:
-    """8 ticks; estimates from tick 1; boundaries at ticks 1 and 5, far then near (< 2 cm)."""
+    """8 ticks; estimates from tick 1; boundaries at ticks 1 and 5; plans at 1 (far), 2 (near, < 2 cm), 6."""
     n = 8
     s = np.tile([0.0, 0.3, 0.7], (n, 1)).astype(np.float32)
     y_goal = np.zeros((n, 3), np.float32) + [0.0, 0.0, 0.7]
-    y_goal[1:5] = [0.0, 0.29, 0.7]  # plan at tick 1: |s - y| = 0.3 m -> alpha 0.8
-    y_goal[5:] = [0.0, 0.3, 0.7]  # plan at tick 5: |s - y| = 0.01 m -> alpha 1
+    y_goal[1:5] = [0.0, 0.29, 0.7]  # plan at tick 1, started there: |s - y| = 0.3 m -> alpha 0.8
+    y_goal[5:] = [0.0, 0.3, 0.7]  # plan at tick 2, started at 5: |s - y| = 0.01 m -> alpha 1
     tr = {k: np.zeros((n, 3), np.float32) for k in ("tip_m", "target_m", "etoh_m", "einh_m")}
     tr["tip_m"][:] = [0.0, 0.0, 0.7]
     tr.update(
@@ -228,12 +228,12 @@ def synthetic_trace(planning="stop_and_go") -> dict:
 
 def test_timeline_alpha_from_a_synthetic_trace(tmp_path):
     tr = synthetic_trace()
+    # Both modes plan on the first estimate, then on the tick after each boundary (Fig. 3).
     plans, gap, alpha = timeline.alpha_in_use(tr)
-    assert plans.tolist() == [1, 5]
-    assert gap == pytest.approx([0.3, 0.01], abs=1e-6)
+    assert plans.tolist() == [1, 2, 6]
+    assert gap == pytest.approx([0.3, 0.01, 0.0], abs=1e-6)
     assert np.isnan(alpha[0]) and (alpha[1:5] == 0.8).all() and (alpha[5:] == 1.0).all()
-    par = synthetic_trace("parallel")  # plans on the first estimate, then the tick after each boundary
-    assert timeline.plan_ticks(par).tolist() == [1, 2, 6]
+    assert timeline.plan_ticks(synthetic_trace("parallel")).tolist() == [1, 2, 6]
     path = timeline.cache_path(tmp_path / "runs", 0, "hybrid", 0, 0.8)
     path.parent.mkdir(parents=True)
     np.savez(path, **tr)
@@ -251,11 +251,17 @@ def test_timeline_real_rollout_follows_eq1(tmp_path):
     tr = timeline.load_trace(path)
     assert set(timeline.TRACE_KEYS) <= set(tr) and len(tr["boundary"]) == 15
     plans, gap, _ = timeline.alpha_in_use(tr)
-    assert plans.size >= 1
-    y_prev = np.concatenate([tr["tip_m"][:1], tr["y_goal_m"][:-1]])[plans]
-    a = np.where(gap < tr["near_m"], 1.0, tr["alpha"])[:, None]
+    # Each plan's y* becomes the running goal at the boundary that starts it (the first at
+    # or after the plan tick: the plan waits while the segment before it runs, Fig. 3).
+    bounds = np.flatnonzero(tr["boundary"])
+    started = plans <= bounds[-1]
+    starts = bounds[np.searchsorted(bounds, plans[started])]
+    assert started.sum() >= 1
+    y_prev = np.concatenate([tr["tip_m"][:1], tr["y_goal_m"][:-1]])[plans][started]
+    a = np.where(gap < tr["near_m"], 1.0, tr["alpha"])[started][:, None]
+    s_plan = tr["s_m"][plans][started]
     # Eq. 1 (Sec. 2.3), unclipped inside the workspace box; float32 sums: 1e-5 m
-    np.testing.assert_allclose(tr["y_goal_m"][plans], y_prev + a * (tr["s_m"][plans] - y_prev), atol=1e-5)
+    np.testing.assert_allclose(tr["y_goal_m"][starts], y_prev + a * (s_plan - y_prev), atol=1e-5)
     mtime = path.stat().st_mtime_ns
     timeline.main(args)  # cached: plotted again without simulating
     assert path.stat().st_mtime_ns == mtime

@@ -2,9 +2,30 @@
 
 The next segment is planned from the expected end state of the running one (its q*, y*)
 with the current estimate s: Eq. 1 (`goal.goal`) -> Eq. 2 (`ik.solve_one`) -> a timed joint
-trajectory (`trajectory.plan_segment`), at most one IK per tick. Parallel (Fig. 3): as soon
-as a segment starts, the next is planned while it executes. Stop-and-go (the ~1 Hz cycle
-the real arm showed, Conclusions 3): only once the arm has stopped and waited `pause_s`.
+trajectory (`trajectory.plan_segment`), at most one IK per tick.
+
+The paper's timing: "The planner typically takes about 30ms per segment to generate a new
+trajectory which typically takes 300ms to execute. [...] planning and execution proceed in
+parallel [...] This trajectory is computed given the expected final joint state from the
+previous segment [...] A segment finishes when both the planning and execution are
+complete." (Sec. 2.4); "The current position based controller limits the servoing cycle to
+~1 Hz in practice, when the arm must stop moving before executing a new plan."
+(Conclusions 3). The rule, in both modes:
+
+- a plan begins at the first tick at which none is waiting and an estimate exists, i.e.
+  on the tick after the running segment started (Fig. 3: planned while it executes, from
+  its expected end state), and is ready `planning_s` (~30 ms) later;
+- segment k+1 starts at t_{k+1} = max(t_k + T_k, t_plan + planning_s) in `parallel` (Sec.
+  2.4's last sentence), and at max(t_k + T_k, t_plan + planning_s, t_k + cycle_s) in
+  `stop_and_go` (Conclusions 3: the ~1 Hz cycle the real arm showed).
+
+Segments are rest to rest (`trajectory`), so the arm has stopped at t_k + T_k in both.
+Assumed: the ~0.7 s by which the measured cycle exceeds planning and execution is an
+overhead of the real controller after each stop (the paper does not say where it goes),
+so the plan is made early in the cycle, on the estimate of that tick, as Eq. 1's
+s_{k-1} = s(t0) reads; the arm's rest is seen at tick starts (t_k + T_k rounded up to the
+tick grid), while planning_s and cycle_s place the start inside a tick: the new segment's
+clock starts at -delay, and `trajectory.sample` holds q_start until it reaches 0.
 """
 
 from __future__ import annotations
@@ -22,6 +43,10 @@ from hvs_jax.workcell import Workcell
 
 IK_ITERATIONS = 10  # warm-started from the previous plan: converges in <= 10 (tests/test_ik.py)
 PLANNING = ("parallel", "stop_and_go")
+# A start due within this much of the tick's end waits for the next tick and starts at its
+# start (at most this early): sums of tick_s in float32 are off by ~1e-7 s, and without it a
+# start due exactly on a tick would fall on either tick by rounding. Far below any modelled time.
+START_EPS_S = 1e-4
 
 
 @register_dataclass
@@ -30,8 +55,8 @@ class PlanState:
     """The planner's memory: the running segment and the one planned to follow it."""
 
     segment: trajectory.Segment  # the running segment (joint space)
-    seg_t_s: jax.Array  # time into the running segment
-    wait_s: jax.Array  # stop-and-go pause left
+    seg_t_s: jax.Array  # s since the running segment started, at the tick's start
+    plan_t_s: jax.Array  # s since the waiting plan began, at the tick's start (when have_next)
     y_goal_m: jax.Array  # (3,) world: y* of the running segment's end, y_k(t0) of the next (Eq. 1)
     a_goal: jax.Array  # (3,) a* of the running segment
     q_next: jax.Array  # (6,) rad: q* of the segment planned to follow
@@ -50,7 +75,7 @@ class PlanState:
         return cls(
             segment=seg,
             seg_t_s=jnp.asarray(0.0),
-            wait_s=jnp.asarray(0.0),
+            plan_t_s=jnp.asarray(0.0),
             y_goal_m=y0_m,
             a_goal=a0,
             q_next=q0,
@@ -66,11 +91,26 @@ class PlanState:
 class Planned:
     """This tick's planning outcome."""
 
-    seg_t0_s: jax.Array  # time into the (possibly new) running segment at the tick's start
+    seg_t0_s: jax.Array  # s into the (possibly new) running segment at the tick's start; -delay on a boundary
     plan_now: jax.Array  # bool: a segment was planned this tick
     boundary: jax.Array  # bool: a new segment started this tick
     converged: jax.Array  # bool: the IK of this tick's plan converged (meaningful when plan_now)
     yaw_held: jax.Array  # bool: this tick's plan kept the previous a* (meaningful when plan_now)
+
+
+def start_delay_s(planning: str, seg_t_s, n_segments, plan_t_s, planning_s, cycle_s):
+    """From this tick's start, how long the waiting plan must still wait to start (>= 0), in s.
+
+    parallel: until its plan is complete, planning_s after it began ("A segment finishes when
+    both the planning and execution are complete", Sec. 2.4); stop_and_go: also until cycle_s
+    after the running segment started (the ~1 Hz cycle, Conclusions 3), which the first
+    segment (n_segments = 0, nothing ran) does not wait for. The arm at rest is tested apart.
+    """
+    wait = jnp.maximum(jnp.asarray(planning_s, jnp.float32) - plan_t_s, 0.0)
+    if planning == "stop_and_go":
+        cycle_left = jnp.where(n_segments > 0, jnp.asarray(cycle_s, jnp.float32) - seg_t_s, 0.0)
+        wait = jnp.maximum(wait, cycle_left)
+    return wait
 
 
 def plan_step(
@@ -85,22 +125,21 @@ def plan_step(
     goal_params: goal_lib.GoalParams,
     weights: ik.IKWeights,
     yaw_hold_m,
-    pause_s,
+    planning_s,
+    cycle_s,
     v_max_rad_s,
     a_max_rad_s2,
-    tick_s: float,
     tick_span_s,
 ) -> tuple[PlanState, Planned]:
     """The plan stage of one tick (module docstring). tick_span_s: the execution time this
-    tick adds to the segment clock; temperature_m: None, or the soft 2 cm rule's (relaxed loop)."""
+    tick adds to the clocks; planning_s, cycle_s: planner.planning_s, planner.cycle_s;
+    temperature_m: None, or the soft 2 cm rule's (relaxed loop)."""
     if planning not in PLANNING:
         raise ValueError(f"unknown planning {planning!r} (known: {', '.join(PLANNING)})")
     at_rest = st.seg_t_s >= st.segment.duration_s
-    wait_s = jnp.where(at_rest, st.wait_s - tick_s, st.wait_s)
-    # Test the pause left before this tick's decrement, so the arm rests at least pause_s
-    # (half a tick of margin against float error in sums of tick_s).
-    may_plan = jnp.asarray(True) if planning == "parallel" else at_rest & (st.wait_s <= 0.5 * tick_s)
-    plan_now = s_ok & ~st.have_next & may_plan
+    # Plan whenever no plan waits (Fig. 3): the tick after a segment starts, in both modes.
+    plan_now = s_ok & ~st.have_next
+    plan_t = jnp.where(plan_now, 0.0, st.plan_t_s)
     g = goal_lib.goal(
         st.y_goal_m,
         s_m,
@@ -116,17 +155,18 @@ def plan_step(
     q_next = jnp.where(plan_now, r.q, st.q_next)
     y_next = jnp.where(plan_now, g.y_m, st.y_next_m)
     have_next = st.have_next | plan_now
-    boundary = at_rest & have_next
+    delay = start_delay_s(planning, st.seg_t_s, st.n_segments, plan_t, planning_s, cycle_s)
+    boundary = at_rest & have_next & (delay < tick_span_s - START_EPS_S)
     new_seg = trajectory.plan_segment(st.segment.q_goal, q_next, v_max_rad_s, a_max_rad_s2)
     segment = jax.tree.map(lambda a, b: jnp.where(boundary, a, b), new_seg, st.segment)
-    seg_t = jnp.where(boundary, 0.0, st.seg_t_s)
+    seg_t = jnp.where(boundary, -delay, st.seg_t_s)
     y_goal = jnp.where(boundary, y_next, st.y_goal_m)
     a_next = jnp.where(plan_now, g.a, st.a_next)
     a_goal = jnp.where(boundary, a_next, st.a_goal)
     new = PlanState(
         segment=segment,
         seg_t_s=seg_t + tick_span_s,
-        wait_s=jnp.where(boundary, pause_s, jnp.maximum(wait_s, 0.0)),
+        plan_t_s=plan_t + tick_span_s,
         y_goal_m=y_goal,
         a_goal=a_goal,
         q_next=q_next,
