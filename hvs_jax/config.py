@@ -120,9 +120,10 @@ class ArmConfig:
         role=TRACED,
     )
     max_acceleration_rad_s2: tuple = param(
-        _vec(1.4, 1.4, 1.4, 1.4, 1.4, 1.4),
+        _vec(2.16, 2.16, 3.15, 3.2, 3.2, 3.2),
         "rad/s^2",
-        "URScript movej default (not published)",
+        "MoveIt's UR10 limits, which timed the paper's MoveIt plans (Sec. 2.3): ros-industrial/universal_robot "
+        "kinetic-devel ur10_moveit_config/config/joint_limits.yaml (commit f54b360, 2015-08, unchanged to 2019)",
         0.01,
         50.0,
         length=6,

@@ -239,11 +239,11 @@ def test_new_parameter_values_do_not_recompile(kin, setup):
 # --- 4. physics execution tracks the kinematic one -----------------------------------------
 
 # Measured (perfect sensing, alpha 0.8, 33 cm approach, 2 CPU cores): the MJX servos lag
-# the kinematic reference by up to 19.1 mm during the first, fast segment (the tip peaks
-# at 0.38 m/s: a ~50 ms lag), 7 mm in the second, and stay within 1.5 mm over the last 2 s
-# (converged; s itself differs by <= 1.4 mm on a few ticks where the arm occludes a Kinect
-# differently). Tolerances: ~1.5x and ~2.5x those.
-PHYS_MAX_DEV_M = 0.03
+# the kinematic reference by up to 26.5 mm during the first, fast segment (19.1 mm under
+# the earlier 1.4 rad/s^2 limits, whose tip peaked at 0.38 m/s: a ~50 ms lag), and stay
+# within 1.5 mm over the last 2 s (converged; s itself differs by <= 1.4 mm on a few ticks
+# where the arm occludes a Kinect differently). Tolerances: ~1.5x and ~2.5x those.
+PHYS_MAX_DEV_M = 0.04
 PHYS_END_DEV_M = 0.004
 
 
