@@ -320,6 +320,15 @@ class ExperimentConfig:
     horizon_s: float = param(
         0.0, "s", "simulated time per rollout; 0 = the experiment's default", 0.0, 600.0, role=STATIC
     )
+    ball_order: str = param(
+        "tour",
+        "-",
+        "paper Sec. 3.2: the ball 'moved randomly' to 22 waypoints, order not stated (assumed; a sensitivity): "
+        "tour = each action starts at the previous waypoint of a nearest-neighbour walk; random = at one of "
+        "the other 21 drawn per action (seeded)",
+        choices=("tour", "random"),
+        role=STATIC,
+    )
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,8 @@ its own small state, in the module of its paper section:
   plan     planner.segments.plan_step   segment boundaries; Eq. 1 -> Eq. 2 -> a timed joint
                                         trajectory, parallel (Fig. 3) or stop-and-go (Concl. 3)
   execute  physics.execute              MJX physics tracking the 125 Hz reference (or kinematic)
-  measure  metrics.measure              the experiment's criterion on the true scene (Sec. 3)
+  measure  metrics.measure              the experiment's criterion on the true scene (Sec. 3):
+                                        the bulls-eye's endpoint, the gripper's release
 
 Before them the target and the operator's arm move (mocap) and the scene's kinematics are
 computed. `rollout(..., trace=True)` also returns a `Trace` per tick.
@@ -32,6 +33,7 @@ import jax
 import jax.numpy as jnp
 from jax.tree_util import register_dataclass
 
+from hvs_jax import goal as goal_lib
 from hvs_jax import kinematics, parallel, physics
 from hvs_jax import metrics as metrics_lib
 from hvs_jax.metrics import INTERNAL_METRICS, SUCCESS_TOL_M, Metrics, soft_progress  # noqa: F401  (loop API)
@@ -263,6 +265,23 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
         task.criterion, task.geometry, task.success_tol_m, tip, aim, target_pos, d.xmat[s.target.body].reshape(3, 3)
     )
     m = st.metrics
+    at_rest = st.plan.seg_t_s >= st.plan.segment.duration_s  # the arm's reference has ended (tick start)
+    release = None
+    if task.criterion == "deliver":  # one release, at the end of the final approach (Sec. 3.5)
+        g = goal_lib.goal(  # the goal of this tick's plan (if any): y_k(t0), s and a* as plan_step's
+            st.plan.y_goal_m,
+            master_st.s_m,
+            p.goal,
+            a_prev=st.plan.a_goal,
+            yaw_hold_m=v.goal.yaw_hold_m,
+            standoff_m=task.standoff_m,
+            approach=task.approach,
+        )
+        final_now = metrics_lib.final_approach(st.plan.y_goal_m, master_st.s_m - task.standoff_m * g.a, p.goal.near_m)
+        release = metrics_lib.release_step(
+            m, plan_now=planned.plan_now, final_now=final_now, boundary=planned.boundary, at_rest=at_rest
+        )
+        ok, bad = metrics_lib.deliver_outcome(ok, release[0])
     counts = i >= goal_tick
     hard_mode = master_st.mode if relax is None else jnp.int32(0)
     soft = soft_progress(
@@ -285,6 +304,9 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
         ik_failed=planned.plan_now & ~planned.converged,
         soft=soft,
         events=events,
+        at_rest=at_rest,
+        endpoint=task.criterion == "aim",
+        release=release,
     )
 
     new = LoopState(qpos=qpos, qvel=qvel, sense=sense_st, master=master_st, plan=plan_st, metrics=metrics)

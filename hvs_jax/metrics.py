@@ -4,7 +4,10 @@ Per tick the true scene (not the estimate) is scored: `criterion` gives (success
 distance, accuracy) for touching the ball (Sec. 3.2), aiming at the bulls-eye (3.3),
 reaching the mouth with the straw (3.4) or releasing over the palm (3.5); `measure`
 accumulates them into `Metrics` with the time to goal, the iterations and the smooth
-surrogates that `hvs tune` differentiates. The target geometry the criteria use (ball
+surrogates that `hvs tune` differentiates. Two criteria follow their protocol beyond one
+tick: the bulls-eye's accuracy is measured where the tip comes to rest (`endpoint_step`,
+Sec. 3.3) and the item is delivered by one release decision at the end of the final
+approach (`release_step`, Sec. 3.5). The target geometry the criteria use (ball
 radius, disc radius, face and mouth extents) is read from the compiled model once, on the
 host (`Geometry.of`).
 """
@@ -18,13 +21,15 @@ import jax.numpy as jnp
 from jax.tree_util import register_dataclass
 
 from hvs_jax.sensing import master
+from hvs_jax.vec import safe_norm
 from hvs_jax.workcell import Workcell
 
 SUCCESS_TOL_M = 0.005  # paper Sec. 3.2-3.3: within 5 mm of the target's surface
 DELIVER_RADIUS_M = 0.03  # assumed: the released item's centre within 3 cm of the palm centre
 DELIVER_HEIGHT_M = (0.03, 0.18)  # assumed: the gripper 3-18 cm above the palm at release (5 cm cube)
 NO_DISTANCE_M = 1e3  # the soft minimum before any counted tick: far beyond any criterion
-INTERNAL_METRICS = ("events",)  # Metrics fields for checks (hvs tune), not for reports
+# Metrics fields for checks (hvs tune) and the protocols' bookkeeping, not for reports
+INTERNAL_METRICS = ("events", "endpoint_marked", "final_planned", "final_running")
 CRITERIA = ("touch", "aim", "mouth", "deliver")
 EVENT_HASH = 1_000_003  # a prime: events = events * EVENT_HASH ^ this tick's code (order-sensitive)
 # Odd multipliers that spread each sensor's kept-ray count over the uint32 (four Kinects, then the stereo)
@@ -61,11 +66,11 @@ class Geometry:
 class Metrics:
     """Summary of one rollout, accumulated tick by tick."""
 
-    success: jax.Array  # bool: the task criterion held at some tick
-    failed: jax.Array  # bool: a wrong contact ended the attempt (mouth: outside the mouth)
+    success: jax.Array  # bool: the task criterion held at some tick (deliver: at the release)
+    failed: jax.Array  # bool: a wrong contact ended the attempt (mouth: outside the mouth; deliver: off the palm)
     time_to_goal_s: jax.Array  # first success time (n_ticks * tick_s if never)
     iterations: jax.Array  # segments planned up to success
-    accuracy_m: jax.Array  # aim criterion: tip to target centre at success
+    accuracy_m: jax.Array  # aim: in-plane tip to disc centre where the tip came to rest after reaching (Sec. 3.3)
     final_distance_m: jax.Array  # tip to aim point at the last tick
     min_distance_m: jax.Array
     einh_ticks: jax.Array  # ticks spent in EinH
@@ -83,6 +88,11 @@ class Metrics:
     # blends). Equal checksums = the same piece of the piecewise-smooth rollout, where finite
     # differences may be compared with autodiff.
     events: jax.Array
+    # Protocol bookkeeping (`endpoint_step`, `release_step`).
+    endpoint_marked: jax.Array  # bool, aim: the tip has come to rest after reaching; accuracy_m is final
+    released: jax.Array  # bool, deliver: the gripper has released the item (once; reported)
+    final_planned: jax.Array  # bool, deliver: the segment planned to follow is Eq. 1's last (alpha = 1)
+    final_running: jax.Array  # bool, deliver: the running segment is Eq. 1's last
 
 
 def init_metrics(horizon_s: float) -> Metrics:
@@ -102,6 +112,10 @@ def init_metrics(horizon_s: float) -> Metrics:
         soft_success=jnp.asarray(0.0),
         soft_time_s=jnp.asarray(0.0),
         events=jnp.asarray(0, jnp.uint32),
+        endpoint_marked=jnp.array(False),
+        released=jnp.array(False),
+        final_planned=jnp.array(False),
+        final_running=jnp.array(False),
     )
 
 
@@ -117,8 +131,8 @@ def criterion(kind: str, geo: Geometry, tol_m: float, tip_m, aim_m, target_pos_m
         return ok, jnp.array(False), jnp.maximum(jnp.linalg.norm(tip_m - target_pos_m) - r, 0.0), dist
     local = target_rot.T @ (tip_m - aim_m)  # target frame: the disc / face front is at local y = 0, facing -y
     if kind == "aim":  # reached the disc (< tol); accuracy = distance to the centre (Sec. 3.3)
-        ok = (local[1] >= -tol_m) & (jnp.linalg.norm(local[jnp.array([0, 2])]) < geo.disc_radius_m)
-        return ok, jnp.array(False), dist, jnp.linalg.norm(local[jnp.array([0, 2])])
+        ok = (local[1] >= -tol_m) & (safe_norm(local[jnp.array([0, 2])]) < geo.disc_radius_m)
+        return ok, jnp.array(False), dist, safe_norm(local[jnp.array([0, 2])])
     if kind == "mouth":  # contact with the face; success if inside the mouth (Sec. 3.4)
         (z_lo, z_hi), (hx, hz) = geo.face_z_m, geo.mouth_half_m
         contact = (local[1] >= -tol_m) & (jnp.abs(local[0]) < geo.face_half_x_m) & (local[2] > z_lo) & (local[2] < z_hi)
@@ -128,6 +142,7 @@ def criterion(kind: str, geo: Geometry, tol_m: float, tip_m, aim_m, target_pos_m
         raise ValueError(f"unknown criterion {kind!r} (known: {', '.join(CRITERIA)})")
     # deliver: the item released over the palm: the gripper within DELIVER_RADIUS_M of the palm
     # centre horizontally (the 5 cm cube then lands on the ~9 x 11 cm palm) and DELIVER_HEIGHT_M above it (Sec. 3.5).
+    # The loop scores it at the release tick only (`release_step`, `deliver_outcome`).
     above = tip_m - aim_m
     lo, hi = DELIVER_HEIGHT_M
     ok = (jnp.linalg.norm(above[:2]) < DELIVER_RADIUS_M) & (above[2] > lo) & (above[2] < hi)
@@ -165,24 +180,106 @@ def ray_code(*counts) -> jax.Array:
     return jnp.sum(flat * mix, dtype=jnp.uint32)
 
 
-def measure(m: Metrics, *, ok, bad, dist_m, acc_m, counts, t_s, n_segments, mode, have, ik_failed, soft, events):
+def endpoint_step(reached, marked, accuracy_m, acc_m, at_rest):
+    """The bulls-eye's endpoint (Sec. 3.3): "For each servo action which reached the target
+    (< 5 mm) a point was plotted on the target to mark the endpoint location. The error
+    distance to the target center was subsequently measured".
+
+    The point marks where the action ended: where the tip came to rest after reaching. So
+    from the first tick of success up to and including the first tick at which the arm is at
+    rest (its segment's reference has ended: the arm stops, Conclusions 3), the accuracy
+    follows the tip's in-plane distance from the disc centre (`criterion` 'aim'); from then
+    on it is that mark. A reach that does not come to rest within the horizon is marked at
+    the last tick (assumed). reached: success at or before this tick; acc_m: this tick's
+    in-plane distance; at_rest: the arm at rest at the tick's start. Returns (accuracy_m, marked).
+    """
+    track = reached & ~marked
+    return jnp.where(track, acc_m, accuracy_m), marked | (reached & at_rest)
+
+
+def final_approach(y_from_m, aim_m, near_m) -> jax.Array:
+    """Whether a segment planned from y_k(t0) = y_from_m towards aim_m is the last of Eq. 1
+    (Sec. 2.3): "When the target is less than 2 cm away, the discount used is alpha = 1.0",
+    so the planned end is the aim point itself. NaN-free (also at y == aim)."""
+    return safe_norm(jnp.asarray(aim_m) - jnp.asarray(y_from_m)) < near_m
+
+
+def release_step(m: Metrics, *, plan_now, final_now, boundary, at_rest):
+    """The gripper's release decision (Sec. 3.5): "a two-finger Robotiq gripper ... releases
+    the item above the palm".
+
+    The item is released once, at the end of the final approach: the first tick at which the
+    arm is at rest at the end of a segment planned with Eq. 1's alpha = 1 (`final_approach`:
+    the estimate's release point was within goal.near_m of the segment's start, so the
+    segment ends on it). That is the controller's own decision, from its estimate; whether
+    the item lands on the palm is judged from the true scene at that tick (`criterion`
+    'deliver'). Assumed: the paper does not say when the gripper opens.
+
+    plan_now / final_now: a segment was planned this tick / it is final; boundary: a new
+    segment started this tick; at_rest: the arm at rest at the tick's start (the running
+    segment, before this tick's boundary). Returns (release now, final_planned, final_running).
+    """
+    release = at_rest & m.final_running & ~m.released
+    planned = jnp.where(plan_now, final_now, m.final_planned)
+    running = jnp.where(boundary, planned, m.final_running)
+    return release, planned, running
+
+
+def deliver_outcome(ok, release):
+    """(success, failed) of a delivery (Sec. 3.5): the item lands on the palm at its release,
+    or falls beside it; with one release, nothing succeeds after it."""
+    return ok & release, ~ok & release
+
+
+def measure(
+    m: Metrics,
+    *,
+    ok,
+    bad,
+    dist_m,
+    acc_m,
+    counts,
+    t_s,
+    n_segments,
+    mode,
+    have,
+    ik_failed,
+    soft,
+    events,
+    at_rest=False,
+    endpoint: bool = False,
+    release=None,
+):
     """The measure stage: Metrics after one tick.
 
-    ok / bad / dist_m / acc_m: this tick's `criterion`; counts: the tick is at or after the
-    scenario's goal tick; t_s: its time; n_segments: segments started before it; mode: the
-    Master's source; have: a valid estimate; ik_failed: a plan this tick whose IK did not
-    converge; soft: (soft min, soft success, soft time) from `soft_progress`; events: this
-    tick's code (`event_code`, `ray_code`).
+    ok / bad / dist_m / acc_m: this tick's `criterion` (for 'deliver', `deliver_outcome`);
+    counts: the tick is at or after the scenario's goal tick; t_s: its time; n_segments:
+    segments started before it; mode: the Master's source; have: a valid estimate;
+    ik_failed: a plan this tick whose IK did not converge; soft: (soft min, soft success,
+    soft time) from `soft_progress`; events: this tick's code (`event_code`, `ray_code`);
+    at_rest: the arm at rest at the tick's start; endpoint (static): accuracy at the
+    endpoint (`endpoint_step`, the bulls-eye) rather than at the first success; release:
+    None, or `release_step`'s (release now, final_planned, final_running) (deliver).
     """
     ok, bad = ok & counts, bad & counts
     first = ok & ~m.success & ~m.failed
+    success = m.success | first
     soft_min, soft_ok, soft_time = soft
+    if endpoint:
+        accuracy, marked = endpoint_step(success, m.endpoint_marked, m.accuracy_m, acc_m, at_rest)
+    else:
+        accuracy, marked = jnp.where(first, acc_m, m.accuracy_m), m.endpoint_marked
+    if release is None:
+        released, final_planned, final_running = m.released, m.final_planned, m.final_running
+    else:
+        release_now, final_planned, final_running = release
+        released = m.released | release_now
     return Metrics(
-        success=m.success | first,
+        success=success,
         failed=m.failed | (bad & ~m.success),
         time_to_goal_s=jnp.where(first, t_s, m.time_to_goal_s),
         iterations=jnp.where(first, n_segments, m.iterations),
-        accuracy_m=jnp.where(first, acc_m, m.accuracy_m),
+        accuracy_m=accuracy,
         final_distance_m=dist_m,
         min_distance_m=jnp.minimum(m.min_distance_m, dist_m),
         einh_ticks=m.einh_ticks + (mode == master.EINH).astype(jnp.int32),
@@ -192,4 +289,8 @@ def measure(m: Metrics, *, ok, bad, dist_m, acc_m, counts, t_s, n_segments, mode
         soft_success=soft_ok,
         soft_time_s=soft_time,
         events=m.events * jnp.uint32(EVENT_HASH) ^ events,
+        endpoint_marked=marked,
+        released=released,
+        final_planned=final_planned,
+        final_running=final_running,
     )

@@ -107,7 +107,7 @@ def _static_fingerprint(cfg: C.Config, monkeypatch) -> tuple:
         task.execution,
         s.fusion,
         exp.name,
-        len(exp.labels),
+        tuple(exp.labels),  # the protocol's cases (the ball's waypoint order names its starts)
         exp.task.n_ticks,
     )
 

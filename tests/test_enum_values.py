@@ -33,6 +33,7 @@ def test_the_enum_keys_are_the_ones_covered():
         "planner.planning",
         "planner.execution",
         "experiment.name",
+        "experiment.ball_order",
     }
 
 

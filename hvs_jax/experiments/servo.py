@@ -73,6 +73,16 @@ def ball_waypoints(centre_m=(0.0, -0.15, 0.7), size_m=(1.0, 0.5, 0.5)) -> np.nda
     return pts[order]
 
 
+def random_starts(rng: np.random.Generator, n_waypoints: int, repeats: int = 1) -> np.ndarray:
+    """For each action (waypoint i, repeated `repeats` times, i-major) the index of its start
+    waypoint, drawn uniformly among the other n_waypoints - 1 (Sec. 3.2: the ball "moved
+    randomly"; assumed: each action on its own, so not a permutation, and never from the
+    waypoint itself). The same generator state gives the same starts."""
+    goal = np.repeat(np.arange(n_waypoints), repeats)
+    j = rng.integers(0, n_waypoints - 1, size=goal.shape)
+    return j + (j >= goal)
+
+
 def moving_path(start_m, end_m, n_ticks: int, tick_s: float, speed_m_s=MOVE_SPEED_M_S, hold_ticks: int = 0):
     """(n_ticks, 3): hold at start for hold_ticks, move at speed_m_s to end, then pause there."""
     start, end = np.asarray(start_m, np.float32), np.asarray(end_m, np.float32)
@@ -154,7 +164,13 @@ def build(
     execution: str | None = None,
     planning: str | None = None,
 ) -> Experiment:
-    """Build experiment `name` ('ball', 'bullseye', 'straw', 'hand', 'free'); None: from cfg."""
+    """Build experiment `name` ('ball', 'bullseye', 'straw', 'hand', 'free'); None: from cfg.
+
+    The ball's actions start as cfg.experiment.ball_order says: 'tour' (each from the
+    previous waypoint of the walk, `ball_waypoints`) or 'random' (`random_starts`, from
+    `seed`). The bulls-eye's accuracy is where the tip comes to rest and the hand's delivery
+    one release at the end of the final approach (metrics.endpoint_step, release_step).
+    """
     if name not in EXPERIMENTS:
         raise ValueError(f"unknown experiment {name!r} (known: {', '.join(EXPERIMENTS)})")
     cfg = cfg or config_lib.Config()
@@ -172,7 +188,15 @@ def build(
         horizon_s = horizon_s or 25.0
         n = int(round(horizon_s / tick))
         pts = ball_waypoints()
-        if name == "ball":
+        if name == "ball" and cfg.experiment.ball_order == "random":
+            # Each action from a waypoint drawn among the other 21, per repeat (Sec. 3.2, "moved randomly").
+            src = random_starts(rng, 22, repeats)
+            goal = np.repeat(np.arange(22), repeats)
+            labels = [f"waypoint {i} from {j}" for i, j in zip(goal, src)]
+            paths = [moving_path(pts[j], pts[i], n, tick, hold_ticks=5) for i, j in zip(goal, src)]
+            starts = pts[src]
+            repeats = 1  # drawn per rollout above
+        elif name == "ball":  # tour: each action starts where the previous waypoint's action ended
             prev, cur = np.roll(pts, 1, axis=0), pts
             labels = [f"waypoint {i}" for i in range(22)]
             paths = [moving_path(a, b, n, tick, hold_ticks=5) for a, b in zip(prev, cur)]
@@ -186,7 +210,7 @@ def build(
                 paths.append(path[:n])
                 starts.append(wp[0])
                 labels.append(f"free {k}")
-        # Start: touching the previous waypoint's ball (the previous action converged there).
+        # Start: touching the start waypoint's ball (the previous action converged there).
         q0 = _ik_starts(wc, np.asarray(starts), np.tile(TOWARD_OPERATOR, (len(starts), 1)), home)
         quat = IDENTITY_QUAT
         task = loop.Task(

@@ -1,0 +1,255 @@
+"""The protocols of Sec. 3.2-3.5 as written, against hand computations.
+
+- bulls-eye (Sec. 3.3): "a point was plotted on the target to mark the endpoint location":
+  the accuracy is the in-plane distance from the disc centre where the tip comes to rest
+  after reaching, not where it first came within 5 mm;
+- hand (Sec. 3.5): the gripper "releases the item above the palm" once, at the end of the
+  final approach (the rest after a segment planned with alpha = 1); the release succeeds
+  only over the palm, and nothing succeeds after it;
+- ball (Sec. 3.2): the waypoints as a tour or "moved randomly", each action from a start
+  drawn among the other 21 (experiment.ball_order).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hvs_jax import config as C
+from hvs_jax import metrics as M
+from hvs_jax.experiments import servo
+
+TOL_M = M.SUCCESS_TOL_M
+EXACT_M = 1e-6  # float32 distances of a few centimetres
+DISC_R_M = 0.075  # a 15 cm disc (workcell.xml geom 'bullseye')
+GEO = M.Geometry(
+    ball_radius_m=0.035, disc_radius_m=DISC_R_M, face_half_x_m=0.1, face_z_m=(-0.06, 0.14), mouth_half_m=(0.05, 0.02)
+)
+EYE = np.eye(3, dtype=np.float32)  # target frame = world: the disc's front is y = 0, facing -y
+NO_SOFT = (jnp.asarray(M.NO_DISTANCE_M), jnp.asarray(0.0), jnp.asarray(0.0))
+
+
+def _tick(m, kind, tip, aim, *, at_rest, endpoint=False, release=None, counts=True, t_s=0.0):
+    """One measure stage on a hand-made tick (target at aim, world-aligned)."""
+    tip, aim = jnp.asarray(tip, jnp.float32), jnp.asarray(aim, jnp.float32)
+    ok, bad, dist, acc = M.criterion(kind, GEO, TOL_M, tip, aim, aim, jnp.asarray(EYE))
+    if release is not None:
+        ok, bad = M.deliver_outcome(ok, release[0])
+    return M.measure(
+        m,
+        ok=ok,
+        bad=bad,
+        dist_m=dist,
+        acc_m=acc,
+        counts=jnp.asarray(counts),
+        t_s=jnp.asarray(t_s, jnp.float32),
+        n_segments=jnp.asarray(0, jnp.int32),
+        mode=jnp.asarray(0, jnp.int32),
+        have=jnp.array(True),
+        ik_failed=jnp.array(False),
+        soft=NO_SOFT,
+        events=jnp.asarray(0, jnp.uint32),
+        at_rest=jnp.asarray(at_rest),
+        endpoint=endpoint,
+        release=release,
+    )
+
+
+# ----------------------------------------------------------------- bulls-eye endpoint (Sec. 3.3)
+
+CENTRE = np.array([0.1, 0.45, 0.7], np.float32)
+
+
+def _on_disc(dx, dz, depth=0.0):
+    """A tip at in-plane offset (dx, dz) from the centre, depth m in front of the disc (-y)."""
+    return CENTRE + np.array([dx, -depth, dz], np.float32)
+
+
+def test_a_tip_resting_at_a_known_offset_gives_that_offset():
+    """Reached mid-segment at (1 cm, 0) while still sliding, comes to rest at (3, -2) cm,
+    later nudged to (0.5, 0) cm: the mark is the rest point, |(0.03, -0.02)| = 36.06 mm."""
+    path = [  # (tip, arm at rest at the tick's start)
+        (_on_disc(0.05, 0.05, depth=0.10), True),  # start: far in front, at rest (not reached)
+        (_on_disc(0.04, 0.03, depth=0.03), False),  # approaching
+        (_on_disc(0.01, 0.0, depth=0.004), False),  # first tick within 5 mm: reached
+        (_on_disc(0.02, -0.01, depth=-0.002), False),  # still moving (just through the disc face)
+        (_on_disc(0.03, -0.02, depth=-0.003), True),  # the arm stops: the endpoint
+        (_on_disc(0.005, 0.0, depth=-0.003), True),  # a later correction moves the tip
+    ]
+    m = M.init_metrics(10.0)
+    for tip, rest in path:
+        m = _tick(m, "aim", tip, CENTRE, at_rest=rest, endpoint=True)
+    assert bool(m.success) and bool(m.endpoint_marked)
+    assert float(m.accuracy_m) == pytest.approx(np.hypot(0.03, 0.02), abs=EXACT_M)
+    # Without the endpoint rule (the other criteria): the offset at the first success tick.
+    m0 = M.init_metrics(10.0)
+    for tip, rest in path:
+        m0 = _tick(m0, "aim", tip, CENTRE, at_rest=rest, endpoint=False)
+    assert float(m0.accuracy_m) == pytest.approx(0.01, abs=EXACT_M)
+
+
+def test_the_endpoint_is_the_reach_itself_when_the_arm_is_at_rest_then_and_the_last_tick_if_it_never_rests():
+    m = _tick(M.init_metrics(5.0), "aim", _on_disc(0.0, 0.02), CENTRE, at_rest=True, endpoint=True)
+    m = _tick(m, "aim", _on_disc(0.04, 0.0), CENTRE, at_rest=False, endpoint=True)
+    assert float(m.accuracy_m) == pytest.approx(0.02, abs=EXACT_M)
+    m = _tick(M.init_metrics(5.0), "aim", _on_disc(0.0, 0.02), CENTRE, at_rest=False, endpoint=True)
+    m = _tick(m, "aim", _on_disc(0.0, -0.01), CENTRE, at_rest=False, endpoint=True)
+    assert not bool(m.endpoint_marked) and float(m.accuracy_m) == pytest.approx(0.01, abs=EXACT_M)
+
+
+def test_the_endpoint_is_nan_free_under_jit_and_grad():
+    """A tip exactly on the centre (zero in-plane offset) gives accuracy 0 and a finite gradient."""
+
+    def acc(tip):
+        m = _tick(M.init_metrics(5.0), "aim", tip, CENTRE, at_rest=True, endpoint=True)
+        return m.accuracy_m
+
+    tip = jnp.asarray(CENTRE)
+    assert float(jax.jit(acc)(tip)) == 0.0
+    assert np.all(np.isfinite(np.asarray(jax.grad(acc)(tip))))
+
+
+# ----------------------------------------------------------------- hand delivery (Sec. 3.5)
+
+PALM = np.array([0.35, -0.2, 0.6], np.float32)
+RELEASE_M = 0.13  # servo.build: the gripper tip 13 cm above the palm at release
+OFF_PALM_M = 0.05  # 5 cm beside the palm centre: beyond DELIVER_RADIUS_M, the cube misses
+
+
+def _deliver(ticks):
+    """Run (tip, plan_now, final_now, boundary, at_rest) ticks through release_step and measure."""
+    m = M.init_metrics(10.0)
+    for k, (tip, plan_now, final_now, boundary, rest) in enumerate(ticks):
+        rel = M.release_step(
+            m,
+            plan_now=jnp.asarray(plan_now),
+            final_now=jnp.asarray(final_now),
+            boundary=jnp.asarray(boundary),
+            at_rest=jnp.asarray(rest),
+        )
+        m = _tick(m, "deliver", tip, PALM, at_rest=rest, release=rel, t_s=0.1 * k)
+    return m
+
+
+ABOVE = PALM + np.array([0.0, 0.0, RELEASE_M], np.float32)
+BESIDE = PALM + np.array([OFF_PALM_M, 0.0, RELEASE_M], np.float32)
+HIGH = PALM + np.array([0.0, 0.0, 0.35], np.float32)
+
+
+def _approach(final_tip, final=True, tail=()):
+    """At rest high above; a non-final segment; then a segment planned final, ending at final_tip."""
+    return [
+        (HIGH, True, False, True, True),  # plan (alpha 0.8) and start it
+        (HIGH - [0, 0, 0.1], False, False, False, False),  # moving
+        (final_tip + [0, 0, 0.01], True, final, True, True),  # at rest: no release (not final); plan the last
+        (final_tip + [0, 0, 0.005], False, False, False, False),  # moving
+        (final_tip, False, False, False, True),  # at rest at the end of the final segment: release
+        *tail,
+    ]
+
+
+def test_a_release_above_the_palm_succeeds_at_the_end_of_the_final_approach():
+    m = _deliver(_approach(ABOVE))
+    assert bool(m.released) and bool(m.success) and not bool(m.failed)
+    assert float(m.time_to_goal_s) == pytest.approx(0.4, abs=1e-6)  # the release tick, not before
+    # the same rest over the palm after a non-final segment: no release, no success
+    m = _deliver(_approach(ABOVE, final=False))
+    assert not bool(m.released) and not bool(m.success)
+
+
+def test_a_release_5_cm_off_the_palm_fails_and_nothing_succeeds_after_it():
+    later = (  # the arm then plans another final segment and rests right above the palm
+        (ABOVE + [0, 0, 0.01], True, True, True, True),
+        (ABOVE, False, False, False, True),
+        (ABOVE, False, False, False, True),
+    )
+    m = _deliver(_approach(BESIDE, tail=later))
+    assert bool(m.released) and bool(m.failed) and not bool(m.success)
+    # passing over the palm before the release is no delivery either
+    pass_over = [(ABOVE, False, False, False, False)] + _approach(BESIDE)
+    assert not bool(_deliver(pass_over).success)
+
+
+def test_the_release_point_geometry_is_the_criterion_s():
+    """Hand computation of 'over the palm' at the release: within DELIVER_RADIUS_M horizontally."""
+    for dx, want in ((0.0, True), (M.DELIVER_RADIUS_M - 0.002, True), (OFF_PALM_M, False)):
+        tip = PALM + np.array([dx, 0.0, RELEASE_M], np.float32)
+        ok, *_ = M.criterion("deliver", GEO, TOL_M, jnp.asarray(tip), jnp.asarray(PALM), jnp.asarray(PALM), EYE)
+        assert bool(ok) == want, dx
+
+
+@pytest.mark.parametrize("gap_m, final", [(0.019, True), (0.021, False), (0.0, True)])
+def test_final_approach_is_eq1_alpha_1_rule(gap_m, final):
+    """Sec. 2.3: alpha = 1 when the target is less than 2 cm away (goal.near_m)."""
+    y = jnp.asarray([0.1, 0.2, 0.8])
+    aim = y + jnp.asarray([0.6, 0.0, 0.8]) * gap_m
+    assert bool(M.final_approach(y, aim, 0.02)) == final
+    g = jax.grad(lambda a: M.final_approach(y, a, 0.02).astype(jnp.float32))(aim)
+    assert np.all(np.isfinite(np.asarray(g)))
+
+
+# ----------------------------------------------------------------- ball waypoint order (Sec. 3.2)
+
+N_WP = 22
+DRAWS = 440_000  # starts drawn for the uniformity check: 20000 per waypoint, ~952 per (waypoint, start)
+UNIFORM_TOL = 0.25  # |count / expected - 1| per (waypoint, start): ~7.7 sigma of a Poisson 952
+
+
+def test_random_starts_exclude_the_waypoint_itself_and_are_uniform_over_the_other_21():
+    src = servo.random_starts(np.random.default_rng(3), N_WP, repeats=DRAWS // N_WP)
+    goal = np.repeat(np.arange(N_WP), DRAWS // N_WP)
+    assert src.shape == goal.shape and np.all(src != goal) and src.min() >= 0 and src.max() < N_WP
+    for i in range(N_WP):
+        counts = np.bincount(src[goal == i], minlength=N_WP)
+        assert counts[i] == 0
+        expected = (DRAWS // N_WP) / (N_WP - 1)
+        assert np.all(np.abs(np.delete(counts, i) / expected - 1) < UNIFORM_TOL), i
+
+
+def test_random_starts_same_seed_same_order_and_no_permutation():
+    a = servo.random_starts(np.random.default_rng(7), N_WP)
+    b = servo.random_starts(np.random.default_rng(7), N_WP)
+    c = servo.random_starts(np.random.default_rng(8), N_WP)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+    # each action draws on its own: over a few seeds, some start serves two waypoints
+    assert any(len(set(servo.random_starts(np.random.default_rng(s), N_WP))) < N_WP for s in range(5))
+
+
+def _starts_and_goals(exp):
+    paths = np.asarray(exp.scenarios.target_pos_m)
+    return paths[:, 0], paths[:, -1]
+
+
+@pytest.fixture(scope="module")
+def ball_builds():
+    # 15 s: long enough to arrive from the farthest start (1.22 m at 10 cm/s)
+    tour = servo.build("ball", C.Config(), seed=5, horizon_s=15.0)
+    cfg = C.with_sets(C.Config(), ["experiment.ball_order=random"])  # as --set takes it
+    rnd = servo.build("ball", cfg, seed=5, horizon_s=15.0)
+    again = servo.from_config(C.replace(cfg, {"experiment.horizon_s": 15.0}), seed=5)
+    return tour, rnd, again
+
+
+def test_the_tour_starts_each_action_at_the_previous_waypoint(ball_builds):
+    tour, _, _ = ball_builds
+    start, goal = _starts_and_goals(tour)
+    pts = servo.ball_waypoints()
+    np.testing.assert_allclose(goal, pts, atol=EXACT_M)
+    np.testing.assert_allclose(start, np.roll(pts, 1, axis=0), atol=EXACT_M)
+
+
+def test_the_random_order_starts_each_action_at_another_waypoint_seeded(ball_builds):
+    _, rnd, again = ball_builds
+    pts = servo.ball_waypoints()
+    start, goal = _starts_and_goals(rnd)
+    np.testing.assert_allclose(goal, pts, atol=EXACT_M)  # every waypoint once, in order
+    src = servo.random_starts(np.random.default_rng(5), N_WP)  # the build's draw, recomputed
+    np.testing.assert_allclose(start, pts[src], atol=EXACT_M)
+    assert rnd.labels == [f"waypoint {i} from {j}" for i, j in enumerate(src)]
+    np.testing.assert_array_equal(np.asarray(again.scenarios.q0), np.asarray(rnd.scenarios.q0))
+    np.testing.assert_array_equal(np.asarray(again.scenarios.target_pos_m), np.asarray(rnd.scenarios.target_pos_m))
+    # the start pose touches the start waypoint's ball (as the tour's touches the previous one)
+    assert len(rnd.labels) == N_WP and np.all(np.isfinite(np.asarray(rnd.scenarios.q0)))
