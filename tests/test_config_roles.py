@@ -104,6 +104,7 @@ def _static_fingerprint(cfg: C.Config, monkeypatch) -> tuple:
         task.control_every,
         task.schedule,
         task.planning,
+        task.path,
         task.execution,
         s.fusion,
         exp.name,

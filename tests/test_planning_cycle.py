@@ -56,6 +56,7 @@ def _stage(wc, planning: str):
             st, pl = segments.plan_step(
                 wc,
                 planning,
+                wc.config.planner.path,
                 "operator",
                 0.0,
                 None,
