@@ -280,6 +280,15 @@ class MasterConfig:
         "hybrid", "-", "paper Sec. 3: Hybrid or Kinect-only", choices=("hybrid", "kinect_only"), role=TRACED
     )
     hysteresis_m: float = param(0.05, "m", "paper Sec. 2.1: 5 cm EtoH -> EinH", 0.0, 0.5, role=TUNABLE)
+    hysteresis_on: str = param(
+        "depth",
+        "-",
+        "paper Sec. 2.1 + abstract: the 5 cm EtoH -> EinH threshold is a distance ('depending on the distance"
+        " between the robot and target', 'once the robot is close enough'): depth = 5 cm inside the far"
+        " 40 cm bound, in the 45 deg view laterally (our reading); frustum = 5 cm inside all six planes",
+        choices=("depth", "frustum"),
+        role=STATIC,
+    )
     exit_margin_m: float = param(
         0.0,
         "m",

@@ -106,6 +106,7 @@ def _static_fingerprint(cfg: C.Config, monkeypatch) -> tuple:
         task.planning,
         task.execution,
         s.fusion,
+        s.hysteresis_on,
         exp.name,
         tuple(exp.labels),  # the protocol's cases (the ball's waypoint order names its starts)
         exp.task.n_ticks,

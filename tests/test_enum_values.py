@@ -29,6 +29,7 @@ def test_the_enum_keys_are_the_ones_covered():
         "sim.integrator",
         "master.mode",
         "master.fusion",
+        "master.hysteresis_on",
         "planner.planning",
         "planner.path",
         "planner.execution",

@@ -106,10 +106,16 @@ def test_fusion_all_and_inverse_variance():
     np.testing.assert_allclose(w, [4 / 6, 1 / 6, 1 / 6, 0], rtol=1e-5)
 
 
+def _pair(m):
+    """A six-plane margin as the Master's [inside, range] pair under hysteresis_on = "frustum"."""
+    m = jnp.asarray(m, jnp.float32)
+    return jnp.stack([m, m], axis=-1)
+
+
 def _run_master(etoh_margins, einh_detected, einh_margins, hysteresis=0.05, mode=master.ETOH, kinect_only=False):
     modes = []
     for a, b, c in zip(etoh_margins, einh_detected, einh_margins):
-        mode = master.switch(mode, a, b, c, hysteresis, kinect_only)
+        mode = master.switch(mode, _pair(a), b, c, hysteresis, kinect_only)
         modes.append(int(mode))
     return modes
 
@@ -143,16 +149,16 @@ def test_soft_switch_tends_to_the_hard_rule(p_einh):
     rng = np.random.default_rng(1)
     a, c = rng.uniform(-0.1, 0.15, 200), rng.uniform(-0.1, 0.15, 200)
     b = rng.uniform(size=200) < 0.7
-    hard = np.array([int(master.switch(int(p_einh), x, y, z, 0.05)) for x, y, z in zip(a, b, c)])
+    hard = np.array([int(master.switch(int(p_einh), _pair(x), y, z, 0.05)) for x, y, z in zip(a, b, c)])
     errs = []
     for t in (1e-2, 1e-3, 1e-5):
-        soft = np.asarray(master.switch_soft(p_einh, a, b.astype(float), c, 0.05, t))
+        soft = np.asarray(master.switch_soft(p_einh, _pair(a), b.astype(float), c, 0.05, t))
         errs.append(np.abs(soft - hard).mean())
     assert errs[0] > errs[1] > errs[2] and errs[2] < 1e-3
 
 
 def test_exit_margin_leaves_einh_earlier():
     """master.exit_margin_m: EinH is left once the target is less than the margin inside the frustum."""
-    stay = master.switch(master.EINH, 0.2, True, 0.03, 0.05, False, 0.0)
-    leave = master.switch(master.EINH, 0.2, True, 0.03, 0.05, False, 0.04)
+    stay = master.switch(master.EINH, _pair(0.2), True, 0.03, 0.05, False, 0.0)
+    leave = master.switch(master.EINH, _pair(0.2), True, 0.03, 0.05, False, 0.04)
     assert int(stay) == master.EINH and int(leave) == master.ETOH

@@ -1,8 +1,10 @@
 """The Master: EtoH/EinH source switching with hysteresis (paper Sec. 2.1).
 
-EtoH -> EinH once the target is inside the EinH frustum by the hysteresis margin (5 cm);
-EinH -> EtoH at once when the target leaves the frustum (by master.exit_margin_m, 0 in the
-paper: no hysteresis back) or is lost.
+EtoH -> EinH once the EtoH estimate of the target is inside the EinH frustum and the 5 cm
+hysteresis past the boundary it reads (`master.hysteresis_on`, camera.entry_margins_m:
+"depth", the default, 5 cm inside the far depth bound; "frustum", 5 cm inside all six
+planes); EinH -> EtoH at once when the target leaves the frustum (by master.exit_margin_m,
+0 in the paper: no hysteresis back) or is lost.
 A Kinect-only mode never switches. `switch_soft` is a relaxation with a temperature, for
 gradients, that tends to the hard rule as the temperature falls.
 """
@@ -19,23 +21,41 @@ ETOH = 0
 EINH = 1
 
 
+def entry_slack_m(etoh_margins_m, hysteresis_m):
+    """How far past the EtoH -> EinH threshold the EtoH estimate is [m]; >= 0: switch.
+
+    etoh_margins_m (..., 2) = [inside, range] from camera.entry_margins_m: the rule is
+    inside >= 0 and range >= hysteresis_m, i.e. min(inside, range - hysteresis_m) >= 0.
+    Paper Sec. 2.1: "There is a 5 cm hysteresis difference threshold when switching from
+    EtoH to EinH". Under "frustum" inside = range, so this is margin - hysteresis_m.
+    """
+    return jnp.minimum(etoh_margins_m[..., 0], etoh_margins_m[..., 1] - hysteresis_m)
+
+
 def switch(mode, etoh_margin_m, einh_detected, einh_margin_m, hysteresis_m, kinect_only=False, exit_margin_m=0.0):
     """Next source (ETOH or EINH).
 
-    etoh_margin_m: how far inside the EinH frustum the EtoH estimate of the target is [m];
+    etoh_margin_m (..., 2): [inside, range] margins of the EtoH estimate of the target in
+    the EinH frustum [m] (camera.entry_margins_m, under master.hysteresis_on);
     einh_detected / einh_margin_m: whether the stereo segmented the target, and how far
-    inside its frustum its own estimate lies.
+    inside its frustum (all six planes) its own estimate lies. Paper Sec. 2.1: "If the
+    target goes out of the EinH view-frustum, the master switches back ... There is no
+    hysteresis when switching from EinH to EtoH."
     """
-    to_einh = etoh_margin_m >= hysteresis_m
+    to_einh = entry_slack_m(etoh_margin_m, hysteresis_m) >= 0.0
     stay_einh = einh_detected & (einh_margin_m > exit_margin_m)
     nxt = jnp.where(mode == EINH, jnp.where(stay_einh, EINH, ETOH), jnp.where(to_einh, EINH, ETOH))
     return jnp.where(kinect_only, ETOH, nxt).astype(jnp.int32)
 
 
 def switch_soft(p_einh, etoh_margin_m, einh_detect_prob, einh_margin_m, hysteresis_m, temperature_m, exit_margin_m=0.0):
-    """Probability of EinH next, given probability p_einh now; -> `switch` as temperature -> 0."""
+    """Probability of EinH next, given probability p_einh now; -> `switch` as temperature -> 0.
+
+    The same margins as `switch`: entering is sigmoid(entry_slack_m / T), staying
+    einh_detect_prob * sigmoid((einh_margin_m - exit_margin_m) / T).
+    """
     t = jnp.maximum(temperature_m, 1e-6)
-    enter = jax.nn.sigmoid((etoh_margin_m - hysteresis_m) / t)
+    enter = jax.nn.sigmoid(entry_slack_m(etoh_margin_m, hysteresis_m) / t)
     stay = einh_detect_prob * jax.nn.sigmoid((einh_margin_m - exit_margin_m) / t)
     return (1.0 - p_einh) * enter + p_einh * stay
 
@@ -75,7 +95,8 @@ def master_step(
 
     temperature_m None: the hard rule (`switch`); a value: the relaxation, EinH with
     probability p_einh (`switch_soft`) and s the blend of the two estimates. Without an
-    EtoH estimate the last s is kept. Returns (state, have: a valid estimate this tick).
+    EtoH estimate the last s is kept. etoh_margin_m (2,): [inside, range] as in `switch`.
+    Returns (state, have: a valid estimate this tick).
     """
     etoh_margin_m = jnp.where(etoh_ok, etoh_margin_m, -1.0)
     s_etoh = jnp.where(etoh_ok, etoh_m, st.s_m)  # the last estimate when EtoH has none

@@ -36,6 +36,7 @@ class SensingSetup:
     pattern: np.ndarray  # (R, 2) unit-disk ray pattern
     edge_mask: np.ndarray  # (R,) 1.0 on the silhouette ring
     fusion: str
+    hysteresis_on: str  # master.hysteresis_on: the boundary the EtoH -> EinH hysteresis is on
 
 
 def sensing_setup(wc: Workcell, target: str, rays_per_camera: int = 16, fusion: str | None = None) -> SensingSetup:
@@ -54,6 +55,7 @@ def sensing_setup(wc: Workcell, target: str, rays_per_camera: int = 16, fusion: 
         pattern=pattern,
         edge_mask=edge,
         fusion=fusion or wc.config.master.fusion,
+        hysteresis_on=wc.config.master.hysteresis_on,
     )
 
 
@@ -123,6 +125,14 @@ def einh_margin_m(p: stereo.StereoParams, d: mjx.Data, s: SensingSetup, point_wo
     return stereo.frustum_margin_m(p, cam_pos, cam_rot, point_world)
 
 
+def einh_entry_margins_m(p: stereo.StereoParams, d: mjx.Data, s: SensingSetup, point_world) -> jax.Array:
+    """[inside, range] margins [m] of `point_world` in the EinH frustum under s.hysteresis_on,
+    for the Master's EtoH -> EinH rule (Sec. 2.1; camera.entry_margins_m)."""
+    cam_pos, cam_rot = d.cam_xpos[s.einh_cam], d.cam_xmat[s.einh_cam].reshape(3, 3)
+    p_cam = camera.to_camera(point_world, cam_pos, cam_rot)
+    return camera.entry_margins_m(p_cam, p.tan_half_h, p.tan_half_v, p.range_min_m, p.range_max_m, s.hysteresis_on)
+
+
 # ------------------------------------------------------------------ the sense stage (Sec. 3)
 
 
@@ -172,7 +182,7 @@ class Sensed:
     etoh_ok: jax.Array  # bool
     einh_m: jax.Array  # (3,) world: the EinH estimate, after rate and latency
     einh_ok: jax.Array  # bool
-    etoh_margin_m: jax.Array  # how far inside the EinH frustum etoh_m lies (Sec. 2.1)
+    etoh_margin_m: jax.Array  # (2,) [inside, range]: etoh_m in the EinH frustum (Sec. 2.1; einh_entry_margins_m)
     einh_margin_m: jax.Array  # how far inside it einh_m lies
     kinects: Detection  # (4, ...) each Kinect's detection as sensed this tick
     kinect_fresh: jax.Array  # bool: the Kinects fired this tick
@@ -222,7 +232,7 @@ def sense(
         etoh_ok=etoh[3] > 0.5,
         einh_m=einh[:3],
         einh_ok=einh[3] > 0.5,
-        etoh_margin_m=einh_margin_m(ps, d, s, etoh[:3]),
+        etoh_margin_m=einh_entry_margins_m(ps, d, s, etoh[:3]),
         einh_margin_m=einh_margin_m(ps, d, s, einh[:3]),
         kinects=kin_det,
         kinect_fresh=fresh,
