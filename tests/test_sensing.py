@@ -12,10 +12,11 @@ from hvs_jax.sensing import fusion, kinect, sense, stereo
 from hvs_jax.workcell import PARK_Z_M
 
 # Registration draws and the frame noises (Kinect temporal, stereo disparity) are set to
-# zero here, so the remaining errors come from the geometry, ToF noise, smear and quantisation: a few cm at most for the Kinects (the centroid sits
-# toward each camera by up to 2/3 of the ball radius, plus up to 2 cm of silhouette smear),
-# and for the stereo the same front-surface bias (2/3 r = 2.3 cm: pixels sample the sphere
-# uniformly in image area) plus about one depth plane (0.69 cm) and the point noise.
+# zero here, so the remaining errors come from the geometry, ToF noise, smear and
+# quantisation: a few cm at most for the Kinects (the centroid sits toward each camera by up
+# to 2/3 of the ball radius, plus up to 2 cm of silhouette smear), and for the stereo the
+# same front-surface bias (2/3 r = 2.3 cm: pixels sample the sphere uniformly in image area)
+# plus about one depth plane (0.69 cm) and the point noise.
 KINECT_NO_REG_TOL_M = 0.04
 STEREO_NO_HANDEYE_TOL_M = 0.035
 GAP_M = 0.08  # ball centre ahead of the touch tip, inside the stereo's frustum
