@@ -54,23 +54,31 @@ def _vec(*xs) -> tuple[float, ...]:
 class WorkcellConfig:
     """Geometry of the cell (paper Sec. 2, Fig. 1 and 4)."""
 
-    mount_height_m: float = param(1.6, "m", "assumed (paper gives none; docs/design.md)", 1.0, 2.5, role=STATIC)
+    mount_height_m: float = param(
+        1.6, "m", "assumed (paper gives none; docs/design.md) (docs/fidelity.md F-ns-mount)", 1.0, 2.5, role=STATIC
+    )
     kinect_positions_m: tuple = param(
         ((1.2, 1.2, 1.8), (-1.2, 1.2, 1.8), (-1.2, -1.2, 1.8), (1.2, -1.2, 1.8)),
         "m",
-        "assumed: the four top corners of the cell frame (paper Fig. 1, 4)",
+        "assumed: the four top corners of the cell frame (paper Fig. 1, 4) (docs/fidelity.md F-2-kinect-poses)",
         -3.0,
         3.0,
         length=(4, 3),
         role=STATIC,
     )
     kinect_look_at_m: tuple = param(
-        _vec(0.0, 0.0, 0.5), "m", "assumed: the centre of the workspace box", -3.0, 3.0, length=3, role=STATIC
+        _vec(0.0, 0.0, 0.5),
+        "m",
+        "assumed: the centre of the workspace box (docs/fidelity.md F-2-kinect-poses)",
+        -3.0,
+        3.0,
+        length=3,
+        role=STATIC,
     )
     tool: str = param(
         "touch",
         "-",
-        "paper Sec. 3: touch tip (3.2, 3.3), straw (3.4), gripper (3.5)",
+        "paper Sec. 3: touch tip (3.2, 3.3), straw (3.4), gripper (3.5) (docs/fidelity.md F-3.2-tip)",
         choices=("touch", "straw", "gripper"),
         role=STATIC,
     )
@@ -83,19 +91,25 @@ class ArmConfig:
     kp_nm_per_rad: tuple = param(
         _vec(4000, 4000, 2000, 500, 500, 300),
         "N m/rad",
-        "assumed: stiff position servo",
+        "assumed: stiff position servo (docs/fidelity.md F-ns-servo-gains)",
         1.0,
         1e5,
         length=6,
         role=STATIC,
     )
     kv_nms_per_rad: tuple = param(
-        _vec(250, 250, 120, 25, 25, 12), "N m s/rad", "assumed: about critical damping", 0.0, 1e4, length=6, role=STATIC
+        _vec(250, 250, 120, 25, 25, 12),
+        "N m s/rad",
+        "assumed: about critical damping (docs/fidelity.md F-ns-servo-gains)",
+        0.0,
+        1e4,
+        length=6,
+        role=STATIC,
     )
     joint_min_rad: tuple = param(
         _vec(-2 * PI, -2 * PI, -PI, -2 * PI, -2 * PI, -2 * PI),
         "rad",
-        "UR10 datasheet +-360 deg; elbow +-180 deg as the ROS URDF",
+        "UR10 datasheet +-360 deg; elbow +-180 deg as the ROS URDF (docs/fidelity.md F-2-ur10)",
         -2 * PI,
         2 * PI,
         length=6,
@@ -104,7 +118,7 @@ class ArmConfig:
     joint_max_rad: tuple = param(
         _vec(2 * PI, 2 * PI, PI, 2 * PI, 2 * PI, 2 * PI),
         "rad",
-        "as joint_min_rad",
+        "as joint_min_rad (docs/fidelity.md F-2-ur10)",
         -2 * PI,
         2 * PI,
         length=6,
@@ -113,7 +127,7 @@ class ArmConfig:
     max_velocity_rad_s: tuple = param(
         _vec(*(math.radians(v) for v in (120, 120, 180, 180, 180, 180))),
         "rad/s",
-        "UR10 datasheet: 120 deg/s shoulders, 180 deg/s elbow and wrists",
+        "UR10 datasheet: 120 deg/s shoulders, 180 deg/s elbow and wrists (docs/fidelity.md F-2.3-limits)",
         0.01,
         10.0,
         length=6,
@@ -123,7 +137,8 @@ class ArmConfig:
         _vec(2.16, 2.16, 3.15, 3.2, 3.2, 3.2),
         "rad/s^2",
         "MoveIt's UR10 limits, which timed the paper's MoveIt plans (Sec. 2.3): ros-industrial/universal_robot "
-        "kinetic-devel ur10_moveit_config/config/joint_limits.yaml (commit f54b360, 2015-08, unchanged to 2019)",
+        "kinetic-devel ur10_moveit_config/config/joint_limits.yaml (commit f54b360, 2015-08, unchanged to 2019) "
+        "(docs/fidelity.md F-2.3-limits)",
         0.01,
         50.0,
         length=6,
@@ -132,7 +147,8 @@ class ArmConfig:
     home_q_rad: tuple = param(
         _vec(2.002, -2.915, 1.7771, -2.0037, -2.002, 3.1416),
         "rad",
-        "assumed: touch tip at (0, 0, 0.7) m pointing at the operator (+y), stereo above the tool, by IK",
+        "assumed: touch tip at (0, 0, 0.7) m pointing at the operator (+y), stereo above the tool, by IK "
+        "(docs/fidelity.md F-ns-home)",
         -2 * PI,
         2 * PI,
         length=6,
@@ -144,19 +160,24 @@ class ArmConfig:
 class SimConfig:
     """Physics and control timing."""
 
-    timestep_s: float = param(0.002, "s", "assumed: 500 Hz physics", 1e-4, 0.02, role=STATIC)
+    timestep_s: float = param(
+        0.002, "s", "assumed: 500 Hz physics (docs/fidelity.md F-ns-physics)", 1e-4, 0.02, role=STATIC
+    )
     integrator: str = param(
         "implicitfast",
         "-",
-        "MuJoCo: implicit in the actuators' kv damping (MJX has no full implicit)",
+        "MuJoCo: implicit in the actuators' kv damping (MJX has no full implicit) (docs/fidelity.md F-ns-physics)",
         choices=("euler", "implicitfast", "rk4"),
         role=STATIC,
     )
-    control_dt_s: float = param(0.008, "s", "UR CB3 servo rate, 125 Hz", 1e-3, 0.1, role=STATIC)
+    control_dt_s: float = param(
+        0.008, "s", "UR CB3 servo rate, 125 Hz (docs/fidelity.md F-ns-servo-rate)", 1e-3, 0.1, role=STATIC
+    )
     tick_s: float = param(
         0.1,
         "s",
-        "the loop's tick: one EinH frame (paper Sec. 3: ~10 Hz); sensors, Master and planner act per tick",
+        "the loop's tick: one EinH frame (paper Sec. 3: ~10 Hz); sensors, Master and planner act per tick "
+        "(docs/fidelity.md F-ns-tick)",
         0.01,
         1.0,
         role=STATIC,
@@ -167,33 +188,71 @@ class SimConfig:
 class WorkspaceConfig:
     """Bounds on the planned end-effector goal (paper Sec. 2.3)."""
 
-    box_min_m: tuple = param(_vec(-0.9, -0.9, 0.2), "m", "paper Sec. 2.3", -3.0, 3.0, length=3, role=TRACED)
-    box_max_m: tuple = param(_vec(0.9, 0.9, 1.2), "m", "paper Sec. 2.3", -3.0, 3.0, length=3, role=TRACED)
-    yaw_limit_rad: float = param(PI / 4, "rad", "paper Sec. 2.3: |gamma*| <= pi/4", 0.0, PI, role=TRACED)
+    box_min_m: tuple = param(
+        _vec(-0.9, -0.9, 0.2), "m", "paper Sec. 2.3 (docs/fidelity.md F-2.3-box)", -3.0, 3.0, length=3, role=TRACED
+    )
+    box_max_m: tuple = param(
+        _vec(0.9, 0.9, 1.2), "m", "paper Sec. 2.3 (docs/fidelity.md F-2.3-box)", -3.0, 3.0, length=3, role=TRACED
+    )
+    yaw_limit_rad: float = param(
+        PI / 4, "rad", "paper Sec. 2.3: |gamma*| <= pi/4 (docs/fidelity.md F-2.3-yaw-limit)", 0.0, PI, role=TRACED
+    )
 
 
 @dataclass(frozen=True)
 class KinectConfig:
     """Kinect v2 depth sensing (EtoH), paper Sec. 2.2 and 3; Kinect v2 datasheet."""
 
-    fov_h_deg: float = param(70.6, "deg", "Kinect v2 datasheet (depth camera)", 10.0, 120.0, role=TRACED)
-    fov_v_deg: float = param(60.0, "deg", "Kinect v2 datasheet (depth camera)", 10.0, 120.0, role=TRACED)
-    width_px: float = param(512.0, "px", "Kinect v2 datasheet", 16.0, 4096.0, role=TRACED)
-    height_px: float = param(424.0, "px", "Kinect v2 datasheet", 16.0, 4096.0, role=TRACED)
-    range_min_m: float = param(0.5, "m", "Kinect v2 datasheet", 0.0, 10.0, role=TRACED)
-    range_max_m: float = param(4.5, "m", "Kinect v2 datasheet", 0.1, 10.0, role=TRACED)
-    rate_hz: float = param(5.0, "Hz", "paper Sec. 3: EtoH detections at ~5 Hz", 0.1, 100.0, role=STATIC)
-    latency_s: float = param(0.1, "s", "assumed: one detection pipeline stage", 0.0, 2.0, role=STATIC)
+    fov_h_deg: float = param(
+        70.6, "deg", "Kinect v2 datasheet (depth camera) (docs/fidelity.md F-2-kinect-sensor)", 10.0, 120.0, role=TRACED
+    )
+    fov_v_deg: float = param(
+        60.0, "deg", "Kinect v2 datasheet (depth camera) (docs/fidelity.md F-2-kinect-sensor)", 10.0, 120.0, role=TRACED
+    )
+    width_px: float = param(
+        512.0, "px", "Kinect v2 datasheet (docs/fidelity.md F-2-kinect-sensor)", 16.0, 4096.0, role=TRACED
+    )
+    height_px: float = param(
+        424.0, "px", "Kinect v2 datasheet (docs/fidelity.md F-2-kinect-sensor)", 16.0, 4096.0, role=TRACED
+    )
+    range_min_m: float = param(
+        0.5, "m", "Kinect v2 datasheet (docs/fidelity.md F-2-kinect-sensor)", 0.0, 10.0, role=TRACED
+    )
+    range_max_m: float = param(
+        4.5, "m", "Kinect v2 datasheet (docs/fidelity.md F-2-kinect-sensor)", 0.1, 10.0, role=TRACED
+    )
+    rate_hz: float = param(
+        5.0, "Hz", "paper Sec. 3: EtoH detections at ~5 Hz (docs/fidelity.md F-3-etoh-rate)", 0.1, 100.0, role=STATIC
+    )
+    latency_s: float = param(
+        0.1, "s", "assumed: one detection pipeline stage (docs/fidelity.md F-3-latency)", 0.0, 2.0, role=STATIC
+    )
     min_pixels: float = param(
-        40.0, "px", "assumed: segmentation threshold (morphological clean-up)", 0.0, 1e5, role=TRACED
+        40.0,
+        "px",
+        "assumed: segmentation threshold (morphological clean-up) (docs/fidelity.md F-2.2-segmentation)",
+        0.0,
+        1e5,
+        role=TRACED,
     )
     # Axial ToF noise sigma_z(z) = a0 + a1 z + a2 z^2 [mm], z in m: Fankhauser et al.,
     # "Kinect v2 for Mobile Robot Navigation: Evaluation and Modeling", ICAR 2015 (Fig. 7 fit).
     depth_noise_mm: tuple = param(
-        _vec(1.5, -0.5, 0.3), "mm, mm/m, mm/m^2", "Fankhauser et al. 2015", -10.0, 10.0, length=3, role=TRACED
+        _vec(1.5, -0.5, 0.3),
+        "mm, mm/m, mm/m^2",
+        "Fankhauser et al. 2015 (docs/fidelity.md F-3.3-kinect-errors)",
+        -10.0,
+        10.0,
+        length=3,
+        role=TRACED,
     )
     edge_smear_m: float = param(
-        0.02, "m", "assumed: over-smoothing pulls silhouette pixels back (paper Sec. 3.3)", 0.0, 0.2, role=TRACED
+        0.02,
+        "m",
+        "assumed: over-smoothing pulls silhouette pixels back (paper Sec. 3.3) (docs/fidelity.md F-3.3-kinect-errors)",
+        0.0,
+        0.2,
+        role=TRACED,
     )
     temporal_noise_m: float = param(
         0.02599,
@@ -220,7 +279,13 @@ class KinectConfig:
         role=TRACED,
     )
     calibration_centre_m: tuple = param(
-        _vec(0.0, 0.0, 0.5), "m", "assumed: registration is best at the cell centre", -3.0, 3.0, length=3, role=TRACED
+        _vec(0.0, 0.0, 0.5),
+        "m",
+        "assumed: registration is best at the cell centre (docs/fidelity.md F-2.1-april-grid)",
+        -3.0,
+        3.0,
+        length=3,
+        role=TRACED,
     )
 
 
@@ -228,17 +293,42 @@ class KinectConfig:
 class StereoConfig:
     """EinH stereo sensor on the bracket (paper Sec. 2; Honegger et al. 2017)."""
 
-    fov_h_deg: float = param(45.0, "deg", "paper Sec. 2: 45 deg wide frustum", 5.0, 120.0, role=TRACED)
-    width_px: float = param(720.0, "px", "paper Sec. 2", 16.0, 4096.0, role=TRACED)
-    height_px: float = param(480.0, "px", "paper Sec. 2", 16.0, 4096.0, role=TRACED)
-    range_min_m: float = param(0.20, "m", "paper Sec. 2: frustum from 20 cm", 0.0, 2.0, role=TRACED)
-    range_max_m: float = param(0.40, "m", "paper Sec. 2: frustum to 40 cm", 0.05, 5.0, role=TRACED)
-    depth_planes: float = param(30.0, "-", "paper Sec. 2: 30 depth planes (~0.7 cm steps)", 2.0, 1000.0, role=TRACED)
-    rate_hz: float = param(10.0, "Hz", "paper Sec. 3: EinH detections at ~10 Hz", 0.1, 100.0, role=STATIC)
-    latency_s: float = param(0.1, "s", "assumed", 0.0, 2.0, role=STATIC)
-    min_pixels: float = param(40.0, "px", "assumed: segmentation threshold", 0.0, 1e6, role=TRACED)
+    fov_h_deg: float = param(
+        45.0, "deg", "paper Sec. 2: 45 deg wide frustum (docs/fidelity.md F-2-stereo-frustum)", 5.0, 120.0, role=TRACED
+    )
+    width_px: float = param(720.0, "px", "paper Sec. 2 (docs/fidelity.md F-2-stereo-sensor)", 16.0, 4096.0, role=TRACED)
+    height_px: float = param(
+        480.0, "px", "paper Sec. 2 (docs/fidelity.md F-2-stereo-sensor)", 16.0, 4096.0, role=TRACED
+    )
+    range_min_m: float = param(
+        0.20, "m", "paper Sec. 2: frustum from 20 cm (docs/fidelity.md F-2-stereo-frustum)", 0.0, 2.0, role=TRACED
+    )
+    range_max_m: float = param(
+        0.40, "m", "paper Sec. 2: frustum to 40 cm (docs/fidelity.md F-2-stereo-frustum)", 0.05, 5.0, role=TRACED
+    )
+    depth_planes: float = param(
+        30.0,
+        "-",
+        "paper Sec. 2: 30 depth planes (~0.7 cm steps) (docs/fidelity.md F-2-stereo-quantisation)",
+        2.0,
+        1000.0,
+        role=TRACED,
+    )
+    rate_hz: float = param(
+        10.0, "Hz", "paper Sec. 3: EinH detections at ~10 Hz (docs/fidelity.md F-3-einh-rate)", 0.1, 100.0, role=STATIC
+    )
+    latency_s: float = param(0.1, "s", "assumed (docs/fidelity.md F-3-latency)", 0.0, 2.0, role=STATIC)
+    min_pixels: float = param(
+        40.0, "px", "assumed: segmentation threshold (docs/fidelity.md F-2.2-segmentation)", 0.0, 1e6, role=TRACED
+    )
     point_noise_m: float = param(
-        0.002, "m", "assumed: per-point stereo matching noise, along depth before the planes", 0.0, 0.1, role=TRACED
+        0.002,
+        "m",
+        "assumed: per-point stereo matching noise, along depth before the planes (docs/fidelity.md "
+        "F-2.2-einh-centroid)",
+        0.0,
+        0.1,
+        role=TRACED,
     )
     depth_noise_m: float = param(
         0.01867,
@@ -265,10 +355,20 @@ class StereoConfig:
         role=TRACED,
     )
     glossy_probability: float = param(
-        0.1, "-", "assumed: paper Sec. 3.2 failures from glossy-ball depth", 0.0, 1.0, role=TRACED
+        0.1,
+        "-",
+        "assumed: paper Sec. 3.2 failures from glossy-ball depth (docs/fidelity.md F-3.2-glossy)",
+        0.0,
+        1.0,
+        role=TRACED,
     )
     glossy_depth_bias_m: float = param(
-        0.015, "m", "assumed: depth read short on a glossy surface", 0.0, 0.2, role=TRACED
+        0.015,
+        "m",
+        "assumed: depth read short on a glossy surface (docs/fidelity.md F-3.2-glossy)",
+        0.0,
+        0.2,
+        role=TRACED,
     )
 
 
@@ -277,22 +377,30 @@ class MasterConfig:
     """The Master's EtoH/EinH switching (paper Sec. 2.1)."""
 
     mode: str = param(
-        "hybrid", "-", "paper Sec. 3: Hybrid or Kinect-only", choices=("hybrid", "kinect_only"), role=TRACED
+        "hybrid",
+        "-",
+        "paper Sec. 3: Hybrid or Kinect-only (docs/fidelity.md F-3.2-modes)",
+        choices=("hybrid", "kinect_only"),
+        role=TRACED,
     )
-    hysteresis_m: float = param(0.05, "m", "paper Sec. 2.1: 5 cm EtoH -> EinH", 0.0, 0.5, role=TUNABLE)
+    hysteresis_m: float = param(
+        0.05, "m", "paper Sec. 2.1: 5 cm EtoH -> EinH (docs/fidelity.md F-2.1-hysteresis)", 0.0, 0.5, role=TUNABLE
+    )
     hysteresis_on: str = param(
         "depth",
         "-",
-        "paper Sec. 2.1 + abstract: the 5 cm EtoH -> EinH threshold is a distance ('depending on the distance"
-        " between the robot and target', 'once the robot is close enough'): depth = 5 cm inside the far"
-        " 40 cm bound, in the 45 deg view laterally (our reading); frustum = 5 cm inside all six planes",
+        "paper Sec. 2.1 + abstract: the 5 cm EtoH -> EinH threshold is a distance ('depending on the distance "
+        "between the robot and target', 'once the robot is close enough'): depth = 5 cm inside the far 40 cm bound, "
+        "in the 45 deg view laterally (our reading); frustum = 5 cm inside all six planes (docs/fidelity.md "
+        "F-2.1-hysteresis)",
         choices=("depth", "frustum"),
         role=STATIC,
     )
     exit_margin_m: float = param(
         0.0,
         "m",
-        "paper Sec. 2.1: EinH -> EtoH once the target is less than this inside the frustum (0: on leaving)",
+        "paper Sec. 2.1: EinH -> EtoH once the target is less than this inside the frustum (0: on leaving) "
+        "(docs/fidelity.md F-2.1-no-hysteresis-back)",
         -0.1,
         0.2,
         role=TRACED,
@@ -300,7 +408,7 @@ class MasterConfig:
     fusion: str = param(
         "closest2",
         "-",
-        "paper Sec. 2.2: the two closest Kinects that see it, all four if that fails",
+        "paper Sec. 2.2: the two closest Kinects that see it, all four if that fails (docs/fidelity.md F-2.2-closest2)",
         choices=("closest2", "all", "inverse_variance"),
         role=STATIC,
     )
@@ -310,14 +418,22 @@ class MasterConfig:
 class GoalConfig:
     """The goal update, Eq. 1 (paper Sec. 2.3)."""
 
-    alpha: float = param(0.8, "-", "paper Sec. 2.3: movement discount alpha", 0.01, 1.0, role=TUNABLE)
+    alpha: float = param(
+        0.8, "-", "paper Sec. 2.3: movement discount alpha (docs/fidelity.md F-2.3-alpha)", 0.01, 1.0, role=TUNABLE
+    )
     near_m: float = param(
-        0.02, "m", "paper Sec. 2.3: alpha = 1 when the target is closer than 2 cm", 0.0, 0.5, role=TUNABLE
+        0.02,
+        "m",
+        "paper Sec. 2.3: alpha = 1 when the target is closer than 2 cm (docs/fidelity.md F-2.3-near)",
+        0.0,
+        0.5,
+        role=TUNABLE,
     )
     yaw_hold_m: float = param(
         0.05,
         "m",
-        "assumed: below this horizontal offset yaw(s - y) is noise, so a* keeps its yaw",
+        "assumed: below this horizontal offset yaw(s - y) is noise, so a* keeps its yaw (docs/fidelity.md "
+        "F-ns-yaw-hold)",
         0.0,
         1.0,
         role=TUNABLE,
@@ -329,23 +445,43 @@ class PlannerConfig:
     """Eq. 2 weights and the execution scheme (paper Sec. 2.3-2.4, Fig. 3)."""
 
     w1_m: float = param(
-        1e-3, "m", "assumed (paper: empirically set): W1 = 1 / w1_m^2 on the tip position", 1e-5, 1.0, role=TUNABLE
+        1e-3,
+        "m",
+        "assumed (paper: empirically set): W1 = 1 / w1_m^2 on the tip position (docs/fidelity.md F-2.3-weights)",
+        1e-5,
+        1.0,
+        role=TUNABLE,
     )
-    w2_rad: float = param(1e-2, "rad", "assumed: W2 = 1 / w2_rad^2 on the approach axis", 1e-4, 10.0, role=TUNABLE)
-    c_rad: float = param(1.0, "rad", "assumed: C = 1 / c_rad^2 on the joint change", 1e-3, 1e3, role=TUNABLE)
+    w2_rad: float = param(
+        1e-2,
+        "rad",
+        "assumed: W2 = 1 / w2_rad^2 on the approach axis (docs/fidelity.md F-2.3-weights)",
+        1e-4,
+        10.0,
+        role=TUNABLE,
+    )
+    c_rad: float = param(
+        1.0,
+        "rad",
+        "assumed: C = 1 / c_rad^2 on the joint change (docs/fidelity.md F-2.3-weights)",
+        1e-3,
+        1e3,
+        role=TUNABLE,
+    )
     planning: str = param(
         "stop_and_go",
         "-",
         "paper Conclusions 3: the real arm stopped before each new plan, a ~1 Hz cycle (planner.cycle_s); "
-        "'parallel': Fig. 3 / Sec. 2.4, the next segment starts once execution and planning are complete",
+        "'parallel': Fig. 3 / Sec. 2.4, the next segment starts once execution and planning are complete "
+        "(docs/fidelity.md F-2.4-parallel)",
         choices=("parallel", "stop_and_go"),
         role=STATIC,
     )
     planning_s: float = param(
         0.03,
         "s",
-        "paper Sec. 2.4: 'The planner typically takes about 30ms per segment'; a segment starts no sooner "
-        "than this after its plan began",
+        "paper Sec. 2.4: 'The planner typically takes about 30ms per segment'; a segment starts no sooner than this "
+        "after its plan began (docs/fidelity.md F-2.4-timing)",
         0.0,
         1.0,
         role=TRACED,
@@ -353,8 +489,8 @@ class PlannerConfig:
     cycle_s: float = param(
         1.0,
         "s",
-        "paper Conclusions 3: 'limits the servoing cycle to ~1 Hz in practice'; stop_and_go: a segment "
-        "starts at least this after the previous one started",
+        "paper Conclusions 3: 'limits the servoing cycle to ~1 Hz in practice'; stop_and_go: a segment starts at "
+        "least this after the previous one started (docs/fidelity.md F-4-cycle)",
         0.0,
         10.0,
         role=TRACED,
@@ -369,7 +505,7 @@ class PlannerConfig:
     execution: str = param(
         "physics",
         "-",
-        "MJX physics, or kinematic (the arm follows the reference exactly)",
+        "MJX physics, or kinematic (the arm follows the reference exactly) (docs/fidelity.md F-2.4-actual-differs)",
         choices=("physics", "kinematic"),
         role=STATIC,
     )
@@ -382,20 +518,32 @@ class ExperimentConfig:
     name: str = param(
         "ball",
         "-",
-        "paper Sec. 3.2 ball, 3.3 bullseye, 3.4 straw, 3.5 hand; free motion",
+        "paper Sec. 3.2 ball, 3.3 bullseye, 3.4 straw, 3.5 hand; free motion (docs/fidelity.md F-3-experiments)",
         choices=("ball", "bullseye", "straw", "hand", "free"),
         role=STATIC,
     )
-    repeats: int = param(1, "-", "rollouts per protocol case (each with its own noise draws)", 1, 10_000, role=STATIC)
+    repeats: int = param(
+        1,
+        "-",
+        "rollouts per protocol case (each with its own noise draws) (docs/fidelity.md F-3.3-protocol)",
+        1,
+        10_000,
+        role=STATIC,
+    )
     horizon_s: float = param(
-        0.0, "s", "simulated time per rollout; 0 = the experiment's default", 0.0, 600.0, role=STATIC
+        0.0,
+        "s",
+        "simulated time per rollout; 0 = the experiment's default (docs/fidelity.md F-3.2-pausing)",
+        0.0,
+        600.0,
+        role=STATIC,
     )
     ball_order: str = param(
         "tour",
         "-",
-        "paper Sec. 3.2: the ball 'moved randomly' to 22 waypoints, order not stated (assumed; a sensitivity): "
-        "tour = each action starts at the previous waypoint of a nearest-neighbour walk; random = at one of "
-        "the other 21 drawn per action (seeded)",
+        "paper Sec. 3.2: the ball 'moved randomly' to 22 waypoints, order not stated (assumed; a sensitivity): tour "
+        "= each action starts at the previous waypoint of a nearest-neighbour walk; random = at one of the other 21 "
+        "drawn per action (seeded) (docs/fidelity.md F-3.2-moved-randomly)",
         choices=("tour", "random"),
         role=STATIC,
     )
