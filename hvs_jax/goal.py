@@ -147,3 +147,10 @@ def goal(
     aim = s_m - standoff_m * a_star
     y_star = goal_position(y_m, aim, params.alpha, params.box_min_m, params.box_max_m, params.near_m, temperature_m)
     return Goal(y_star, a_star, gamma, held)
+
+
+def final_approach(y_from_m, aim_m, near_m) -> jax.Array:
+    """Whether a segment planned from y_k(t0) = y_from_m towards aim_m is the last of Eq. 1
+    (Sec. 2.3): "When the target is less than 2 cm away, the discount used is alpha = 1.0",
+    so the planned end is the aim point itself. NaN-free (also at y == aim)."""
+    return safe_norm(jnp.asarray(aim_m) - jnp.asarray(y_from_m)) < near_m

@@ -33,7 +33,6 @@ import jax
 import jax.numpy as jnp
 from jax.tree_util import register_dataclass
 
-from hvs_jax import goal as goal_lib
 from hvs_jax import kinematics, parallel, physics
 from hvs_jax import metrics as metrics_lib
 from hvs_jax.metrics import INTERNAL_METRICS, SUCCESS_TOL_M, Metrics, soft_progress  # noqa: F401  (loop API)
@@ -271,18 +270,8 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
     at_rest = st.plan.seg_t_s >= st.plan.segment.duration_s  # the arm's reference has ended (tick start)
     release = None
     if task.criterion == "deliver":  # one release, at the end of the final approach (Sec. 3.5)
-        g = goal_lib.goal(  # the goal of this tick's plan (if any): y_k(t0), s and a* as plan_step's
-            st.plan.y_goal_m,
-            master_st.s_m,
-            p.goal,
-            a_prev=st.plan.a_goal,
-            yaw_hold_m=v.goal.yaw_hold_m,
-            standoff_m=task.standoff_m,
-            approach=task.approach,
-        )
-        final_now = metrics_lib.final_approach(st.plan.y_goal_m, master_st.s_m - task.standoff_m * g.a, p.goal.near_m)
         release = metrics_lib.release_step(
-            m, plan_now=planned.plan_now, final_now=final_now, boundary=planned.boundary, at_rest=at_rest
+            m, plan_now=planned.plan_now, final_now=planned.final, boundary=planned.boundary, at_rest=at_rest
         )
         ok, bad = metrics_lib.deliver_outcome(ok, release[0])
     counts = i >= goal_tick

@@ -197,19 +197,12 @@ def endpoint_step(reached, marked, accuracy_m, acc_m, at_rest):
     return jnp.where(track, acc_m, accuracy_m), marked | (reached & at_rest)
 
 
-def final_approach(y_from_m, aim_m, near_m) -> jax.Array:
-    """Whether a segment planned from y_k(t0) = y_from_m towards aim_m is the last of Eq. 1
-    (Sec. 2.3): "When the target is less than 2 cm away, the discount used is alpha = 1.0",
-    so the planned end is the aim point itself. NaN-free (also at y == aim)."""
-    return safe_norm(jnp.asarray(aim_m) - jnp.asarray(y_from_m)) < near_m
-
-
 def release_step(m: Metrics, *, plan_now, final_now, boundary, at_rest):
     """The gripper's release decision (Sec. 3.5): "a two-finger Robotiq gripper ... releases
     the item above the palm".
 
     The item is released once, at the end of the final approach: the first tick at which the
-    arm is at rest at the end of a segment planned with Eq. 1's alpha = 1 (`final_approach`:
+    arm is at rest at the end of a segment planned with Eq. 1's alpha = 1 (`goal.final_approach`:
     the estimate's release point was within goal.near_m of the segment's start, so the
     segment ends on it). That is the controller's own decision, from its estimate; whether
     the item lands on the palm is judged from the true scene at that tick (`criterion`

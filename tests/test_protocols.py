@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from hvs_jax import config as C
+from hvs_jax import goal
 from hvs_jax import metrics as M
 from hvs_jax.experiments import servo
 
@@ -185,8 +186,8 @@ def test_final_approach_is_eq1_alpha_1_rule(gap_m, final):
     """Sec. 2.3: alpha = 1 when the target is less than 2 cm away (goal.near_m)."""
     y = jnp.asarray([0.1, 0.2, 0.8])
     aim = y + jnp.asarray([0.6, 0.0, 0.8]) * gap_m
-    assert bool(M.final_approach(y, aim, 0.02)) == final
-    g = jax.grad(lambda a: M.final_approach(y, a, 0.02).astype(jnp.float32))(aim)
+    assert bool(goal.final_approach(y, aim, 0.02)) == final
+    g = jax.grad(lambda a: goal.final_approach(y, a, 0.02).astype(jnp.float32))(aim)
     assert np.all(np.isfinite(np.asarray(g)))
 
 

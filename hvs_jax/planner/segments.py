@@ -97,6 +97,7 @@ class Planned:
     boundary: jax.Array  # bool: a new segment started this tick
     converged: jax.Array  # bool: the IK of this tick's plan converged (meaningful when plan_now)
     yaw_held: jax.Array  # bool: this tick's plan kept the previous a* (meaningful when plan_now)
+    final: jax.Array  # bool: this tick's plan is Eq. 1's last, alpha = 1 within near_m (meaningful when plan_now)
 
 
 def start_delay_s(planning: str, seg_t_s, n_segments, plan_t_s, planning_s, cycle_s):
@@ -179,5 +180,10 @@ def plan_step(
         n_segments=st.n_segments + boundary.astype(jnp.int32),
     )
     return new, Planned(
-        seg_t0_s=seg_t, plan_now=plan_now, boundary=boundary, converged=r.converged, yaw_held=g.yaw_held
+        seg_t0_s=seg_t,
+        plan_now=plan_now,
+        boundary=boundary,
+        converged=r.converged,
+        yaw_held=g.yaw_held,
+        final=goal_lib.final_approach(st.y_goal_m, s_m - standoff_m * g.a, goal_params.near_m),
     )
