@@ -60,10 +60,8 @@ def plan_segment(wc: Workcell, q_start, q_goal, v_max, a_max, weights: ik.IKWeig
         return trajectory.plan_segment(q_start, q_goal, v_max, a_max)
     if path != "cartesian":
         raise ValueError(f"unknown path {path!r} (known: {', '.join(PATHS)})")
-    q_start = jnp.asarray(q_start, jnp.float32)
-    q_goal = jnp.asarray(q_goal, jnp.float32)
+    q_start, q_goal, v_max, a_max = trajectory.joint_arrays(q_start, q_goal, v_max, a_max)
     n = trajectory.n_intervals(q_start, q_goal)
-    waypoints = cartesian_waypoints(wc, q_start, q_goal, n, weights)
     return trajectory.time_segment(
-        q_start, q_goal, waypoints, n, jnp.asarray(v_max, jnp.float32), jnp.asarray(a_max, jnp.float32)
+        q_start, q_goal, cartesian_waypoints(wc, q_start, q_goal, n, weights), n, v_max, a_max
     )

@@ -110,7 +110,8 @@ def time_segment(q_start, q_goal, waypoints, n, v_max, a_max) -> Segment:
     return Segment(q_start, q_goal, waypoints, n, duration, frac)
 
 
-def _check_joints(q_start, q_goal, v_max, a_max):
+def joint_arrays(q_start, q_goal, v_max, a_max):
+    """float32 (q_start, q_goal) broadcast together, (..., 6), and the limits; raises on a bad shape."""
     q_start = jnp.asarray(q_start, jnp.float32)
     q_goal = jnp.asarray(q_goal, jnp.float32)
     if q_start.shape[-1:] != (6,) or q_goal.shape[-1:] != (6,):
@@ -122,7 +123,7 @@ def _check_joints(q_start, q_goal, v_max, a_max):
 def plan_segment(q_start, q_goal, v_max, a_max, step_rad=STEP_RAD, n_max: int = N_MAX) -> Segment:
     """Waypoints between q*_{k-1} and q*_k on the joint-space line, timed under per-joint
     v_max, a_max, joints synchronised (Sec. 2.3); `planner.cartesian` puts them on the tip's line."""
-    q_start, q_goal, v_max, a_max = _check_joints(q_start, q_goal, v_max, a_max)
+    q_start, q_goal, v_max, a_max = joint_arrays(q_start, q_goal, v_max, a_max)
     n = n_intervals(q_start, q_goal, step_rad, n_max)
     return time_segment(q_start, q_goal, joint_waypoints(q_start, q_goal, n, n_max), n, v_max, a_max)
 

@@ -135,10 +135,9 @@ def registration_stats(p: KinectParams, eps_rot, eps_trans, markers_m, far_corne
     res = jax.vmap(lambda R, t: registration_residual_m(R, t, p.calibration_centre_m, jnp.asarray(markers_m)))(
         reg.R, reg.t_m
     )
+    # Each camera (row) at its own far corner (column): the diagonal of the cameras x corners residuals.
     corner = jax.vmap(
-        lambda R, t: jax.vmap(
-            lambda R1, t1, c: jnp.linalg.norm(apply_registration(R1, t1, p.calibration_centre_m, c) - c)
-        )(R, t, jnp.asarray(far_corners))
+        lambda R, t: jnp.diagonal(registration_residual_m(R, t, p.calibration_centre_m, jnp.asarray(far_corners)))
     )(reg.R, reg.t_m)
     return {"mean_m": jnp.mean(res), "corner_mean_m": jnp.mean(corner), "corner_p95_m": jnp.percentile(corner, 95.0)}
 

@@ -8,8 +8,8 @@ point's matching noise (`point_noise_m`), *then* snapped to the 30 planes (~7 mm
 Conclusions 2), so a still target does not read one plane forever; glossy targets read
 short with a probability (Sec. 3.2); the carried item occludes the palm circle through the
 ray geometry (Sec. 3.5). Fitted (experiments/calibrate.py): the hand-eye size to the ~1 cm
-static error, read as the error of a pose's frame-averaged estimate, and the frame noise
-to Sec. 3.1's 18 mm median per detection.
+static error, read as the error left once the frame noise is averaged away
+(`tracking.static_params`), and the frame noise to Sec. 3.1's 18 mm median per detection.
 """
 
 from __future__ import annotations
