@@ -547,6 +547,17 @@ class ExperimentConfig:
         choices=("tour", "random"),
         role=STATIC,
     )
+    action_end: str = param(
+        "converged",
+        "-",
+        "paper Sec. 3.2 'pausing at each waypoint until servoing converged to its goal', Sec. 2.3 'until "
+        "convergence. When the target is less than 2 cm away, the discount used is alpha = 1.0': converged = an "
+        "action ends when the arm rests at the end of Eq. 1's last (alpha = 1) segment after the target arrived; "
+        "time to goal and iterations are counted to that end; contact = it ends at the first tick the criterion "
+        "holds (a sensitivity). The hand's delivery ends at its release either way (docs/fidelity.md F-3.2-pausing)",
+        choices=("converged", "contact"),
+        role=STATIC,
+    )
 
 
 @dataclass(frozen=True)

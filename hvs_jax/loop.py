@@ -81,12 +81,14 @@ class Task:
     execution: str | None = None  # physics | kinematic; None: planner.execution
     planning: str | None = None  # parallel | stop_and_go; None: planner.planning
     path: str | None = None  # cartesian | joint; None: planner.path
+    action_end: str | None = None  # converged | contact (metrics.ACTION_ENDS); None: experiment.action_end
 
     def __post_init__(self):
         cfg = self.wc.config.planner
         object.__setattr__(self, "execution", self.execution or cfg.execution)
         object.__setattr__(self, "planning", self.planning or cfg.planning)
         object.__setattr__(self, "path", self.path or cfg.path)
+        object.__setattr__(self, "action_end", self.action_end or self.wc.config.experiment.action_end)
 
     @property
     def steps_per_tick(self) -> int:
@@ -145,6 +147,8 @@ class Trace:
     p_einh: jax.Array  # probability of EinH (relaxed); = mode in the hard loop
     distance_m: jax.Array  # the criterion's distance
     boundary: jax.Array  # bool: a segment started
+    plan_now: jax.Array  # bool: a segment was planned this tick
+    final: jax.Array  # bool: this tick's plan is Eq. 1's last, alpha = 1 (meaningful when plan_now)
     y_goal_m: jax.Array  # (3,) world: y* of the running segment
     qpos: jax.Array  # (6,) rad, at the tick's start
     etoh_m: jax.Array  # (3,) world: EtoH estimate reaching the Master
@@ -268,12 +272,11 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
     )
     m = st.metrics
     at_rest = st.plan.seg_t_s >= st.plan.segment.duration_s  # the arm's reference has ended (tick start)
+    settled = st.plan.settled()  # at rest after Eq. 1's last segment: converged (tick start)
     release = None
     if task.criterion == "deliver":  # one release, at the end of the final approach (Sec. 3.5)
-        release = metrics_lib.release_step(
-            m, plan_now=planned.plan_now, final_now=planned.final, boundary=planned.boundary, at_rest=at_rest
-        )
-        ok, bad = metrics_lib.deliver_outcome(ok, release[0])
+        release = metrics_lib.release_step(m.released, settled)
+        ok, bad = metrics_lib.deliver_outcome(ok, release)
     counts = i >= goal_tick
     hard_mode = master_st.mode if relax is None else jnp.int32(0)
     soft = soft_progress(
@@ -297,8 +300,10 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
         soft=soft,
         events=events,
         at_rest=at_rest,
+        settled=settled,
         endpoint=task.criterion == "aim",
         release=release,
+        action_end=task.action_end,
     )
 
     new = LoopState(qpos=qpos, qvel=qvel, sense=sense_st, master=master_st, plan=plan_st, metrics=metrics)
@@ -310,6 +315,8 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
         p_einh=master_st.p_einh,
         distance_m=dist,
         boundary=planned.boundary,
+        plan_now=planned.plan_now,
+        final=planned.final,
         y_goal_m=plan_st.y_goal_m,
         qpos=st.qpos,
         etoh_m=seen.etoh_m,

@@ -4,10 +4,12 @@ Per tick the true scene (not the estimate) is scored: `criterion` gives (success
 distance, accuracy) for touching the ball (Sec. 3.2), aiming at the bulls-eye (3.3),
 reaching the mouth with the straw (3.4) or releasing over the palm (3.5); `measure`
 accumulates them into `Metrics` with the time to goal, the iterations and the smooth
-surrogates that `hvs tune` differentiates. Two criteria follow their protocol beyond one
-tick: the bulls-eye's accuracy is measured where the tip comes to rest (`endpoint_step`,
-Sec. 3.3) and the item is delivered by one release decision at the end of the final
-approach (`release_step`, Sec. 3.5). The target geometry the criteria use (ball
+surrogates that `hvs tune` differentiates. Each action lasts until servoing has converged
+(Sec. 3.2, "pausing at each waypoint until servoing converged to its goal"; `measure`,
+experiment.action_end): the arm at rest after Eq. 1's last segment; success counts up to
+that end, and time to goal and iterations are taken there. The bulls-eye's accuracy is
+measured where the tip rests at the end (Sec. 3.3) and the item is delivered by one
+release decision at the end of the final approach (`release_step`, Sec. 3.5). The target geometry the criteria use (ball
 radius, disc radius, face and mouth extents) is read from the compiled model once, on the
 host (`Geometry.of`).
 """
@@ -29,7 +31,8 @@ DELIVER_RADIUS_M = 0.03  # assumed: the released item's centre within 3 cm of th
 DELIVER_HEIGHT_M = (0.03, 0.18)  # assumed: the gripper 3-18 cm above the palm at release (5 cm cube)
 NO_DISTANCE_M = 1e3  # the soft minimum before any counted tick: far beyond any criterion
 # Metrics fields for checks (hvs tune) and the protocols' bookkeeping, not for reports
-INTERNAL_METRICS = ("events", "endpoint_marked", "final_planned", "final_running")
+INTERNAL_METRICS = ("events", "endpoint_marked", "ended")
+ACTION_ENDS = ("converged", "contact")  # experiment.action_end
 CRITERIA = ("touch", "aim", "mouth", "deliver")
 EVENT_HASH = 1_000_003  # a prime: events = events * EVENT_HASH ^ this tick's code (order-sensitive)
 # Odd multipliers that spread each sensor's kept-ray count over the uint32 (four Kinects, then the stereo)
@@ -66,13 +69,18 @@ class Geometry:
 class Metrics:
     """Summary of one rollout, accumulated tick by tick."""
 
-    success: jax.Array  # bool: the task criterion held at some tick (deliver: at the release)
+    success: jax.Array  # bool: the task criterion held at some counted tick of the action (deliver: at the release)
     failed: jax.Array  # bool: a wrong contact ended the attempt (mouth: outside the mouth; deliver: off the palm)
-    time_to_goal_s: jax.Array  # first success time (n_ticks * tick_s if never)
-    iterations: jax.Array  # segments planned up to success
-    accuracy_m: jax.Array  # aim: in-plane tip to disc centre where the tip came to rest after reaching (Sec. 3.3)
+    # The action's end (`action_end`): 'converged', the arm at rest after Eq. 1's last segment
+    # (Sec. 2.3, 3.2); 'contact', the first success; deliver, the release. If a successful action
+    # has not converged by the horizon, time_to_goal_s is the horizon and iterations are counted to it.
+    time_to_goal_s: jax.Array  # s from the rollout's start to a successful action's end (the horizon if none)
+    iterations: jax.Array  # segments started up to a successful action's end (0 if no success)
+    accuracy_m: (
+        jax.Array
+    )  # aim: in-plane tip to disc centre at the endpoint (Sec. 3.3); touch/mouth: tip to aim at the first success
     final_distance_m: jax.Array  # tip to aim point at the last tick
-    min_distance_m: jax.Array
+    min_distance_m: jax.Array  # the criterion's distance, minimum over the action's counted ticks
     einh_ticks: jax.Array  # ticks spent in EinH
     lost_ticks: jax.Array  # ticks with no valid estimate from the active source
     ik_failures: jax.Array  # plans whose IK did not converge
@@ -88,11 +96,10 @@ class Metrics:
     # blends). Equal checksums = the same piece of the piecewise-smooth rollout, where finite
     # differences may be compared with autodiff.
     events: jax.Array
-    # Protocol bookkeeping (`endpoint_step`, `release_step`).
-    endpoint_marked: jax.Array  # bool, aim: the tip has come to rest after reaching; accuracy_m is final
+    # Protocol bookkeeping (`endpoint_step`, `release_step`, `action_end`).
+    endpoint_marked: jax.Array  # bool, aim: the endpoint is marked; accuracy_m is final
     released: jax.Array  # bool, deliver: the gripper has released the item (once; reported)
-    final_planned: jax.Array  # bool, deliver: the segment planned to follow is Eq. 1's last (alpha = 1)
-    final_running: jax.Array  # bool, deliver: the running segment is Eq. 1's last
+    ended: jax.Array  # bool: the action is over; nothing after it counts
 
 
 def init_metrics(horizon_s: float) -> Metrics:
@@ -114,8 +121,7 @@ def init_metrics(horizon_s: float) -> Metrics:
         events=jnp.asarray(0, jnp.uint32),
         endpoint_marked=jnp.array(False),
         released=jnp.array(False),
-        final_planned=jnp.array(False),
-        final_running=jnp.array(False),
+        ended=jnp.array(False),
     )
 
 
@@ -197,25 +203,21 @@ def endpoint_step(reached, marked, accuracy_m, acc_m, at_rest):
     return jnp.where(track, acc_m, accuracy_m), marked | (reached & at_rest)
 
 
-def release_step(m: Metrics, *, plan_now, final_now, boundary, at_rest):
+def release_step(released, settled):
     """The gripper's release decision (Sec. 3.5): "a two-finger Robotiq gripper ... releases
     the item above the palm".
 
     The item is released once, at the end of the final approach: the first tick at which the
-    arm is at rest at the end of a segment planned with Eq. 1's alpha = 1 (`goal.final_approach`:
-    the estimate's release point was within goal.near_m of the segment's start, so the
-    segment ends on it). That is the controller's own decision, from its estimate; whether
-    the item lands on the palm is judged from the true scene at that tick (`criterion`
-    'deliver'). Assumed: the paper does not say when the gripper opens.
+    arm is at rest at the end of a segment planned with Eq. 1's alpha = 1 (`PlanState.settled`;
+    `goal.final_approach`: the estimate's release point was within goal.near_m of the
+    segment's start, so the segment ends on it). That is the controller's own decision, from
+    its estimate; whether the item lands on the palm is judged from the true scene at that
+    tick (`criterion` 'deliver'). Assumed: the paper does not say when the gripper opens.
 
-    plan_now / final_now: a segment was planned this tick / it is final; boundary: a new
-    segment started this tick; at_rest: the arm at rest at the tick's start (the running
-    segment, before this tick's boundary). Returns (release now, final_planned, final_running).
+    released: the item was released before this tick; settled: `PlanState.settled()` at the
+    tick's start. Returns: release now.
     """
-    release = at_rest & m.final_running & ~m.released
-    planned = jnp.where(plan_now, final_now, m.final_planned)
-    running = jnp.where(boundary, planned, m.final_running)
-    return release, planned, running
+    return settled & ~released
 
 
 def deliver_outcome(ok, release):
@@ -240,8 +242,10 @@ def measure(
     soft,
     events,
     at_rest=False,
+    settled=False,
     endpoint: bool = False,
     release=None,
+    action_end: str = "converged",
 ):
     """The measure stage: Metrics after one tick.
 
@@ -250,31 +254,53 @@ def measure(
     segments started before it; mode: the Master's source; have: a valid estimate;
     ik_failed: a plan this tick whose IK did not converge; soft: (soft min, soft success,
     soft time) from `soft_progress`; events: this tick's code (`event_code`, `ray_code`);
-    at_rest: the arm at rest at the tick's start; endpoint (static): accuracy at the
-    endpoint (`endpoint_step`, the bulls-eye) rather than at the first success; release:
-    None, or `release_step`'s (release now, final_planned, final_running) (deliver).
+    at_rest: the arm at rest at the tick's start; settled: at rest after Eq. 1's last
+    segment (`PlanState.settled`); endpoint (static): accuracy at the endpoint (the
+    bulls-eye, `endpoint_step`) rather than at the first success; release: None, or
+    `release_step`'s release now (deliver); action_end (static): `ACTION_ENDS`.
+
+    The action (Sec. 3.2: "pausing at each waypoint until servoing converged to its goal")
+    ends, by action_end: 'converged' at the first counted tick the arm is settled, 'contact'
+    at the first success; a delivery at its release either way. Success and failure count
+    only up to the end. Time to goal and iterations are taken at a successful action's end;
+    for 'converged', a success that has not converged counts its segments up to the horizon.
+    The bulls-eye's endpoint is where the tip rests at the end ('converged') or where it
+    comes to rest after reaching ('contact', `endpoint_step`).
     """
-    ok, bad = ok & counts, bad & counts
+    if action_end not in ACTION_ENDS:
+        raise ValueError(f"unknown action_end {action_end!r} (known: {', '.join(ACTION_ENDS)})")
+    live = ~m.ended
+    ok, bad = ok & counts & live, bad & counts & live
     first = ok & ~m.success & ~m.failed
     success = m.success | first
     soft_min, soft_ok, soft_time = soft
-    if endpoint:
+    converged = action_end == "converged" and release is None
+    if release is not None:
+        ended_now = live & release
+        released = m.released | release
+    else:
+        ended_now = live & (settled & counts if converged else first)
+        released = m.released
+    if converged:
+        record = ended_now & success  # the successful action's end
+        iterations = jnp.where(live & success, n_segments, m.iterations)
+    else:
+        record = first
+        iterations = jnp.where(first, n_segments, m.iterations)
+    if endpoint and converged:
+        accuracy, marked = jnp.where(live & success, acc_m, m.accuracy_m), m.endpoint_marked | (ended_now & success)
+    elif endpoint:
         accuracy, marked = endpoint_step(success, m.endpoint_marked, m.accuracy_m, acc_m, at_rest)
     else:
         accuracy, marked = jnp.where(first, acc_m, m.accuracy_m), m.endpoint_marked
-    if release is None:
-        released, final_planned, final_running = m.released, m.final_planned, m.final_running
-    else:
-        release_now, final_planned, final_running = release
-        released = m.released | release_now
     return Metrics(
         success=success,
         failed=m.failed | (bad & ~m.success),
-        time_to_goal_s=jnp.where(first, t_s, m.time_to_goal_s),
-        iterations=jnp.where(first, n_segments, m.iterations),
+        time_to_goal_s=jnp.where(record, t_s, m.time_to_goal_s),
+        iterations=iterations,
         accuracy_m=accuracy,
         final_distance_m=dist_m,
-        min_distance_m=jnp.minimum(m.min_distance_m, dist_m),
+        min_distance_m=jnp.where(counts & live, jnp.minimum(m.min_distance_m, dist_m), m.min_distance_m),
         einh_ticks=m.einh_ticks + (mode == master.EINH).astype(jnp.int32),
         lost_ticks=m.lost_ticks + (~have).astype(jnp.int32),
         ik_failures=m.ik_failures + ik_failed.astype(jnp.int32),
@@ -284,6 +310,5 @@ def measure(
         events=m.events * jnp.uint32(EVENT_HASH) ^ events,
         endpoint_marked=marked,
         released=released,
-        final_planned=final_planned,
-        final_running=final_running,
+        ended=m.ended | ended_now,
     )

@@ -106,6 +106,7 @@ def _static_fingerprint(cfg: C.Config, monkeypatch) -> tuple:
         task.planning,
         task.path,
         task.execution,
+        task.action_end,
         s.fusion,
         s.hysteresis_on,
         exp.name,

@@ -35,6 +35,7 @@ def test_the_enum_keys_are_the_ones_covered():
         "planner.execution",
         "experiment.name",
         "experiment.ball_order",
+        "experiment.action_end",
     }
 
 

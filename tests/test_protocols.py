@@ -32,12 +32,26 @@ EYE = np.eye(3, dtype=np.float32)  # target frame = world: the disc's front is y
 NO_SOFT = (jnp.asarray(M.NO_DISTANCE_M), jnp.asarray(0.0), jnp.asarray(0.0))
 
 
-def _tick(m, kind, tip, aim, *, at_rest, endpoint=False, release=None, counts=True, t_s=0.0):
+def _tick(
+    m,
+    kind,
+    tip,
+    aim,
+    *,
+    at_rest,
+    endpoint=False,
+    release=None,
+    counts=True,
+    t_s=0.0,
+    settled=False,
+    n_segments=0,
+    action_end="contact",
+):
     """One measure stage on a hand-made tick (target at aim, world-aligned)."""
     tip, aim = jnp.asarray(tip, jnp.float32), jnp.asarray(aim, jnp.float32)
     ok, bad, dist, acc = M.criterion(kind, GEO, TOL_M, tip, aim, aim, jnp.asarray(EYE))
     if release is not None:
-        ok, bad = M.deliver_outcome(ok, release[0])
+        ok, bad = M.deliver_outcome(ok, release)
     return M.measure(
         m,
         ok=ok,
@@ -46,15 +60,17 @@ def _tick(m, kind, tip, aim, *, at_rest, endpoint=False, release=None, counts=Tr
         acc_m=acc,
         counts=jnp.asarray(counts),
         t_s=jnp.asarray(t_s, jnp.float32),
-        n_segments=jnp.asarray(0, jnp.int32),
+        n_segments=jnp.asarray(n_segments, jnp.int32),
         mode=jnp.asarray(0, jnp.int32),
         have=jnp.array(True),
         ik_failed=jnp.array(False),
         soft=NO_SOFT,
         events=jnp.asarray(0, jnp.uint32),
         at_rest=jnp.asarray(at_rest),
+        settled=jnp.asarray(settled),
         endpoint=endpoint,
         release=release,
+        action_end=action_end,
     )
 
 
@@ -120,17 +136,18 @@ OFF_PALM_M = 0.05  # 5 cm beside the palm centre: beyond DELIVER_RADIUS_M, the c
 
 
 def _deliver(ticks):
-    """Run (tip, plan_now, final_now, boundary, at_rest) ticks through release_step and measure."""
+    """Run (tip, plan_now, final_now, boundary, at_rest) ticks through release_step and measure.
+
+    The planner's flags follow PlanState: the waiting plan's final flag is set when it is
+    planned and becomes the running segment's at its boundary; settled = the running segment
+    is final and the arm rests (both at the tick's start)."""
     m = M.init_metrics(10.0)
+    final_next = final_running = False
     for k, (tip, plan_now, final_now, boundary, rest) in enumerate(ticks):
-        rel = M.release_step(
-            m,
-            plan_now=jnp.asarray(plan_now),
-            final_now=jnp.asarray(final_now),
-            boundary=jnp.asarray(boundary),
-            at_rest=jnp.asarray(rest),
-        )
+        rel = M.release_step(m.released, jnp.asarray(final_running and rest))
         m = _tick(m, "deliver", tip, PALM, at_rest=rest, release=rel, t_s=0.1 * k)
+        final_next = final_now if plan_now else final_next
+        final_running = final_next if boundary else final_running
     return m
 
 
@@ -189,6 +206,99 @@ def test_final_approach_is_eq1_alpha_1_rule(gap_m, final):
     assert bool(goal.final_approach(y, aim, 0.02)) == final
     g = jax.grad(lambda a: goal.final_approach(y, a, 0.02).astype(jnp.float32))(aim)
     assert np.all(np.isfinite(np.asarray(g)))
+
+
+# ----------------------------------------------------------------- the action's end (Sec. 2.3, 3.2)
+
+BALL = np.array([0.2, 0.3, 0.7], np.float32)
+TOUCH = BALL + np.array([0.0, -0.035, 0.0], np.float32)  # on the ball's surface (radius 3.5 cm)
+MISS = BALL + np.array([0.0, -0.06, 0.0], np.float32)  # 2.5 cm short of the surface
+
+
+def _run(ticks, kind="touch", aim=BALL, action_end="converged", endpoint=False, horizon_s=10.0):
+    """(tip, counts, settled, n_segments) ticks at 0.1 s through measure."""
+    m = M.init_metrics(horizon_s)
+    for k, (tip, counts, settled, n_seg) in enumerate(ticks):
+        m = _tick(
+            m,
+            kind,
+            tip,
+            aim,
+            at_rest=settled,
+            counts=counts,
+            settled=settled,
+            n_segments=n_seg,
+            t_s=0.1 * k,
+            endpoint=endpoint,
+            action_end=action_end,
+        )
+    return m
+
+
+# The ball arrives at tick 1; the tip touches at tick 2 (segment 3 running), the arm rests
+# after Eq. 1's last segment at tick 4 (segment 5): the action ends there.
+TOUCH_THEN_CONVERGE = [
+    (TOUCH, False, True, 1),  # touching the ball before it arrived: not counted, and no end
+    (MISS, True, False, 2),
+    (TOUCH, True, False, 3),  # first counted touch
+    (MISS, True, False, 4),
+    (MISS, True, True, 5),  # settled: converged, the action ends
+    (TOUCH, True, True, 6),  # after the end: nothing counts
+]
+
+
+def test_converged_action_times_its_end_and_counts_a_touch_before_it():
+    m = _run(TOUCH_THEN_CONVERGE)
+    assert bool(m.success) and bool(m.ended)
+    assert float(m.time_to_goal_s) == pytest.approx(0.4, abs=EXACT_M)
+    assert int(m.iterations) == 5
+    # counted ticks only: the pre-arrival touch (distance 0) is not the minimum
+    assert float(m.min_distance_m) == pytest.approx(0.0, abs=EXACT_M)
+    m = _run([TOUCH_THEN_CONVERGE[0], *TOUCH_THEN_CONVERGE[3:]])  # never touched before converging
+    assert not bool(m.success) and bool(m.ended)
+    assert float(m.min_distance_m) == pytest.approx(0.025, abs=EXACT_M)  # the miss, not the later touch
+
+
+def test_contact_action_ends_at_the_first_touch():
+    m = _run(TOUCH_THEN_CONVERGE, action_end="contact")
+    assert bool(m.success) and float(m.time_to_goal_s) == pytest.approx(0.2, abs=EXACT_M)
+    assert int(m.iterations) == 3
+
+
+def test_a_touch_that_never_converges_is_timed_at_the_horizon():
+    ticks = [(MISS, True, False, 1), (TOUCH, True, False, 2), (MISS, True, False, 7)]
+    m = _run(ticks, horizon_s=25.0)
+    assert bool(m.success) and not bool(m.ended)
+    assert float(m.time_to_goal_s) == pytest.approx(25.0, abs=EXACT_M) and int(m.iterations) == 7
+
+
+def test_converged_bullseye_marks_the_endpoint_at_the_end():
+    """Reached at (1, 0) cm, slides to (3, -2) cm and stops (not yet converged: no mark), the
+    last segment ends at (0.5, 0) cm: the mark is there, 5 mm."""
+    ticks = [
+        (_on_disc(0.05, 0.05, depth=0.10), True, False, 1),
+        (_on_disc(0.01, 0.0, depth=0.004), True, False, 2),  # reached
+        (_on_disc(0.03, -0.02, depth=-0.003), True, False, 3),  # at rest, not after the last segment
+        (_on_disc(0.005, 0.0, depth=-0.003), True, True, 4),  # converged: the endpoint
+        (_on_disc(0.04, 0.0, depth=-0.003), True, True, 5),  # after the end
+    ]
+    m = _run(ticks, kind="aim", aim=CENTRE, endpoint=True)
+    assert bool(m.success) and bool(m.endpoint_marked)
+    assert float(m.accuracy_m) == pytest.approx(0.005, abs=EXACT_M)
+    assert float(m.time_to_goal_s) == pytest.approx(0.3, abs=EXACT_M) and int(m.iterations) == 4
+
+
+def test_the_delivery_ends_at_its_release_whatever_the_action_end():
+    ticks = _approach(ABOVE)
+    for end in M.ACTION_ENDS:
+        m = M.init_metrics(10.0)
+        final_next = final_running = False
+        for k, (tip, plan_now, final_now, boundary, rest) in enumerate(ticks):
+            rel = M.release_step(m.released, jnp.asarray(final_running and rest))
+            m = _tick(m, "deliver", tip, PALM, at_rest=rest, release=rel, t_s=0.1 * k, action_end=end)
+            final_next = final_now if plan_now else final_next
+            final_running = final_next if boundary else final_running
+        assert bool(m.success) and bool(m.ended) and float(m.time_to_goal_s) == pytest.approx(0.4, abs=1e-6), end
 
 
 # ----------------------------------------------------------------- ball waypoint order (Sec. 3.2)

@@ -168,8 +168,9 @@ def build(
 
     The ball's actions start as cfg.experiment.ball_order says: 'tour' (each from the
     previous waypoint of the walk, `ball_waypoints`) or 'random' (`random_starts`, from
-    `seed`). The bulls-eye's accuracy is where the tip comes to rest and the hand's delivery
-    one release at the end of the final approach (metrics.endpoint_step, release_step).
+    `seed`). Each action ends when servoing has converged (experiment.action_end,
+    metrics.measure); the bulls-eye's accuracy is where the tip rests then and the hand's
+    delivery one release at the end of the final approach (metrics.release_step).
     """
     if name not in EXPERIMENTS:
         raise ValueError(f"unknown experiment {name!r} (known: {', '.join(EXPERIMENTS)})")

@@ -64,6 +64,8 @@ class PlanState:
     y_next_m: jax.Array  # (3,) its y*
     a_next: jax.Array  # (3,) its a*
     have_next: jax.Array  # bool: a planned segment is waiting
+    final_next: jax.Array  # bool: the waiting segment is Eq. 1's last (alpha = 1 within near_m)
+    final_running: jax.Array  # bool: the running segment is Eq. 1's last
     n_segments: jax.Array  # int32: segments started
 
     def replace(self, **kw) -> PlanState:
@@ -83,8 +85,16 @@ class PlanState:
             y_next_m=y0_m,
             a_next=a0,
             have_next=jnp.array(False),
+            final_next=jnp.array(False),
+            final_running=jnp.array(False),
             n_segments=jnp.asarray(0, jnp.int32),
         )
+
+    def settled(self) -> jax.Array:
+        """The arm rests at the end of Eq. 1's last segment: servoing has converged (Sec. 2.3, "This
+        procedure iteratively leads the robot's end-effector to the target point until convergence.
+        When the target is less than 2 cm away, the discount used is alpha = 1.0"). At a tick's start."""
+        return self.final_running & (self.seg_t_s >= self.segment.duration_s)
 
 
 @register_dataclass
@@ -167,6 +177,8 @@ def plan_step(
     y_goal = jnp.where(boundary, y_next, st.y_goal_m)
     a_next = jnp.where(plan_now, g.a, st.a_next)
     a_goal = jnp.where(boundary, a_next, st.a_goal)
+    final = goal_lib.final_approach(st.y_goal_m, s_m - standoff_m * g.a, goal_params.near_m)
+    final_next = jnp.where(plan_now, final, st.final_next)
     new = PlanState(
         segment=segment,
         seg_t_s=seg_t + tick_span_s,
@@ -177,6 +189,8 @@ def plan_step(
         y_next_m=y_next,
         a_next=a_next,
         have_next=have_next & ~boundary,
+        final_next=final_next,
+        final_running=jnp.where(boundary, final_next, st.final_running),
         n_segments=st.n_segments + boundary.astype(jnp.int32),
     )
     return new, Planned(
@@ -185,5 +199,5 @@ def plan_step(
         boundary=boundary,
         converged=r.converged,
         yaw_held=g.yaw_held,
-        final=goal_lib.final_approach(st.y_goal_m, s_m - standoff_m * g.a, goal_params.near_m),
+        final=final,
     )
