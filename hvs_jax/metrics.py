@@ -8,8 +8,9 @@ surrogates that `hvs tune` differentiates. Each action lasts until servoing has 
 (Sec. 3.2, "pausing at each waypoint until servoing converged to its goal"; `measure`,
 experiment.action_end): the arm at rest after Eq. 1's last segment; success counts up to
 that end, and time to goal and iterations are taken there. The bulls-eye's accuracy is
-measured where the tip rests at the end (Sec. 3.3) and the item is delivered by one
-release decision at the end of the final approach (`release_step`, Sec. 3.5). The target geometry the criteria use (ball
+measured where the tip comes to rest after reaching the disc (`endpoint_step`, Sec. 3.3)
+and the item is delivered by one release decision at the end of the final approach
+(`release_step`, Sec. 3.5). The target geometry the criteria use (ball
 radius, disc radius, face and mouth extents) is read from the compiled model once, on the
 host (`Geometry.of`).
 """
@@ -264,8 +265,9 @@ def measure(
     at the first success; a delivery at its release either way. Success and failure count
     only up to the end. Time to goal and iterations are taken at a successful action's end;
     for 'converged', a success that has not converged counts its segments up to the horizon.
-    The bulls-eye's endpoint is where the tip rests at the end ('converged') or where it
-    comes to rest after reaching ('contact', `endpoint_step`).
+    The bulls-eye's endpoint is where the tip first comes to rest after reaching the disc
+    (`endpoint_step`) under either: the real board stops the tip there, the simulated tip
+    (no contacts) would pass through it.
     """
     if action_end not in ACTION_ENDS:
         raise ValueError(f"unknown action_end {action_end!r} (known: {', '.join(ACTION_ENDS)})")
@@ -287,9 +289,7 @@ def measure(
     else:
         record = first
         iterations = jnp.where(first, n_segments, m.iterations)
-    if endpoint and converged:
-        accuracy, marked = jnp.where(live & success, acc_m, m.accuracy_m), m.endpoint_marked | (ended_now & success)
-    elif endpoint:
+    if endpoint:
         accuracy, marked = endpoint_step(success, m.endpoint_marked, m.accuracy_m, acc_m, at_rest)
     else:
         accuracy, marked = jnp.where(first, acc_m, m.accuracy_m), m.endpoint_marked

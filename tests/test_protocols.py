@@ -272,19 +272,34 @@ def test_a_touch_that_never_converges_is_timed_at_the_horizon():
     assert float(m.time_to_goal_s) == pytest.approx(25.0, abs=EXACT_M) and int(m.iterations) == 7
 
 
-def test_converged_bullseye_marks_the_endpoint_at_the_end():
-    """Reached at (1, 0) cm, slides to (3, -2) cm and stops (not yet converged: no mark), the
-    last segment ends at (0.5, 0) cm: the mark is there, 5 mm."""
+def test_converged_bullseye_marks_where_the_tip_rests_after_reaching_and_times_the_convergence():
+    """Reached at (1, 0) cm, slides to (3, -2) cm and stops (the board would hold it: the
+    mark, 36.06 mm), the last segment ends at (0.5, 0) cm: the action's end, timed there."""
     ticks = [
         (_on_disc(0.05, 0.05, depth=0.10), True, False, 1),
         (_on_disc(0.01, 0.0, depth=0.004), True, False, 2),  # reached
-        (_on_disc(0.03, -0.02, depth=-0.003), True, False, 3),  # at rest, not after the last segment
-        (_on_disc(0.005, 0.0, depth=-0.003), True, True, 4),  # converged: the endpoint
+        (_on_disc(0.03, -0.02, depth=-0.003), True, False, 3),  # comes to rest (at_rest below)
+        (_on_disc(0.005, 0.0, depth=-0.003), True, True, 4),  # converged: the action ends
         (_on_disc(0.04, 0.0, depth=-0.003), True, True, 5),  # after the end
     ]
-    m = _run(ticks, kind="aim", aim=CENTRE, endpoint=True)
-    assert bool(m.success) and bool(m.endpoint_marked)
-    assert float(m.accuracy_m) == pytest.approx(0.005, abs=EXACT_M)
+    m = M.init_metrics(10.0)
+    for k, (tip, counts, settled, n_seg) in enumerate(ticks):
+        rest = settled or k == 2
+        m = _tick(
+            m,
+            "aim",
+            tip,
+            CENTRE,
+            at_rest=rest,
+            counts=counts,
+            settled=settled,
+            n_segments=n_seg,
+            t_s=0.1 * k,
+            endpoint=True,
+            action_end="converged",
+        )
+    assert bool(m.success) and bool(m.endpoint_marked) and bool(m.ended)
+    assert float(m.accuracy_m) == pytest.approx(np.hypot(0.03, 0.02), abs=EXACT_M)
     assert float(m.time_to_goal_s) == pytest.approx(0.3, abs=EXACT_M) and int(m.iterations) == 4
 
 
