@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
 import hvs_jax  # noqa: F401  (sets XLA flags before jax starts)
 from hvs_jax.config import ConfigError
+from hvs_jax.stats import Undefined
 
 EXIT_USAGE = 2
 
@@ -24,16 +27,48 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(f"{self.prog}: {message}")
 
 
-def out_dir(value: str) -> Path:
-    """An output folder: created if missing; an existing file is an error."""
+EXIT_UNDEFINED = 1  # the result does not exist (e.g. a median of no detection)
+_CREATED: list[Path] = []  # folders this process created for --out (removed again if left empty on an error)
+
+
+def out_dir(value: str, what: str | None = None) -> Path:
+    """An output folder, called once every other argument is valid: created if missing, then
+    checked writable by a probe file; an empty path or an existing file is an error.
+    `what` names it in messages (default: --out VALUE)."""
+    if not value.strip():
+        raise UsageError("--out: an empty path (name a folder)")
+    what = what or f"--out {value}"
     path = Path(value)
     if path.exists() and not path.is_dir():
-        raise UsageError(f"--out {value}: exists and is not a folder")
+        raise UsageError(f"{what}: exists and is not a folder")
+    missing = [p for p in (path, *path.parents) if not p.exists()]
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise UsageError(f"--out {value}: cannot create folder ({e.strerror})") from None
+        raise UsageError(f"{what}: cannot create folder ({e.strerror})") from None
+    _CREATED.extend(reversed(missing))
+    probe(path, what)
     return path
+
+
+def probe(folder: Path, what: str) -> None:
+    """UsageError unless a file can be created (and removed) in `folder`."""
+    try:
+        fd, name = tempfile.mkstemp(dir=folder, prefix=".hvs-probe-")
+        os.close(fd)
+        os.unlink(name)
+    except OSError as e:
+        raise UsageError(f"{what}: not writable ({e.strerror})") from None
+
+
+def _remove_created() -> None:
+    """On an error: remove the --out folders this process created, if they are still empty."""
+    for path in reversed(_CREATED):
+        try:
+            path.rmdir()
+        except OSError:
+            pass
+    _CREATED.clear()
 
 
 def positive_int(value: str) -> int:
@@ -158,10 +193,12 @@ def cmd_tracking(args) -> int:
     from hvs_jax import config as config_lib
     from hvs_jax.experiments import tracking
 
-    out = out_dir(args.out)
     wc = _load_workcell(args)
+    out = out_dir(args.out)
     _status(f"Sec. 3.1 tracking: {args.rollouts} rollouts, seed {args.seed}")
     r = tracking.run(wc, jax.random.PRNGKey(args.seed), n_rollouts=args.rollouts)
+    tracking.require_detections("hvs tracking", r["etoh_ok"], "Kinects (EtoH)")
+    tracking.require_detections("hvs tracking", r["einh_ok"], "stereo (EinH)")
     with open(out / "tracking_errors.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["sensor", "rollout", "sample", "error_mm", "detected"])
@@ -216,8 +253,8 @@ def cmd_calibrate(args) -> int:
 
     from hvs_jax.experiments import calibrate
 
-    out = out_dir(args.out)
     wc = _load_workcell(args)
+    out = out_dir(args.out)
 
     def progress(name, h):
         if h["step"] % 10 == 0 or h["step"] == args.steps - 1:
@@ -245,8 +282,8 @@ def cmd_table1(args) -> int:
     from hvs_jax import config as config_lib
     from hvs_jax.experiments import table1
 
-    out = out_dir(args.out)
     cfg = _config(args)
+    out = out_dir(args.out)
     t0 = time.perf_counter()
     rows = table1.run(
         cfg,
@@ -280,8 +317,8 @@ def cmd_run(args) -> int:
     from hvs_jax import loop
     from hvs_jax.experiments import servo, table1
 
-    out = out_dir(args.out)
     cfg = _config(args)
+    out = out_dir(args.out)
     exp = _config_experiment(cfg, args.seed)
     modes = servo.MODES if args.mode == "both" else (args.mode,)
     _status(f"{exp.name}: {len(exp.labels)} rollouts x {len(modes)} modes")
@@ -303,20 +340,15 @@ def cmd_run(args) -> int:
 
 
 def cmd_record(args) -> int:
-    import os
-
     from hvs_jax import record
 
     cfg = _config(args)
     out = Path(args.out)
     if out.suffix != ".rrd" or out.is_dir():
         raise UsageError(f"--out {args.out}: expected a .rrd file")
-    try:  # fail now, not after the rollout
-        out.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise UsageError(f"--out {args.out}: cannot create its folder ({e.strerror})") from None
-    if not os.access(out if out.exists() else out.parent, os.W_OK):
+    if out.exists() and not os.access(out, os.W_OK):
         raise UsageError(f"--out {args.out}: not writable")
+    out_dir(str(out.parent), f"--out {args.out}")  # fail now, not after the rollout: created and probed
     spawn = args.spawn and record.display_available()
     if args.spawn and not spawn:
         _status(f"hvs record: no display (DISPLAY and WAYLAND_DISPLAY unset): saving only; view it with `rerun {out}`")
@@ -338,7 +370,7 @@ def cmd_sweep(args) -> int:
 
     spec = sweep.load_spec(args.sweep, sets=args.set)
     out = out_dir(args.out)
-    summary = sweep.run(spec, out, progress=_status)
+    summary = sweep.run(spec, out, progress=_status, fresh=args.fresh)
     for name, e in summary["experiments"].items():
         b = e["best"]
         if b:
@@ -434,7 +466,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     sw = sub.add_parser("sweep", help="grid or random sweep of loop parameters; resumable")
     sw.add_argument("sweep", help="sweep TOML, e.g. sweeps/alpha_hysteresis.toml")
-    sw.add_argument("--out", required=True, help="output folder (rerun to resume)")
+    sw.add_argument("--out", required=True, help="output folder, a store (rerun to resume)")
+    sw.add_argument(
+        "--fresh", action="store_true", help="discard what --out holds (another spec's sweep) and start over"
+    )
     sw.set_defaults(fn=cmd_sweep)
 
     tu = sub.add_parser("tune", help="gradient tuning (optax) through the relaxed loop; held-out check")
@@ -461,8 +496,13 @@ def main(argv=None) -> int:
         check_packages()
         return args.fn(args)
     except (UsageError, ConfigError) as e:
+        _remove_created()
         print(f"hvs: error: {e}" if not str(e).startswith("hvs") else f"{e}", file=sys.stderr)
         return EXIT_USAGE
+    except Undefined as e:
+        _remove_created()
+        print(f"hvs: no result: {e}", file=sys.stderr)
+        return EXIT_UNDEFINED
     except KeyboardInterrupt:
         print("hvs: interrupted", file=sys.stderr)
         return 130

@@ -578,6 +578,11 @@ class Config:
             sensor = getattr(self, name)
             if sensor.range_min_m >= sensor.range_max_m:
                 raise ConfigError(f"{name}.range_min_m must be below {name}.range_max_m")
+        if 0.0 < self.experiment.horizon_s < self.sim.tick_s:
+            raise ConfigError(
+                f"experiment.horizon_s = {self.experiment.horizon_s} is below one tick (sim.tick_s = "
+                f"{self.sim.tick_s}): use 0 for the experiment's default, or at least one tick"
+            )
         if self.sim.tick_s < self.sim.control_dt_s:
             raise ConfigError("sim.tick_s must be at least sim.control_dt_s")
         if self.sim.control_dt_s < self.sim.timestep_s:
@@ -592,6 +597,21 @@ class Config:
 
 def _is_number(x) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _shown(value) -> str:
+    """A value for a one-line message: a huge integer by its digit count, not its digits."""
+    if isinstance(value, int) and abs(value) >= 10**15:
+        return f"an integer of {len(str(abs(value))) if abs(value) < 10**4000 else 'over 4000'} digits"
+    return str(value)
+
+
+def _as_float(key: str, value) -> float:
+    """float(value), or ConfigError naming `key` when it does not fit a float (a huge integer)."""
+    try:
+        return float(value)
+    except OverflowError:
+        raise ConfigError(f"config key '{key}' = {_shown(value)} is out of range (too large for a float)") from None
 
 
 def _check_value(key: str, value, default, meta: Mapping[str, Any]):
@@ -613,7 +633,7 @@ def _check_value(key: str, value, default, meta: Mapping[str, Any]):
         return _check_array(key, value, shape, meta)
     if not _is_number(value):
         raise ConfigError(f"config key '{key}' must be a number, got {type(value).__name__}")
-    value = float(value)
+    value = _as_float(key, value)
     _check_range(key, value, meta)
     return value
 
@@ -625,23 +645,26 @@ def check_number(key: str, value, lo=None, hi=None, unit: str = "-") -> float:
     """
     if not _is_number(value):
         raise ConfigError(f"config key '{key}' must be a number, got {type(value).__name__}")
-    _check_range(key, float(value), dict(lo=lo, hi=hi, unit=unit))
-    return float(value)
+    value = _as_float(key, value)
+    _check_range(key, value, dict(lo=lo, hi=hi, unit=unit))
+    return value
 
 
 def _check_range(key, value: float, meta) -> None:
     lo, hi = meta["lo"], meta["hi"]
-    if not math.isfinite(value) or (lo is not None and value < lo) or (hi is not None and value > hi):
+    finite = isinstance(value, int) or math.isfinite(value)  # an int of any size is finite (no float)
+    if not finite or (lo is not None and value < lo) or (hi is not None and value > hi):
         unit = f" {meta['unit']}" if meta["unit"] not in ("-", "") else ""
-        raise ConfigError(f"config key '{key}' = {value} is out of range [{lo}, {hi}]{unit}")
+        raise ConfigError(f"config key '{key}' = {_shown(value)} is out of range [{lo}, {hi}]{unit}")
 
 
 def _check_array(key, value, shape, meta):
     if len(shape) == 0:
         if not _is_number(value):
             raise ConfigError(f"config key '{key}' must be numbers, got {type(value).__name__}")
-        _check_range(key, float(value), meta)
-        return float(value)
+        value = _as_float(key, value)
+        _check_range(key, value, meta)
+        return value
     if not isinstance(value, (list, tuple)):
         raise ConfigError(f"config key '{key}' must be a list of {shape[0]}, got {type(value).__name__}")
     if len(value) != shape[0]:
@@ -678,9 +701,17 @@ def read_toml(path: str | Path, what: str = "config") -> dict:
     if not path.is_file():
         raise ConfigError(f"{what} file not found: {path}")
     try:
-        return tomllib.loads(path.read_text())
+        text = path.read_bytes().decode("utf-8")
+    except OSError as e:
+        raise ConfigError(f"{what} file {path} cannot be read ({e.strerror})") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{what} file {path} is not UTF-8 text (byte {e.start}: {e.reason})") from None
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{what} file {path} is not valid TOML: {e}") from None
+        raise ConfigError(f"{what} file {path} is not valid TOML: {' '.join(str(e).split())}") from None
+    except ValueError as e:  # e.g. an integer literal of more digits than Python converts
+        raise ConfigError(f"{what} file {path} has a value Python cannot read: {' '.join(str(e).split())}") from None
 
 
 def load(path: str | Path | None = None) -> Config:
@@ -801,6 +832,8 @@ def parse_set(item: str) -> tuple[str, Any]:
         value = tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
         value = text
+    except ValueError:  # an integer of more digits than Python converts
+        raise ConfigError(f"--set {key}: the value has too many digits") from None
     return key, value
 
 

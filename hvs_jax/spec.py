@@ -9,12 +9,14 @@ Every check raises one `ConfigError` naming the key; values of config keys are c
 from __future__ import annotations
 
 import itertools
+import math
 from pathlib import Path
 
 from hvs_jax import config as config_lib
 from hvs_jax.config import ConfigError
 
 SEED_MAX = 2**32  # seeds are numpy / jax PRNG seeds: 0 <= seed < 2^32
+MAX_SETTINGS = 1 << 16  # settings of one sweep (grid combinations or random samples)
 
 
 def read(path: str | Path, what: str, sections) -> dict:
@@ -41,12 +43,17 @@ def base_config(table: dict, spec_path: str | Path, sets=()) -> config_lib.Confi
     return config_lib.with_sets(config_lib.load_named(table.get("config"), spec_path), sets)
 
 
-def grid_settings(grid: dict) -> list[dict]:
-    """Every combination of a [grid] section's values (dotted key -> list), in file order."""
+def grid_settings(grid: dict, max_settings: int = MAX_SETTINGS) -> list[dict]:
+    """Every combination of a [grid] section's values (dotted key -> list), in file order; a
+    grid of more than `max_settings` combinations (the product of its lengths) is a ConfigError."""
     keys = list(grid)
     for k in keys:
         if not isinstance(grid[k], list) or not grid[k]:
             raise ConfigError(f"grid.{k} must be a non-empty list of values")
+    n = math.prod(len(grid[k]) for k in keys)
+    if n > max_settings:
+        lengths = " x ".join(str(len(grid[k])) for k in keys)
+        raise ConfigError(f"the grid has {lengths} = {n} settings, more than {max_settings}: split it into sweeps")
     return [dict(zip(keys, vals)) for vals in itertools.product(*(grid[k] for k in keys))]
 
 

@@ -16,6 +16,11 @@ BOOTSTRAP_RESAMPLES = 1000
 BOOTSTRAP_SEED = 0
 
 
+class Undefined(Exception):
+    """A result that does not exist for this input (e.g. a median of no detection): the
+    command line says so in one line and exits 1, never printing a placeholder number."""
+
+
 def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
     """Wilson score interval (lo, hi) of a success rate k/n; (0, 1) for n = 0."""
     if n == 0:

@@ -4,15 +4,27 @@ A sweep file names the parameters (dotted config keys) and their values (a grid,
 sampled at random), the experiments, modes and seeds. Every rollout becomes one row; rows
 are grouped by the settings of static keys (those that change shapes or the compiled
 task: rates, tools, timing), and each group is cut into chunks of one compiled shape.
-Finished chunks are appended to `results.csv` as they complete; a rerun skips them, so a
-sweep killed midway resumes where it stopped, with nothing lost or repeated.
+The `--out` folder is a store (SQLite, `sweep.sqlite`): each finished chunk's rows are
+written in one transaction, beside the chunk's id, so a sweep killed at any point (even by
+SIGKILL, mid-write) keeps whole chunks only and a rerun runs the rest, nothing lost or repeated.
+The store keeps the spec's fingerprint (every setting, the chunking, seeds, modes, the base
+config, the package lock): resuming under another spec is refused, naming what differs
+(`fresh=True`, `hvs sweep --fresh`, starts over). One process owns the folder at a time (an
+exclusive `flock` on `sweep.lock`, which names its pid). `results.csv` and `summary.json` are
+exported from the store after every run, each written to a temporary file and renamed.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
+import fcntl
+import io
 import json
+import os
+import signal
+import sqlite3
 import time
 from pathlib import Path
 
@@ -20,8 +32,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import hvs_jax
+from hvs_jax import _lock, loop, parallel, sizes, stats
 from hvs_jax import config as config_lib
-from hvs_jax import loop, stats
 from hvs_jax import spec as spec_lib
 from hvs_jax.config import ConfigError
 from hvs_jax.experiments import servo
@@ -49,6 +62,18 @@ COLUMNS = [
     "einh_ticks",
     "lost_ticks",
 ]
+INT_COLUMNS = ("setting", "seed", "case", "success", "failed", "iterations", "einh_ticks", "lost_ticks")
+MM_COLUMNS = ("time_to_goal_s", "accuracy_mm", "min_distance_mm")  # stored as written: 3 decimals
+STORE, LOCK = "sweep.sqlite", "sweep.lock"
+STORE_FORMAT = 1
+# Test hook: "POINT:K[:STOP]" sends this process SIGKILL (or SIGSTOP) at POINT of its K-th chunk
+# (0-based, among the chunks this run computes): compute (computed, not yet written), write
+# (half its rows inserted, not committed), between (committed), export (results.csv half written).
+TEST_SIGNAL_ENV = "HVS_SWEEP_TEST_SIGNAL"
+
+
+class StoreError(ConfigError):
+    """The --out folder cannot take this sweep (another spec, another owner): one line, exit 2."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,7 +110,7 @@ def load_spec(path: str | Path, sets=()) -> SweepSpec:
     if grid:
         settings = spec_lib.grid_settings(grid)
     elif rnd:
-        n = spec_lib.integer(s, "samples", 16, 1, 1 << 20, "sweep")
+        n = spec_lib.integer(s, "samples", 16, 1, spec_lib.MAX_SETTINGS, "sweep")
         rng = np.random.default_rng(spec_lib.integer(s, "sample_seed", 0, 0, spec_lib.SEED_MAX - 1, "sweep"))
         for k, v in rnd.items():
             if not (
@@ -112,89 +137,307 @@ def _rows_plan(spec: SweepSpec):
     return plan
 
 
-def _done_chunks(results: Path) -> set:
-    if not results.exists():
-        return set()
-    with open(results) as f:
-        return {row["chunk"] for row in csv.DictReader(f)}
+def _test_signal(point: str, k: int) -> None:
+    """The test hook of TEST_SIGNAL_ENV (module constants): stop or kill this process here."""
+    want = os.environ.get(TEST_SIGNAL_ENV, "").split(":")
+    if len(want) >= 2 and want[0] == point and want[1] == str(k):
+        os.kill(os.getpid(), signal.SIGSTOP if want[2:] == ["STOP"] else signal.SIGKILL)
 
 
-def run(spec: SweepSpec, out: Path, progress=None, max_chunks: int | None = None) -> dict:
-    """Run (or resume) the sweep into `out`; returns the summary (also written)."""
-    out.mkdir(parents=True, exist_ok=True)
-    results = out / "results.csv"
-    done = _done_chunks(results)
-    plan = _rows_plan(spec)
-    jobs = []  # (chunk id, experiment, static, items)
-    for (exp_name, static), items in plan.items():
+# ------------------------------------------------------------------------- the store
+
+
+def fingerprint(spec: SweepSpec) -> dict:
+    """Everything a sweep's rows depend on: settings, chunking, seeds, modes, base config, packages."""
+    lock = _lock.lock_status()
+    return {
+        "format": STORE_FORMAT,
+        "hvs_jax": hvs_jax.__version__,
+        "experiments": list(spec.experiments),
+        "modes": list(spec.modes),
+        "seeds": list(spec.seeds),
+        "chunk": spec.chunk,
+        "settings": [dict(st) for st in spec.settings],
+        "config": config_lib.to_dict(spec.base),
+        "lock": _lock.read_lock() if lock["lock"] else None,
+        "installed_not_locked": lock["differ"],
+    }
+
+
+def _short(v) -> str:
+    text = json.dumps(v, sort_keys=True)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def first_difference(stored, now, path: str = "") -> str | None:
+    """'where: stored X, now Y' for the first place two fingerprints differ; None if equal."""
+    if isinstance(stored, dict) and isinstance(now, dict):
+        for k in list(stored) + [k for k in now if k not in stored]:
+            where = f"{path}.{k}" if path else str(k)
+            if k not in now or k not in stored:
+                return f"{where}: stored {_short(stored.get(k))}, now {_short(now.get(k))}"
+            d = first_difference(stored[k], now[k], where)
+            if d:
+                return d
+        return None
+    if isinstance(stored, list) and isinstance(now, list):
+        if len(stored) != len(now):
+            return f"{path}: stored {_short(stored)} ({len(stored)} entries), now {_short(now)} ({len(now)})"
+        for i, (a, b) in enumerate(zip(stored, now)):
+            d = first_difference(a, b, f"{path}[{i}]")
+            if d:
+                return d
+        return None
+    return None if stored == now else f"{path}: stored {_short(stored)}, now {_short(now)}"
+
+
+@contextlib.contextmanager
+def owned(out: Path):
+    """Hold `out` for this process (an exclusive flock on out/sweep.lock, which names the pid)."""
+    fd = os.open(out / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            pid = os.pread(fd, 64, 0).decode(errors="replace").strip() or "unknown"
+            raise StoreError(f"{out} is in use by another hvs sweep (pid {pid}): wait for it or stop it") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        try:
+            yield
+        finally:
+            os.ftruncate(fd, 0)
+            fcntl.flock(fd, fcntl.LOCK_UN)
+    finally:
+        os.close(fd)
+
+
+_SCHEMA = """
+CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE chunks (id TEXT PRIMARY KEY, rollouts INTEGER NOT NULL);
+CREATE TABLE rows (
+    seq INTEGER PRIMARY KEY, chunk TEXT NOT NULL REFERENCES chunks(id), experiment TEXT NOT NULL,
+    setting INTEGER NOT NULL, mode TEXT NOT NULL, seed INTEGER NOT NULL, "case" INTEGER NOT NULL,
+    success INTEGER, failed INTEGER, time_to_goal_s REAL, iterations INTEGER, accuracy_mm REAL,
+    min_distance_mm REAL, einh_ticks INTEGER, lost_ticks INTEGER,
+    UNIQUE (experiment, setting, mode, seed, "case"));
+"""
+
+
+def clear(out: Path) -> None:
+    """Discard a folder's sweep (store, exports); the caller owns the folder."""
+    for name in (STORE, STORE + "-journal", STORE + "-wal", STORE + "-shm", "results.csv", "summary.json"):
+        (out / name).unlink(missing_ok=True)
+
+
+def open_store(out: Path, fp: dict) -> sqlite3.Connection:
+    """The folder's store, created with fingerprint `fp`, or opened and checked against it."""
+    path = out / STORE
+    if not path.exists() and (out / "results.csv").exists():
+        raise StoreError(f"{out} holds a results.csv but no {STORE} (an older hvs sweep): use --fresh or another --out")
+    con = sqlite3.connect(path, isolation_level=None)
+    try:
+        con.execute("PRAGMA synchronous = FULL")
+        con.execute("BEGIN IMMEDIATE")
+        if con.execute("SELECT count(*) FROM sqlite_master WHERE name = 'meta'").fetchone()[0] == 0:
+            for stmt in _SCHEMA.split(";"):
+                if stmt.strip():
+                    con.execute(stmt)
+            con.execute("INSERT INTO meta VALUES ('fingerprint', ?)", (json.dumps(fp, sort_keys=True),))
+            con.execute("COMMIT")
+            return con
+        con.execute("COMMIT")
+        stored = json.loads(con.execute("SELECT value FROM meta WHERE key = 'fingerprint'").fetchone()[0])
+    except sqlite3.DatabaseError as e:
+        con.close()
+        raise StoreError(f"{path} is not a readable sweep store ({e}): use --fresh or another --out") from None
+    diff = first_difference(stored, json.loads(json.dumps(fp, sort_keys=True)))
+    if diff:
+        con.close()
+        raise StoreError(
+            f"{out} holds a sweep of another spec ({diff}): rerun with --fresh to start over, or another --out"
+        )
+    return con
+
+
+def _stored_value(col: str, v):
+    if col in MM_COLUMNS:
+        return float(f"{v:.3f}")
+    return int(v)
+
+
+def write_chunk(con: sqlite3.Connection, cid: str, records: list[tuple], k: int = -1) -> None:
+    """One chunk's rows and its id, in one transaction: all of them or none."""
+    con.execute("BEGIN IMMEDIATE")
+    try:
+        con.execute("INSERT INTO chunks VALUES (?, ?)", (cid, len(records)))
+        for j, rec in enumerate(records):
+            if j == len(records) // 2:
+                _test_signal("write", k)
+            con.execute("INSERT INTO rows VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", rec)
+        con.execute("COMMIT")
+    except BaseException:
+        con.execute("ROLLBACK")
+        raise
+
+
+def stored_rows(con: sqlite3.Connection) -> list[dict]:
+    """Every stored row, in plan order, as a dict of COLUMNS."""
+    cur = con.execute(
+        'SELECT chunk, experiment, setting, mode, seed, "case", success, failed, time_to_goal_s, iterations, '
+        "accuracy_mm, min_distance_mm, einh_ticks, lost_ticks FROM rows ORDER BY seq"
+    )
+    return [dict(zip(COLUMNS, r)) for r in cur]
+
+
+def atomic_write(path: Path, text: str, k: int | None = None) -> None:
+    """Write `text` to `path` through a temporary file in the same folder and a rename."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "w", newline="") as f:
+            if k is not None:
+                f.write(text[: len(text) // 2])
+                f.flush()
+                _test_signal("export", k)
+                f.write(text[len(text) // 2 :])
+            else:
+                f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def results_csv(spec: SweepSpec, rows: list[dict]) -> str:
+    """results.csv's text: COLUMNS, then each setting key's value."""
+    keys = sorted({k for st in spec.settings for k in st})
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(COLUMNS + keys)
+    for r in rows:
+        cells = [f"{r[c]:.3f}" if c in MM_COLUMNS else r[c] for c in COLUMNS]
+        w.writerow(cells + [spec.settings[r["setting"]].get(k, "") for k in keys])
+    return buf.getvalue()
+
+
+# ------------------------------------------------------------------------- running
+
+
+def jobs(spec: SweepSpec) -> list[tuple]:
+    """[(chunk id, experiment, static config, [(seq, setting, mode, seed, case)])] in plan order.
+
+    Each group's compiled batch (the chunk) is checked against the machine's memory first
+    (`sizes.check`), before anything is compiled.
+    """
+    out, seq = [], 0
+    for (exp_name, static), items in _rows_plan(spec).items():
         cfg_static = config_lib.replace(spec.base, {k: json.loads(v) for k, v in static})
         e0 = servo.build(exp_name, cfg_static, seed=0)
+        per = sizes.loop_rollout_bytes(e0.task, loop.default_params(cfg_static), e0.scenarios)
+        sizes.check(parallel.padded_size(spec.chunk), per, f"sweep.chunk = {spec.chunk} ({exp_name})")
         cases = len(e0.labels)
-        rows = [(si, mode, seed, c) for si, mode, seed in items for c in range(cases)]
+        rows = []
+        for si, mode, seed in items:
+            for c in range(cases):
+                rows.append((seq, si, mode, seed, c))
+                seq += 1
         for k in range(0, len(rows), spec.chunk):
             cid = f"{exp_name}|{'&'.join(f'{a}={b}' for a, b in static) or '-'}|{k // spec.chunk}"
-            jobs.append((cid, exp_name, cfg_static, rows[k : k + spec.chunk]))
-    total_rollouts = sum(len(j[3]) for j in jobs)
-    todo = [j for j in jobs if j[0] not in done]
+            out.append((cid, exp_name, cfg_static, rows[k : k + spec.chunk]))
+    return out
+
+
+def _batch(spec: SweepSpec, cfg_static, builds: dict, rows: list[tuple]):
+    """(LoopParams, Scenario) of a chunk's rows, gathered by index from each setting and seed."""
+    pairs = sorted({(si, mode) for _, si, mode, _, _ in rows})
+    p_all = [
+        loop.with_mode(loop.default_params(config_lib.replace(cfg_static, spec.settings[si])), m) for si, m in pairs
+    ]
+    p_all = jax.tree.map(lambda *a: jnp.stack(a), *p_all)
+    seeds = list(builds)
+    cases = len(jax.tree.leaves(builds[seeds[0]].scenarios)[0])
+    sc_all = jax.tree.map(lambda *a: jnp.concatenate(a), *(builds[s].scenarios for s in seeds))
+    p_idx = np.array([pairs.index((si, mode)) for _, si, mode, _, _ in rows])
+    sc_idx = np.array([seeds.index(seed) * cases + c for _, _, _, seed, c in rows])
+    return jax.tree.map(lambda x: x[p_idx], p_all), jax.tree.map(lambda x: x[sc_idx], sc_all)
+
+
+def _records(cid: str, exp_name: str, rows: list[tuple], m: dict) -> list[tuple]:
+    recs = []
+    for j, (seq, si, mode, seed, c) in enumerate(rows):
+        vals = [
+            m["success"][j],
+            m["failed"][j],
+            m["time_to_goal_s"][j],
+            m["iterations"][j],
+            m["accuracy_m"][j] * 1e3,
+            m["min_distance_m"][j] * 1e3,
+            m["einh_ticks"][j],
+            m["lost_ticks"][j],
+        ]
+        recs.append(
+            (seq, cid, exp_name, si, mode, seed, c, *(_stored_value(col, v) for col, v in zip(COLUMNS[6:], vals)))
+        )
+    return recs
+
+
+def run(spec: SweepSpec, out: Path, progress=None, max_chunks: int | None = None, fresh: bool = False) -> dict:
+    """Run (or resume) the sweep into the store in `out`; returns the summary (also exported)."""
+    work = jobs(spec)  # builds and size checks first: a refused sweep leaves nothing behind
+    out.mkdir(parents=True, exist_ok=True)
+    with owned(out):
+        for name in ("results.csv", "summary.json"):  # a killed export's temporary files
+            for tmp in out.glob(f".{name}.*.tmp"):
+                tmp.unlink()
+        if fresh:
+            clear(out)
+        con = open_store(out, fingerprint(spec))
+        try:
+            return _run(spec, out, con, work, progress, max_chunks)
+        finally:
+            con.close()
+
+
+def _run(spec: SweepSpec, out: Path, con: sqlite3.Connection, work: list, progress, max_chunks) -> dict:
+    done = dict(con.execute("SELECT id, rollouts FROM chunks"))
+    for cid, _, _, rows in work:
+        if cid in done and done[cid] != len(rows):
+            raise StoreError(f"{out}: stored chunk {cid} has {done[cid]} rollouts, the spec {len(rows)}: use --fresh")
+    total_rollouts = sum(len(j[3]) for j in work)
+    todo = [j for j in work if j[0] not in done]
     t0, ran, n_done = time.perf_counter(), 0, total_rollouts - sum(len(j[3]) for j in todo)
     compiled = {}  # (experiment, static group) -> the built scenarios of each seed
-    new_file = not results.exists()
-    for cid, exp_name, cfg_static, rows in todo[:max_chunks]:
+    for k, (cid, exp_name, cfg_static, rows) in enumerate(todo[:max_chunks]):
         key = (exp_name, id(cfg_static))
         if key not in compiled:
             compiled[key] = {seed: servo.build(exp_name, cfg_static, seed=seed) for seed in spec.seeds}
         builds = compiled[key]
         task = builds[spec.seeds[0]].task
-        ps, scs = [], []
-        for si, mode, seed, c in rows:
-            cfg = config_lib.replace(cfg_static, spec.settings[si])
-            ps.append(loop.with_mode(loop.default_params(cfg), mode))
-            scs.append(jax.tree.map(lambda x, c=c: x[c], builds[seed].scenarios))
-        n = len(rows)
-        stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)
-        m = loop.run_batch(task, stack(ps), stack(scs), pad_to=spec.chunk)
-        with open(results, "a", newline="") as fh:
-            w = csv.writer(fh)
-            if new_file:
-                w.writerow(COLUMNS + sorted({k for st in spec.settings for k in st}))
-                new_file = False
-            keys = sorted({k for st in spec.settings for k in st})
-            for j, (si, mode, seed, c) in enumerate(rows):
-                w.writerow(
-                    [
-                        cid,
-                        exp_name,
-                        si,
-                        mode,
-                        seed,
-                        c,
-                        int(m["success"][j]),
-                        int(m["failed"][j]),
-                        f"{m['time_to_goal_s'][j]:.3f}",
-                        int(m["iterations"][j]),
-                        f"{m['accuracy_m'][j] * 1e3:.3f}",
-                        f"{m['min_distance_m'][j] * 1e3:.3f}",
-                        int(m["einh_ticks"][j]),
-                        int(m["lost_ticks"][j]),
-                    ]
-                    + [spec.settings[si].get(k, "") for k in keys]
-                )
-        ran += n
-        n_done += n
+        ps, scs = _batch(spec, cfg_static, builds, rows)
+        m = loop.run_batch(task, ps, scs, pad_to=spec.chunk)
+        _test_signal("compute", k)
+        write_chunk(con, cid, _records(cid, exp_name, rows, m), k)
+        _test_signal("between", k)
+        ran += len(rows)
+        n_done += len(rows)
         if progress:
             el = time.perf_counter() - t0
             rate = ran / el
             eta = (total_rollouts - n_done) / rate if rate > 0 else float("inf")
             bar = "#" * int(30 * n_done / total_rollouts)
             progress(f"[{bar:<30}] {n_done}/{total_rollouts} rollouts  {rate:.1f} rollouts/s  ETA {eta:.0f} s")
-    summary = summarise(spec, results)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    rows = stored_rows(con)
+    summary = summarise(spec, rows)
+    summary["complete"] = summary["complete"] and len(rows) == total_rollouts
+    summary["rollouts"] = {"done": len(rows), "total": total_rollouts}
+    atomic_write(out / "results.csv", results_csv(spec, rows), k=0)
+    atomic_write(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
 
 
-def summarise(spec: SweepSpec, results: Path) -> dict:
+def summarise(spec: SweepSpec, rows: list[dict]) -> dict:
     """Per experiment: each setting's metric with a 95% interval, and the best setting."""
-    rows = list(csv.DictReader(open(results))) if results.exists() else []
     out = {"experiments": {}, "settings": list(spec.settings), "complete": True}
     for exp in spec.experiments:
         metric = METRIC_OF[exp]

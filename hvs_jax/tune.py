@@ -136,6 +136,8 @@ def load_spec(path: str | Path, sets=()) -> TuneSpec:
         }
     )
     base = spec_lib.base_config(s, path, sets)
+    if horizon is not None and horizon < base.sim.tick_s:
+        raise ConfigError(f"tune.horizon_s = {horizon} is below one tick (sim.tick_s = {base.sim.tick_s})")
     grid = spec_lib.check_table(t.get("grid", {}), "grid", params)
     for setting in spec_lib.grid_settings(grid):
         config_lib.replace(base, setting)  # checks type and range

@@ -31,12 +31,15 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from hvs_jax import sizes
 from hvs_jax.experiments import tracking
 from hvs_jax.sensing import kinect, stereo
 from hvs_jax.workcell import Workcell
 
 
-def _fit(loss_fn, steps: int, learning_rate: float, progress=None):
+def _fit(loss_fn, steps: int, learning_rate: float, progress=None, name: str = ""):
+    """Fit log_k; loss_fn returns (loss, (statistic, detections)). No detection at the start:
+    tracking.Undefined (nothing to fit), before any step is taken or reported."""
     log_k = jnp.zeros(())
     # A decaying step: Adam's fixed step keeps circling the root of a noisy median.
     opt = optax.adam(optax.cosine_decay_schedule(learning_rate, steps, alpha=0.02))
@@ -44,7 +47,9 @@ def _fit(loss_fn, steps: int, learning_rate: float, progress=None):
     step = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))
     history = []
     for i in range(steps):
-        (loss, stat), g = step(log_k)
+        (loss, (stat, detected)), g = step(log_k)
+        if i == 0 and int(detected) == 0:
+            raise tracking.Undefined(f"calibrate: the {name} statistic has no detection to fit (a median of nothing)")
         updates, state = opt.update(g, state)
         log_k = optax.apply_updates(log_k, updates)
         history.append(
@@ -72,6 +77,7 @@ def _scaled(params, log_k, *names):
 def fit(wc: Workcell, key, n_rollouts: int = 256, steps: int = 60, learning_rate: float = 0.15, progress=None) -> dict:
     """Fitted scales and the config values they give, with the optimisation histories."""
     ts = tracking.setup(wc)
+    sizes.check(n_rollouts, tracking.rollout_bytes(ts), "calibrate")
     kp = kinect.KinectParams.from_config(wc.config)
     sp = stereo.StereoParams.from_config(wc.config)
     k_reg, k_etoh, k_einh = jax.random.split(key, 3)
@@ -81,33 +87,41 @@ def fit(wc: Workcell, key, n_rollouts: int = 256, steps: int = 60, learning_rate
 
     def registration_loss(log_k):
         st = tracking.registration_stats(wc, _scaled(kp, log_k, "registration_trans_m", "registration_rot_rad"), k_reg)
-        return _log_ratio_sq(st["mean_m"], tracking.PAPER_REGISTRATION_MEAN_MM), st["mean_m"]
+        return _log_ratio_sq(st["mean_m"], tracking.PAPER_REGISTRATION_MEAN_MM), (st["mean_m"], 1)
 
-    scales["registration"], history["registration"] = _fit(registration_loss, steps, learning_rate, tag("registration"))
+    scales["registration"], history["registration"] = _fit(
+        registration_loss, steps, learning_rate, tag("registration"), "registration"
+    )
     kp = _scaled(kp, jnp.log(scales["registration"]), "registration_trans_m", "registration_rot_rad")
 
     def etoh_loss(log_k):
         err, ok = tracking.etoh_errors_m(wc, ts, _scaled(kp, log_k, "temporal_noise_m"), k_etoh, n_rollouts, fusion)
         med = tracking.median_of_detected(err, ok)
-        return _log_ratio_sq(med, tracking.PAPER_ETOH_MEDIAN_MM), med
+        return _log_ratio_sq(med, tracking.PAPER_ETOH_MEDIAN_MM), (med, jnp.sum(ok))
 
-    scales["temporal_noise"], history["temporal_noise"] = _fit(etoh_loss, steps, learning_rate, tag("etoh"))
+    scales["temporal_noise"], history["temporal_noise"] = _fit(
+        etoh_loss, steps, learning_rate, tag("etoh"), "EtoH (Kinect)"
+    )
 
     def static_loss(log_k):
         sp_ = tracking.static_params(_scaled(sp, log_k, "hand_eye_trans_m", "hand_eye_rot_rad"))
         diff, ok = tracking.einh_diffs_m(wc, ts, sp_, k_einh, n_rollouts)
-        med = tracking.median_of_detected(*tracking.einh_static_errors_m(diff, ok))
-        return _log_ratio_sq(med, tracking.PAPER_EINH_STATIC_MM), med
+        err, ok = tracking.einh_static_errors_m(diff, ok)
+        med = tracking.median_of_detected(err, ok)
+        return _log_ratio_sq(med, tracking.PAPER_EINH_STATIC_MM), (med, jnp.sum(ok))
 
-    scales["hand_eye"], history["hand_eye"] = _fit(static_loss, steps, learning_rate, tag("einh_static"))
+    scales["hand_eye"], history["hand_eye"] = _fit(
+        static_loss, steps, learning_rate, tag("einh_static"), "static EinH (stereo)"
+    )
     sp = _scaled(sp, jnp.log(scales["hand_eye"]), "hand_eye_trans_m", "hand_eye_rot_rad")
 
     def einh_loss(log_k):
         diff, ok = tracking.einh_diffs_m(wc, ts, _scaled(sp, log_k, "depth_noise_m"), k_einh, n_rollouts, dither=True)
-        med = tracking.median_of_detected(*tracking.einh_errors_m(diff, ok))
-        return _log_ratio_sq(med, tracking.PAPER_EINH_MEDIAN_MM), med
+        err, ok = tracking.einh_errors_m(diff, ok)
+        med = tracking.median_of_detected(err, ok)
+        return _log_ratio_sq(med, tracking.PAPER_EINH_MEDIAN_MM), (med, jnp.sum(ok))
 
-    scales["depth_noise"], history["depth_noise"] = _fit(einh_loss, steps, learning_rate, tag("einh"))
+    scales["depth_noise"], history["depth_noise"] = _fit(einh_loss, steps, learning_rate, tag("einh"), "EinH (stereo)")
 
     k, st = wc.config.kinect, wc.config.stereo
     return {

@@ -7,12 +7,14 @@ paper reports medians (Sec. 3.2); success rates with Wilson 95% intervals.
 from __future__ import annotations
 
 import csv
+import math
 from pathlib import Path
 
 import numpy as np
 
 from hvs_jax import config as config_lib
-from hvs_jax import stats
+from hvs_jax import loop, parallel, sizes, stats
+from hvs_jax.config import ConfigError
 from hvs_jax.experiments import servo
 
 # Rollouts per protocol case by default: bulls-eye "repeated twice" (Sec. 3.3); the hand
@@ -80,18 +82,37 @@ def mean_abs_relative_difference(rows: list[dict]) -> tuple[float | None, int]:
     return (float(np.mean(diffs)) if diffs else None), len(diffs)
 
 
+def protocol_repeats(rollouts: int, cases: dict) -> dict:
+    """Repeats per experiment for exactly `rollouts` rollouts each (`cases`: name -> rollouts of
+    one protocol run); a count that is not a whole number of every protocol is a ConfigError."""
+    step = math.lcm(*cases.values())
+    if rollouts % step:
+        sizes_ = ", ".join(f"{name} {n}" for name, n in cases.items())
+        raise ConfigError(
+            f"--rollouts {rollouts} is not a whole number of protocol runs ({sizes_} rollouts each): "
+            f"use a multiple of {step} ({step}, {2 * step}, ...), or leave it out for the paper's sizes"
+        )
+    return {name: rollouts // n for name, n in cases.items()}
+
+
 def run(
     cfg: config_lib.Config, seed: int = 0, rollouts: int | None = None, experiments=servo.EXPERIMENTS, progress=None
 ) -> list[dict]:
-    """Every experiment in both modes; `rollouts` (per experiment and mode) scales the repeats."""
+    """Every experiment in both modes; `rollouts` (per experiment and mode, exactly) sets the repeats.
+
+    Every experiment's count and memory are checked before anything runs."""
+    one = {name: servo.build(name, cfg, repeats=1, seed=seed) for name in experiments}
+    if rollouts is None:
+        repeats = {name: DEFAULT_REPEATS[name] for name in experiments}
+    else:
+        repeats = protocol_repeats(rollouts, {name: len(e.labels) for name, e in one.items()})
+    for name, e in one.items():
+        per = sizes.loop_rollout_bytes(e.task, loop.default_params(cfg), e.scenarios)
+        n = len(e.labels) * repeats[name] * len(servo.MODES)
+        sizes.check(parallel.padded_size(n), per, f"table1 {name}")
     rows = []
     for k, name in enumerate(experiments):
-        repeats = DEFAULT_REPEATS[name]
-        exp = servo.build(name, cfg, repeats=1, seed=seed)
-        if rollouts is not None:
-            repeats = max(1, round(rollouts / len(exp.labels)))
-        if repeats != 1:
-            exp = servo.build(name, cfg, repeats=repeats, seed=seed)
+        exp = one[name] if repeats[name] == 1 else servo.build(name, cfg, repeats=repeats[name], seed=seed)
         if progress:
             progress(f"[{k + 1}/{len(experiments)}] {name}: {len(exp.labels)} rollouts x {len(servo.MODES)} modes")
         rows += rows_for(name, servo.run(exp))

@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hvs_jax import kinematics, workcell
+from hvs_jax import kinematics, sizes, stats, workcell
 from hvs_jax.planner import ik
 from hvs_jax.sensing import fusion, kinect, sense, stereo
 from hvs_jax.workcell import PARK_Z_M, Workcell
@@ -229,11 +229,33 @@ def median_of_detected(err, ok):
     return jnp.where(n > 0, med, 0.0)
 
 
+Undefined = stats.Undefined  # a median of no detection
+
+
+def rollout_bytes(ts: TrackingSetup) -> int:
+    """Bytes each rollout's results take at once: its key, the EtoH errors and flags per held
+    tick, and the EinH differences and flags per frame (computed twice: noisy and static)."""
+    held = len(held_frame(ts.etoh_q.shape[0], ts.kinect_every, ts.kinect_delay)[0])
+    frames = ts.einh_q.shape[0] * EINH_DETECTIONS_PER_POSE
+    return sizes.KEY_BYTES + held * (4 + 1) + 2 * frames * (3 * 4 + 1)
+
+
+def require_detections(what: str, ok, sensor: str) -> None:
+    """Undefined unless `ok` (detected flags) has a detection: no median of nothing."""
+    if not np.asarray(ok).any():
+        raise Undefined(
+            f"{what}: the {sensor} detected nothing in {np.asarray(ok).size} samples, so its median is undefined "
+            "(check the sensors' range and field of view in the config)"
+        )
+
+
 def run(wc: Workcell, key, n_rollouts: int = 32) -> dict:
     """The Sec. 3.1 experiment and the Sec. 2.1 calibration measures (host-side numpy):
     error samples and medians of both sensors, the static EinH error, and the registration
-    residual statistics."""
+    residual statistics. The batch's memory is checked first (`sizes.check`); a median of no
+    detection is None."""
     ts = setup(wc)
+    sizes.check(n_rollouts, rollout_bytes(ts), "tracking")
     kp = kinect.KinectParams.from_config(wc.config)
     sp = stereo.StereoParams.from_config(wc.config)
     k_etoh, k_einh, k_reg = jax.random.split(key, 3)

@@ -1,0 +1,133 @@
+"""The sweep store: SIGKILL at any point loses no finished chunk and repeats no row; a changed
+spec and a second writer are refused with one line (exit 2)."""
+
+import csv
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from hvs_jax import cli, sweep
+
+ROOT = Path(__file__).resolve().parents[1]
+# 4 settings x 12 bulls-eye cases = 48 rollouts in 3 chunks of 16 (the spec of tests/test_sweep.py).
+SWEEP = """
+[sweep]
+experiments = ["bullseye"]
+modes = ["hybrid"]
+seeds = [0]
+chunk = 16
+config = "base.toml"
+[grid]
+"goal.alpha" = [0.6, 0.9]
+"master.hysteresis_m" = [0.02, 0.08]
+"""
+BASE = '[experiment]\nhorizon_s = 6.0\n[planner]\nexecution = "kinematic"\nplanning = "parallel"\n'
+
+
+@pytest.fixture(scope="module")
+def spec_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("store_spec")
+    (d / "base.toml").write_text(BASE)
+    (d / "s.toml").write_text(SWEEP)
+    return d
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(spec_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("uninterrupted")
+    summary = sweep.run(sweep.load_spec(spec_dir / "s.toml"), out)
+    return out, summary
+
+
+def _start(spec_dir, out, at):
+    env = dict(os.environ, PYTHONPATH=str(ROOT), **{sweep.TEST_SIGNAL_ENV: at})
+    cmd = [sys.executable, "-m", "hvs_jax.cli", "sweep", str(spec_dir / "s.toml"), "--out", str(out)]
+    return subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def _killed_at(spec_dir, out, at):
+    p = _start(spec_dir, out, at)
+    _, err = p.communicate()
+    assert p.returncode == -signal.SIGKILL, err[-2000:]
+
+
+def _stored(out):
+    with sqlite3.connect(out / sweep.STORE) as con:
+        chunks = [r[0] for r in con.execute("SELECT id FROM chunks")]
+        rows = con.execute('SELECT experiment, setting, mode, seed, "case" FROM rows').fetchall()
+    return chunks, rows
+
+
+def _csv_rows(path):
+    with open(path) as f:
+        return [tuple(r.values()) for r in csv.DictReader(f)]
+
+
+def test_sigkill_anywhere_then_resume(spec_dir, uninterrupted, tmp_path, capsys):
+    out = tmp_path / "out"
+    _killed_at(spec_dir, out, "compute:0")  # chunk 0 computed, not written
+    assert _stored(out) == ([], [])
+    _killed_at(spec_dir, out, "write:0")  # half of chunk 0's rows inserted, not committed
+    assert _stored(out) == ([], [])
+
+    p = _start(spec_dir, out, "between:0:STOP")  # chunk 0 committed; the owner stops, holding the folder
+    assert os.WIFSTOPPED(os.waitpid(p.pid, os.WUNTRACED)[1])
+    try:
+        chunks, rows = _stored(out)
+        assert len(chunks) == 1 and len(rows) == 16
+        assert cli.main(["sweep", str(spec_dir / "s.toml"), "--out", str(out)]) == 2  # a second writer
+        err = capsys.readouterr().err.strip()
+        assert f"in use by another hvs sweep (pid {p.pid})" in err and len(err.splitlines()) == 1
+    finally:
+        p.kill()
+        p.communicate()
+
+    _killed_at(spec_dir, out, "export:0")  # both remaining chunks committed, results.csv half written
+    chunks, rows = _stored(out)
+    assert len(chunks) == 3 and len(rows) == 48 == len(set(rows))
+    assert not (out / "results.csv").exists()
+
+    assert cli.main(["sweep", str(spec_dir / "s.toml"), "--out", str(out)]) == 0  # resumes: nothing left to run
+    ref_out, ref_summary = uninterrupted
+    mine = _csv_rows(out / "results.csv")
+    assert len(mine) == 48 == len(set(mine))
+    assert (out / "results.csv").read_bytes() == (ref_out / "results.csv").read_bytes()
+    assert json.loads((out / "summary.json").read_text()) == json.loads(json.dumps(ref_summary))
+    assert sorted(x.name for x in out.iterdir()) == ["results.csv", "summary.json", "sweep.lock", "sweep.sqlite"]
+
+
+@pytest.mark.parametrize(
+    "change, names",
+    [
+        (('"goal.alpha" = [0.6, 0.9]', '"goal.alpha" = [0.5, 0.9]'), "settings[0].goal.alpha: stored 0.6, now 0.5"),
+        (("chunk = 16", "chunk = 8"), "chunk: stored 16, now 8"),
+        (("seeds = [0]", "seeds = [0, 1]"), "seeds: stored [0] (1 entries), now [0, 1] (2)"),
+        (("horizon_s = 6.0", "horizon_s = 5.0"), "config.experiment.horizon_s: stored 6.0, now 5.0"),
+    ],
+)
+def test_changed_spec_is_refused(spec_dir, uninterrupted, tmp_path, change, names, capsys):
+    for name in ("s.toml", "base.toml"):
+        (tmp_path / name).write_text((spec_dir / name).read_text().replace(*change))
+    before = (uninterrupted[0] / "results.csv").read_bytes()
+    assert cli.main(["sweep", str(tmp_path / "s.toml"), "--out", str(uninterrupted[0])]) == 2
+    err = capsys.readouterr().err.strip()
+    assert names in err and "--fresh" in err and len(err.splitlines()) == 1
+    assert (uninterrupted[0] / "results.csv").read_bytes() == before  # untouched
+
+
+def test_fresh_starts_over_and_old_folders_are_refused(spec_dir, uninterrupted, tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "results.csv").write_text((uninterrupted[0] / "results.csv").read_text())  # an older sweep's folder
+    assert cli.main(["sweep", str(spec_dir / "s.toml"), "--out", str(out)]) == 2
+    assert "no sweep.sqlite" in capsys.readouterr().err
+    spec = sweep.load_spec(spec_dir / "s.toml")
+    s = sweep.run(spec, out, fresh=True, max_chunks=0)
+    assert s["rollouts"] == {"done": 0, "total": 48} and not s["complete"]
+    assert _stored(out) == ([], []) and len(_csv_rows(out / "results.csv")) == 0
