@@ -182,7 +182,10 @@ def _config_experiment(cfg, seed: int):
 
 
 def _write_json(path: Path, obj) -> None:
-    path.write_text(json.dumps(obj, indent=2) + "\n")
+    """Write whole or not at all: a temporary file in the same folder, then a rename."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2) + "\n")
+    os.replace(tmp, path)
 
 
 def cmd_tracking(args) -> int:
@@ -375,6 +378,8 @@ def cmd_sweep(args) -> int:
         b = e["best"]
         if b:
             print(f"{name}: best {e['metric']} {b[e['metric']]:.3f} {b['ci95']} at {b['params']}")
+        else:  # e.g. an accuracy of no successful rollout: no number to print
+            print(f"{name}: no setting has a {e['metric']} (no successful rollout, or none run yet)")
     print(f"wrote {out / 'summary.json'} and {out / 'results.csv'}")
     return 0
 
