@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 import hvs_jax  # noqa: F401  (sets XLA flags before jax starts)
+from hvs_jax._files import atomic_write_text
 from hvs_jax.config import ConfigError
 from hvs_jax.stats import Undefined
 
@@ -182,10 +183,7 @@ def _config_experiment(cfg, seed: int):
 
 
 def _write_json(path: Path, obj) -> None:
-    """Write whole or not at all: a temporary file in the same folder, then a rename."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n")
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(obj, indent=2) + "\n")
 
 
 def cmd_tracking(args) -> int:
@@ -272,7 +270,7 @@ def cmd_calibrate(args) -> int:
         f"{k.split('.')[1]} = {v}  # {k.split('.')[0]}; fitted by `hvs calibrate --seed {args.seed}`"
         for k, v in res["fitted"].items()
     ]
-    (out / "fitted.toml").write_text("\n".join(lines) + "\n")
+    atomic_write_text(out / "fitted.toml", "\n".join(lines) + "\n")
     for k, v in res["fitted"].items():
         print(f"{k} = {v}")
     print(f"wrote {out / 'summary.json'} and {out / 'fitted.toml'}")
@@ -317,13 +315,15 @@ def cmd_table1(args) -> int:
 
 def cmd_run(args) -> int:
     from hvs_jax import config as config_lib
-    from hvs_jax import loop
+    from hvs_jax import loop, parallel, sizes
     from hvs_jax.experiments import servo, table1
 
     cfg = _config(args)
     out = out_dir(args.out)
     exp = _config_experiment(cfg, args.seed)
     modes = servo.MODES if args.mode == "both" else (args.mode,)
+    per = sizes.loop_rollout_bytes(exp.task, loop.default_params(cfg), exp.scenarios)
+    sizes.check(parallel.padded_size(len(exp.labels) * len(modes)), per, f"hvs run {exp.name}")
     _status(f"{exp.name}: {len(exp.labels)} rollouts x {len(modes)} modes")
     metrics = servo.run(exp, modes=modes)
     rows = table1.rows_for(exp.name, metrics, modes)

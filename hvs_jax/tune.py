@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import json
 import time
 from pathlib import Path
@@ -38,6 +39,7 @@ import optax
 from hvs_jax import config as config_lib
 from hvs_jax import loop, parallel, stats
 from hvs_jax import spec as spec_lib
+from hvs_jax._files import atomic_write_text
 from hvs_jax.config import ConfigError
 from hvs_jax.experiments import servo
 
@@ -402,10 +404,11 @@ def run(spec: TuneSpec, out: Path, progress=None) -> dict:
             f"{_g(r['finite_difference_all'])}"
         )
     history = optimise(obj, u0, spec.steps, spec.learning_rate, say)
-    with open(out / "history.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=["step", "objective", *spec.params])
-        w.writeheader()
-        w.writerows(history)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=["step", "objective", *spec.params])
+    w.writeheader()
+    w.writerows(history)
+    atomic_write_text(out / "history.csv", buf.getvalue())
     best_step = min(history, key=lambda h: h["objective"])
     tuned = {k: float(best_step[k]) for k in spec.params}
 
@@ -450,5 +453,5 @@ def run(spec: TuneSpec, out: Path, progress=None) -> dict:
         "steps": spec.steps,
         "learning_rate": spec.learning_rate,
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
