@@ -16,3 +16,38 @@ from hvs_jax import workcell
 def wc():
     """The default workcell, compiled once for the whole session."""
     return workcell.load()
+
+
+# A tiny sweep (tests/test_sweep.py, test_sweep_store.py): 2 x 2 settings x 12 bulls-eye cases = 48
+# rollouts of 6 s, kinematic, in 3 chunks of 16 -- one compiled shape for the whole session.
+TINY_SWEEP = """
+[sweep]
+experiments = ["bullseye"]
+modes = ["hybrid"]
+seeds = [0]
+chunk = 16
+config = "base.toml"
+[grid]
+"goal.alpha" = [0.6, 0.9]
+"master.hysteresis_m" = [0.02, 0.08]
+"""
+TINY_BASE = '[experiment]\nhorizon_s = 6.0\n[planner]\nexecution = "kinematic"\nplanning = "parallel"\n'
+
+
+@pytest.fixture(scope="session")
+def sweep_spec_path(tmp_path_factory):
+    """The tiny sweep's file (its base config beside it)."""
+    d = tmp_path_factory.mktemp("sweep")
+    (d / "base.toml").write_text(TINY_BASE)
+    (d / "s.toml").write_text(TINY_SWEEP)
+    return d / "s.toml"
+
+
+@pytest.fixture(scope="session")
+def sweep_one_shot(sweep_spec_path, tmp_path_factory):
+    """The tiny sweep run uninterrupted: (its --out folder, its summary)."""
+    from hvs_jax import sweep
+
+    out = tmp_path_factory.mktemp("one_shot")
+    summary = sweep.run(sweep.load_spec(sweep_spec_path), out)
+    return out, summary

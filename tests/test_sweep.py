@@ -10,27 +10,6 @@ from hvs_jax import loop, sweep
 from hvs_jax.config import ConfigError
 from hvs_jax.experiments import servo
 
-SWEEP = """
-[sweep]
-experiments = ["bullseye"]
-modes = ["hybrid"]
-seeds = [0]
-chunk = 16
-config = "base.toml"
-[grid]
-"goal.alpha" = [0.6, 0.9]
-"master.hysteresis_m" = [0.02, 0.08]
-"""
-BASE = '[experiment]\nhorizon_s = 6.0\n[planner]\nexecution = "kinematic"\nplanning = "parallel"\n'
-
-
-@pytest.fixture(scope="module")
-def spec_path(tmp_path_factory):
-    d = tmp_path_factory.mktemp("sweep")
-    (d / "base.toml").write_text(BASE)
-    (d / "s.toml").write_text(SWEEP)
-    return d / "s.toml"
-
 
 def _rows(path):
     with open(path) as f:
@@ -39,15 +18,8 @@ def _rows(path):
         )
 
 
-@pytest.fixture(scope="module")
-def one_shot(spec_path, tmp_path_factory):
-    out = tmp_path_factory.mktemp("one_shot")
-    summary = sweep.run(sweep.load_spec(spec_path), out)
-    return out, summary
-
-
-def test_killed_sweep_resumes(spec_path, one_shot, tmp_path):
-    spec = sweep.load_spec(spec_path)
+def test_killed_sweep_resumes(sweep_spec_path, sweep_one_shot, tmp_path):
+    spec = sweep.load_spec(sweep_spec_path)
     sweep.run(spec, tmp_path, max_chunks=1)  # "killed" after its first chunk
     with open(tmp_path / "results.csv") as f:
         assert len(list(csv.DictReader(f))) == spec.chunk
@@ -55,13 +27,13 @@ def test_killed_sweep_resumes(spec_path, one_shot, tmp_path):
     with open(tmp_path / "results.csv") as f:
         chunks = [r["chunk"] for r in csv.DictReader(f)]
     assert len(chunks) == 4 * 12  # 4 settings x 12 bulls-eye cases, each once
-    assert _rows(tmp_path / "results.csv") == _rows(one_shot[0] / "results.csv")
-    assert summary["complete"] and summary == one_shot[1]
+    assert _rows(tmp_path / "results.csv") == _rows(sweep_one_shot[0] / "results.csv")
+    assert summary["complete"] and summary == sweep_one_shot[1]
 
 
-def test_grid_equals_single_runs(spec_path, one_shot):
-    spec = sweep.load_spec(spec_path)
-    rows = _rows(one_shot[0] / "results.csv")
+def test_grid_equals_single_runs(sweep_spec_path, sweep_one_shot):
+    spec = sweep.load_spec(sweep_spec_path)
+    rows = _rows(sweep_one_shot[0] / "results.csv")
     exp = servo.build("bullseye", spec.base, seed=0)
     for si, setting in enumerate(spec.settings):
         p = loop.default_params(C.replace(spec.base, setting))
@@ -72,8 +44,8 @@ def test_grid_equals_single_runs(spec_path, one_shot):
         np.testing.assert_allclose([float(r[3]) for r in mine], m["time_to_goal_s"][0], atol=1e-3)
 
 
-def test_summary_names_the_best(one_shot):
-    _, s = one_shot
+def test_summary_names_the_best(sweep_one_shot):
+    _, s = sweep_one_shot
     e = s["experiments"]["bullseye"]
     assert e["metric"] == "accuracy_mm" and len(e["settings"]) == 4
     vals = [p["accuracy_mm"] for p in e["settings"] if p["accuracy_mm"] is not None]

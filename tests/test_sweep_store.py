@@ -15,34 +15,17 @@ import pytest
 from hvs_jax import cli, sweep
 
 ROOT = Path(__file__).resolve().parents[1]
-# 4 settings x 12 bulls-eye cases = 48 rollouts in 3 chunks of 16 (the spec of tests/test_sweep.py).
-SWEEP = """
-[sweep]
-experiments = ["bullseye"]
-modes = ["hybrid"]
-seeds = [0]
-chunk = 16
-config = "base.toml"
-[grid]
-"goal.alpha" = [0.6, 0.9]
-"master.hysteresis_m" = [0.02, 0.08]
-"""
-BASE = '[experiment]\nhorizon_s = 6.0\n[planner]\nexecution = "kinematic"\nplanning = "parallel"\n'
 
 
 @pytest.fixture(scope="module")
-def spec_dir(tmp_path_factory):
-    d = tmp_path_factory.mktemp("store_spec")
-    (d / "base.toml").write_text(BASE)
-    (d / "s.toml").write_text(SWEEP)
-    return d
+def spec_dir(sweep_spec_path):
+    """The tiny sweep of conftest.py: 48 rollouts in 3 chunks of 16."""
+    return sweep_spec_path.parent
 
 
 @pytest.fixture(scope="module")
-def uninterrupted(spec_dir, tmp_path_factory):
-    out = tmp_path_factory.mktemp("uninterrupted")
-    summary = sweep.run(sweep.load_spec(spec_dir / "s.toml"), out)
-    return out, summary
+def uninterrupted(sweep_one_shot):
+    return sweep_one_shot
 
 
 def _start(spec_dir, out, at):
@@ -88,12 +71,9 @@ def test_sigkill_anywhere_then_resume(spec_dir, uninterrupted, tmp_path, capsys)
         p.kill()
         p.communicate()
 
-    _killed_at(spec_dir, out, "export:0")  # both remaining chunks committed, results.csv half written
+    assert cli.main(["sweep", str(spec_dir / "s.toml"), "--out", str(out)]) == 0  # resumes: chunks 1 and 2
     chunks, rows = _stored(out)
     assert len(chunks) == 3 and len(rows) == 48 == len(set(rows))
-    assert not (out / "results.csv").exists()
-
-    assert cli.main(["sweep", str(spec_dir / "s.toml"), "--out", str(out)]) == 0  # resumes: nothing left to run
     ref_out, ref_summary = uninterrupted
     mine = _csv_rows(out / "results.csv")
     assert len(mine) == 48 == len(set(mine))
@@ -131,3 +111,27 @@ def test_fresh_starts_over_and_old_folders_are_refused(spec_dir, uninterrupted, 
     s = sweep.run(spec, out, fresh=True, max_chunks=0)
     assert s["rollouts"] == {"done": 0, "total": 48} and not s["complete"]
     assert _stored(out) == ([], []) and len(_csv_rows(out / "results.csv")) == 0
+
+
+def test_a_chunk_beyond_memory_is_refused_before_compiling(spec_dir, tmp_path, capsys):
+    (tmp_path / "base.toml").write_text((spec_dir / "base.toml").read_text().replace("6.0", "600.0"))
+    (tmp_path / "s.toml").write_text((spec_dir / "s.toml").read_text().replace("chunk = 16", "chunk = 1048576"))
+    assert cli.main(["sweep", str(tmp_path / "s.toml"), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "sweep.chunk = 1048576 (bullseye): 1048576 rollouts need at least" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+
+
+def test_export_is_whole_or_not_at_all(uninterrupted, monkeypatch, tmp_path):
+    """A crash halfway through writing results.csv leaves the previous file, and no temporary one."""
+    path = tmp_path / "results.csv"
+    path.write_text("previous\n")
+
+    def crash(point, k):
+        if point == "export":
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(sweep, "_test_signal", crash)
+    with pytest.raises(KeyboardInterrupt):
+        sweep.atomic_write(path, (uninterrupted[0] / "results.csv").read_text(), k=0)
+    assert path.read_text() == "previous\n" and [p.name for p in tmp_path.iterdir()] == ["results.csv"]
