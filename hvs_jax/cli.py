@@ -316,6 +316,7 @@ def cmd_table1(args) -> int:
 def cmd_run(args) -> int:
     from hvs_jax import config as config_lib
     from hvs_jax import loop, parallel, sizes
+    from hvs_jax import metrics as metrics_lib
     from hvs_jax.experiments import servo, table1
 
     cfg = _config(args)
@@ -329,7 +330,7 @@ def cmd_run(args) -> int:
     rows = table1.rows_for(exp.name, metrics, modes)
     table1.write(rows, out)
     per = [
-        {"mode": m, "label": lab, **{k: v[i][j].item() for k, v in metrics.items() if k not in loop.INTERNAL_METRICS}}
+        {"mode": m, "label": lab, **metrics_lib.reported(metrics, i, j)}
         for i, m in enumerate(modes)
         for j, lab in enumerate(exp.labels)
     ]
@@ -351,6 +352,9 @@ def cmd_record(args) -> int:
         raise UsageError(f"--out {args.out}: expected a .rrd file")
     if out.exists() and not os.access(out, os.W_OK):
         raise UsageError(f"--out {args.out}: not writable")
+    blocked = next((p for p in out.parents if p.exists() and not p.is_dir()), None)
+    if blocked is not None:
+        raise UsageError(f"--out {args.out}: cannot create its folder ({blocked} is a file)")
     out_dir(str(out.parent), f"--out {args.out}")  # fail now, not after the rollout: created and probed
     spawn = args.spawn and record.display_available()
     if args.spawn and not spawn:

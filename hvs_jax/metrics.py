@@ -35,6 +35,8 @@ NO_DISTANCE_M = 1e3  # the soft minimum before any counted tick: far beyond any 
 INTERNAL_METRICS = ("events", "endpoint_marked", "ended")
 ACTION_ENDS = ("converged", "contact")  # experiment.action_end
 CRITERIA = ("touch", "aim", "mouth", "deliver")
+# Defined only for a successful action: None in reports otherwise (their stored values are placeholders)
+SUCCESS_ONLY_METRICS = ("time_to_goal_s", "iterations", "accuracy_m")
 EVENT_HASH = 1_000_003  # a prime: events = events * EVENT_HASH ^ this tick's code (order-sensitive)
 # Odd multipliers that spread each sensor's kept-ray count over the uint32 (four Kinects, then the stereo)
 RAY_MIX = (1, 131, 17_161, 2_248_091, 4_256_249, 7_368_787, 9_999_991)
@@ -101,6 +103,17 @@ class Metrics:
     endpoint_marked: jax.Array  # bool, aim: the endpoint is marked; accuracy_m is final
     released: jax.Array  # bool, deliver: the gripper has released the item (once; reported)
     ended: jax.Array  # bool: the action is over; nothing after it counts
+
+
+def reported(metrics: dict, *index) -> dict:
+    """One rollout's reportable metrics (numpy `metrics` at `index`) as Python values: the
+    internal fields left out, the success-only ones None when the action did not succeed."""
+    ok = bool(metrics["success"][index])
+    return {
+        k: (None if k in SUCCESS_ONLY_METRICS and not ok else v[index].item())
+        for k, v in metrics.items()
+        if k not in INTERNAL_METRICS
+    }
 
 
 def init_metrics(horizon_s: float) -> Metrics:

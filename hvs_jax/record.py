@@ -40,6 +40,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from hvs_jax import loop
+from hvs_jax import metrics as metrics_lib
 from hvs_jax.experiments import servo
 from hvs_jax.experiments.servo import Experiment
 from hvs_jax.planner import trajectory
@@ -259,9 +260,8 @@ def _rollout_document(exp: Experiment, index: int, mode: str, metrics: dict, see
         "|---|---|",
     ]
     lines += [
-        f"| {k} | {v.item():.4g} |" if v.dtype.kind == "f" else f"| {k} | {v.item()} |"
-        for k, v in metrics.items()
-        if k not in loop.INTERNAL_METRICS
+        f"| {k} | - |" if v is None else f"| {k} | {v:.4g} |" if isinstance(v, float) else f"| {k} | {v} |"
+        for k, v in metrics_lib.reported(metrics).items()
     ]
     return "\n".join(lines)
 

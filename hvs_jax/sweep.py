@@ -261,6 +261,8 @@ def open_store(out: Path, fp: dict) -> sqlite3.Connection:
 
 
 def _stored_value(col: str, v):
+    if v is None:  # a metric that is not defined for this rollout (NULL; blank in results.csv)
+        return None
     if col in MM_COLUMNS:
         return float(f"{v:.3f}")
     return int(v)
@@ -316,7 +318,7 @@ def results_csv(spec: SweepSpec, rows: list[dict]) -> str:
     w = csv.writer(buf)
     w.writerow(COLUMNS + keys)
     for r in rows:
-        cells = [f"{r[c]:.3f}" if c in MM_COLUMNS else r[c] for c in COLUMNS]
+        cells = ["" if r[c] is None else f"{r[c]:.3f}" if c in MM_COLUMNS else r[c] for c in COLUMNS]
         w.writerow(cells + [spec.settings[r["setting"]].get(k, "") for k in keys])
     return buf.getvalue()
 
@@ -366,12 +368,13 @@ def _batch(spec: SweepSpec, cfg_static, builds: dict, rows: list[tuple]):
 def _records(cid: str, exp_name: str, rows: list[tuple], m: dict) -> list[tuple]:
     recs = []
     for j, (seq, si, mode, seed, c) in enumerate(rows):
+        ok = bool(m["success"][j])  # time, iterations and accuracy exist only for a successful action
         vals = [
             m["success"][j],
             m["failed"][j],
-            m["time_to_goal_s"][j],
-            m["iterations"][j],
-            m["accuracy_m"][j] * 1e3,
+            m["time_to_goal_s"][j] if ok else None,
+            m["iterations"][j] if ok else None,
+            m["accuracy_m"][j] * 1e3 if ok else None,
             m["min_distance_m"][j] * 1e3,
             m["einh_ticks"][j],
             m["lost_ticks"][j],
@@ -458,10 +461,25 @@ def summarise(spec: SweepSpec, rows: list[dict]) -> dict:
                 else:
                     val = float(np.median(acc))
                     lo, hi = stats.bootstrap_median(acc)
-            per.append({"setting": si, "params": st, metric: val, "ci95": [lo, hi], "rollouts": len(sel)})
+            times = [float(r["time_to_goal_s"]) for r, o in zip(sel, ok) if o]
+            t_med = float(np.median(times)) if times else None
+            per.append(
+                {
+                    "setting": si,
+                    "params": st,
+                    metric: val,
+                    "ci95": [lo, hi],
+                    "time_to_goal_s": t_med,
+                    "rollouts": len(sel),
+                }
+            )
         valid = [p for p in per if p[metric] is not None]
         best = None
-        if valid:
-            best = (max if metric == "success_rate" else min)(valid, key=lambda p: p[metric])
+        if valid:  # ties broken by the shorter median time to goal (then the first setting)
+            t = lambda p: float("inf") if p["time_to_goal_s"] is None else p["time_to_goal_s"]
+            if metric == "success_rate":
+                best = min(valid, key=lambda p: (-p[metric], t(p)))
+            else:
+                best = min(valid, key=lambda p: (p[metric], t(p)))
         out["experiments"][exp] = {"metric": metric, "settings": per, "best": best}
     return out

@@ -40,8 +40,11 @@ def test_grid_equals_single_runs(sweep_spec_path, sweep_one_shot):
         m = servo.run(exp, p, modes=("hybrid",))
         mine = [r for r in rows if r[0] == str(si)]
         mine.sort(key=lambda r: int(r[1]))
-        np.testing.assert_array_equal([int(r[2]) for r in mine], m["success"][0].astype(int))
-        np.testing.assert_allclose([float(r[3]) for r in mine], m["time_to_goal_s"][0], atol=1e-3)
+        ok = m["success"][0]
+        np.testing.assert_array_equal([int(r[2]) for r in mine], ok.astype(int))
+        np.testing.assert_allclose([float(r[3]) for r, o in zip(mine, ok) if o], m["time_to_goal_s"][0][ok], atol=1e-3)
+        # time to goal and accuracy exist only for a successful action: blank otherwise, never a placeholder
+        assert all((r[3] == "") == (not o) and (r[4] == "") == (not o) for r, o in zip(mine, ok))
 
 
 def test_summary_names_the_best(sweep_one_shot):
@@ -50,6 +53,30 @@ def test_summary_names_the_best(sweep_one_shot):
     assert e["metric"] == "accuracy_mm" and len(e["settings"]) == 4
     vals = [p["accuracy_mm"] for p in e["settings"] if p["accuracy_mm"] is not None]
     assert e["best"]["accuracy_mm"] == min(vals)
+
+
+def _row(setting, success, time_s):
+    return {
+        "experiment": "ball",
+        "setting": setting,
+        "success": int(success),
+        "failed": 0,
+        "time_to_goal_s": time_s if success else None,
+        "accuracy_mm": 30.0 if success else None,
+    }
+
+
+def test_a_success_tie_is_broken_by_the_shorter_time_to_goal(tmp_path):
+    """Two settings touch every time; the one with the shorter median time to goal is best
+    (before, the first setting was named on any tie)."""
+    (tmp_path / "s.toml").write_text('[sweep]\nexperiments = ["ball"]\n[grid]\n"goal.alpha" = [0.5, 1.0]\n')
+    spec = sweep.load_spec(tmp_path / "s.toml")
+    rows = [_row(0, True, t) for t in (9.0, 10.0, 11.0)] + [_row(1, True, t) for t in (7.0, 8.0, 8.5)]
+    best = sweep.summarise(spec, rows)["experiments"]["ball"]["best"]
+    assert best["setting"] == 1 and best["time_to_goal_s"] == 8.0
+    rows[-1] = _row(1, False, None)  # one failure: success decides first
+    best = sweep.summarise(spec, rows)["experiments"]["ball"]["best"]
+    assert best["setting"] == 0 and best["success_rate"] == 1.0
 
 
 @pytest.mark.parametrize(
