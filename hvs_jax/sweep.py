@@ -36,6 +36,7 @@ import hvs_jax
 from hvs_jax import _lock, loop, parallel, sizes, stats
 from hvs_jax import config as config_lib
 from hvs_jax import spec as spec_lib
+from hvs_jax._files import atomic_write_text
 from hvs_jax.config import ConfigError
 from hvs_jax.experiments import servo
 
@@ -293,22 +294,10 @@ def stored_rows(con: sqlite3.Connection) -> list[dict]:
 
 
 def atomic_write(path: Path, text: str, k: int | None = None) -> None:
-    """Write `text` to `path` through a temporary file in the same folder and a rename."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "w", newline="") as f:
-            if k is not None:
-                f.write(text[: len(text) // 2])
-                f.flush()
-                _test_signal("export", k)
-                f.write(text[len(text) // 2 :])
-            else:
-                f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    """Write `text` to `path` through a temporary file in the same folder and a rename
+    (`_files.atomic_write_text`); k: the test hook's chunk index for the 'export' point."""
+    halfway = None if k is None else (lambda: _test_signal("export", k))
+    atomic_write_text(path, text, halfway)
 
 
 def results_csv(spec: SweepSpec, rows: list[dict]) -> str:

@@ -215,8 +215,9 @@ TOUCH = BALL + np.array([0.0, -0.035, 0.0], np.float32)  # on the ball's surface
 MISS = BALL + np.array([0.0, -0.06, 0.0], np.float32)  # 2.5 cm short of the surface
 
 
-def _run(ticks, kind="touch", aim=BALL, action_end="converged", endpoint=False, horizon_s=10.0):
-    """(tip, counts, settled, n_segments) ticks at 0.1 s through measure."""
+def _run(ticks, kind="touch", aim=BALL, action_end="converged", endpoint=False, horizon_s=10.0, rest_ticks=()):
+    """(tip, counts, settled, n_segments) ticks at 0.1 s through measure; the arm is at rest
+    when settled and at the ticks in rest_ticks."""
     m = M.init_metrics(horizon_s)
     for k, (tip, counts, settled, n_seg) in enumerate(ticks):
         m = _tick(
@@ -224,7 +225,7 @@ def _run(ticks, kind="touch", aim=BALL, action_end="converged", endpoint=False, 
             kind,
             tip,
             aim,
-            at_rest=settled,
+            at_rest=settled or k in rest_ticks,
             counts=counts,
             settled=settled,
             n_segments=n_seg,
@@ -278,26 +279,11 @@ def test_converged_bullseye_marks_where_the_tip_rests_after_reaching_and_times_t
     ticks = [
         (_on_disc(0.05, 0.05, depth=0.10), True, False, 1),
         (_on_disc(0.01, 0.0, depth=0.004), True, False, 2),  # reached
-        (_on_disc(0.03, -0.02, depth=-0.003), True, False, 3),  # comes to rest (at_rest below)
+        (_on_disc(0.03, -0.02, depth=-0.003), True, False, 3),  # comes to rest (rest_ticks)
         (_on_disc(0.005, 0.0, depth=-0.003), True, True, 4),  # converged: the action ends
         (_on_disc(0.04, 0.0, depth=-0.003), True, True, 5),  # after the end
     ]
-    m = M.init_metrics(10.0)
-    for k, (tip, counts, settled, n_seg) in enumerate(ticks):
-        rest = settled or k == 2
-        m = _tick(
-            m,
-            "aim",
-            tip,
-            CENTRE,
-            at_rest=rest,
-            counts=counts,
-            settled=settled,
-            n_segments=n_seg,
-            t_s=0.1 * k,
-            endpoint=True,
-            action_end="converged",
-        )
+    m = _run(ticks, kind="aim", aim=CENTRE, endpoint=True, rest_ticks=(2,))
     assert bool(m.success) and bool(m.endpoint_marked) and bool(m.ended)
     assert float(m.accuracy_m) == pytest.approx(np.hypot(0.03, 0.02), abs=EXACT_M)
     assert float(m.time_to_goal_s) == pytest.approx(0.3, abs=EXACT_M) and int(m.iterations) == 4
