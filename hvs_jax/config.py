@@ -593,12 +593,15 @@ class Config:
             raise ConfigError("sim.tick_s must be at least sim.control_dt_s")
         if self.sim.control_dt_s < self.sim.timestep_s:
             raise ConfigError("sim.control_dt_s must be at least sim.timestep_s")
-        for name, ratio in (
-            ("control_dt_s", self.sim.control_dt_s / self.sim.timestep_s),
-            ("tick_s", self.sim.tick_s / self.sim.timestep_s),
-        ):
-            if abs(ratio - round(ratio)) > 1e-6:
-                raise ConfigError(f"sim.{name} must be a whole number of sim.timestep_s")
+        # The physics runs on the rollout's grid of timestep_s, which must hold the control instants;
+        # a tick need not be a whole number of steps (physics.execute_tick cuts the step at its end).
+        ratio = self.sim.control_dt_s / self.sim.timestep_s
+        if abs(ratio - round(ratio)) > 1e-6:
+            raise ConfigError("sim.control_dt_s must be a whole number of sim.timestep_s")
+        for name in ("timestep_s", "control_dt_s", "tick_s"):
+            us = getattr(self.sim, name) * 1e6
+            if abs(us - round(us)) > 1e-6 * max(1.0, us):
+                raise ConfigError(f"sim.{name} must be a whole number of microseconds")
 
 
 def _is_number(x) -> bool:

@@ -92,8 +92,9 @@ class Task:
 
     @property
     def steps_per_tick(self) -> int:
-        sim = self.wc.config.sim
-        return int(round(sim.tick_s / sim.timestep_s))
+        """MJX steps per tick (physics.steps_per_tick: tick_s / timestep_s, or the most a tick takes
+        when the tick is not a whole number of steps, e.g. 13 for 8 ms)."""
+        return physics.steps_per_tick(self.wc.config.sim)
 
     @property
     def control_every(self) -> int:
@@ -205,7 +206,7 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
     """One tick: scene, then sense, switch, plan, execute, measure. Returns (state, Trace)."""
     wc, s, relax, v = task.wc, task.sensing, task.relax, p.values
     i, target_pos, target_quat, key, goal_tick = xs
-    tick_s, dt = wc.config.sim.tick_s, wc.config.sim.timestep_s
+    tick_s = wc.config.sim.tick_s
     mocap, mocap_quat, d = _scene(task, st, target_pos, target_quat)
 
     sense_st, seen = sense.sense(
@@ -251,18 +252,10 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
         v.planner.cycle_s,
         v.arm.max_velocity_rad_s,
         v.arm.max_acceleration_rad_s2,
-        task.steps_per_tick * dt,
+        tick_s,
     )
-    qpos, qvel = physics.execute(
-        wc,
-        plan_st.segment,
-        planned.seg_t0_s,
-        st.qpos,
-        st.qvel,
-        task.steps_per_tick,
-        task.control_every,
-        i * task.steps_per_tick,
-        task.execution == "kinematic",
+    qpos, qvel = physics.execute_tick(
+        wc, plan_st.segment, planned.seg_t0_s, st.qpos, st.qvel, i, task.execution == "kinematic"
     )
 
     # measure, from the true scene at the tick's start

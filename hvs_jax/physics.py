@@ -1,4 +1,8 @@
-"""Execution of joint references in MJX: position servos, implicitfast, fixed timestep.
+"""Execution of joint references in MJX: position servos on the rollout's grid of sim.timestep_s.
+
+The steps lie on the rollout's grid of sim.timestep_s, on which the 125 Hz control instants lie;
+a tick that is not a whole number of steps (0.1 s of 8 ms steps) cuts its first or last step at
+its ends (`execute_tick`), so the sensors still see the arm at each tick's start.
 
 The physics state carried between steps is (qpos, qvel) only; every other `mjx.Data`
 field is recomputed by `mjx.step`, so XLA drops what the state does not need (camera and
@@ -6,6 +10,8 @@ geom poses) from the physics path. Mocap poses (targets, operator) do not act on
 """
 
 from __future__ import annotations
+
+import math
 
 import jax
 import jax.numpy as jnp
@@ -15,12 +21,35 @@ from hvs_jax.planner import trajectory
 from hvs_jax.workcell import Workcell
 
 
-def step(wc: Workcell, qpos: jax.Array, qvel: jax.Array, q_ref: jax.Array):
-    """One physics step of one arm: the servos track `q_ref` (6,) [rad]; returns (qpos, qvel)."""
-    m = wc.mjx_model
+def _step(m: mjx.Model, qpos: jax.Array, qvel: jax.Array, q_ref: jax.Array):
     d = mjx.make_data(m).replace(qpos=qpos, qvel=qvel, ctrl=q_ref)
     d = mjx.step(m, d)
     return d.qpos, d.qvel
+
+
+def step(wc: Workcell, qpos: jax.Array, qvel: jax.Array, q_ref: jax.Array):
+    """One physics step of one arm: the servos track `q_ref` (6,) [rad]; returns (qpos, qvel)."""
+    return _step(wc.mjx_model, qpos, qvel, q_ref)
+
+
+def grid(sim) -> tuple[float, int, int, int]:
+    """The rollout's time grid: (quantum [s], timestep, control period, tick), the last three as whole
+    quanta, the quantum being the largest time that divides all three (config.py checks that each is a
+    whole number of microseconds)."""
+    us = [int(round(x * 1e6)) for x in (sim.timestep_s, sim.control_dt_s, sim.tick_s)]
+    q = math.gcd(*us)
+    return q * 1e-6, us[0] // q, us[1] // q, us[2] // q
+
+
+def steps_per_tick(sim) -> int:
+    """MJX steps in one tick. tick_s / timestep_s when that is whole; otherwise the physics runs on the
+    rollout's grid of timestep_s (on which the 125 Hz control instants lie) and a tick that ends between
+    two grid points ends with one shorter step: the most steps any tick takes (13 for 8 ms in 0.1 s)."""
+    _, dt, _, tick = grid(sim)
+    if tick % dt == 0:
+        return tick // dt
+    period = dt // math.gcd(dt, tick)  # ticks after which the pattern repeats
+    return max(-(-(i * tick + tick) // dt) - (i * tick) // dt for i in range(period))
 
 
 def rollout(wc: Workcell, qpos0: jax.Array, q_ref: jax.Array):
@@ -69,3 +98,40 @@ def execute(
 
     (qpos, qvel), _ = jax.lax.scan(step_j, (qpos, qvel), jnp.arange(steps, dtype=jnp.float32))
     return qpos, qvel
+
+
+def execute_tick(wc: Workcell, segment: trajectory.Segment, seg_t0_s, qpos, qvel, tick, kinematic: bool = False):
+    """The execute stage over tick `tick` (int) of the rollout: `execute` when sim.tick_s is a whole
+    number of sim.timestep_s; otherwise the steps of the rollout's sim.timestep_s grid inside the tick,
+    the first and last cut at the tick's ends (`steps_per_tick`), the reference held per control period
+    on the rollout's grid as in `execute`. Returns (qpos, qvel) (6,) each."""
+    sim = wc.config.sim
+    quantum, dt, ctrl, span = grid(sim)
+    n = steps_per_tick(sim)
+    if span % dt == 0:
+        return execute(wc, segment, seg_t0_s, qpos, qvel, n, ctrl // dt, tick * n, kinematic)
+    if kinematic:
+        q_end, _, _ = trajectory.sample(segment, seg_t0_s + span * quantum)
+        return q_end, jnp.zeros(6)
+    h, ref = tick_steps(jnp.asarray(tick, jnp.int32), span, dt, ctrl, n)
+    m = wc.mjx_model
+
+    def step_j(c, x):
+        h_j, ref_j = x
+        q_ref, _, _ = trajectory.sample(segment, seg_t0_s + ref_j.astype(jnp.float32) * quantum)
+        mh = m.replace(opt=m.opt.replace(timestep=h_j.astype(jnp.float32) * jnp.float32(quantum)))
+        return _step(mh, c[0], c[1], q_ref), None
+
+    (qpos, qvel), _ = jax.lax.scan(step_j, (qpos, qvel), (h, ref))
+    return qpos, qvel
+
+
+def tick_steps(tick, span: int, dt: int, ctrl: int, n: int):
+    """The MJX steps of tick `tick` on the rollout's grid, in quanta (`grid`): each step's length h (n,)
+    (the first and last cut at the tick's ends; 0 past its end) and the time, from the tick's start, of
+    the end of the control period the step lies in (`execute`: the reference sent then, held)."""
+    t0 = tick * span
+    j = jnp.arange(n, dtype=jnp.int32)
+    lo = jnp.maximum(t0, (t0 // dt + j) * dt)
+    hi = jnp.minimum(t0 + span, (t0 // dt + j + 1) * dt)
+    return jnp.maximum(hi - lo, 0), (lo // ctrl + 1) * ctrl - t0

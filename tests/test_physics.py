@@ -8,7 +8,7 @@ import pytest
 
 from hvs_jax import parallel, physics
 
-STEPS = 150  # 0.3 s at 2 ms
+STEPS = 150  # 0.6 s at the default 4 ms
 MJX_VS_C_TOL_RAD = 1e-3  # float32 MJX against float64 C over 150 implicit steps
 TRACK_TOL_RAD = 0.01  # servo steady-state error after 0.3 s for a 0.1 rad step
 
@@ -57,7 +57,7 @@ def test_pad_and_shard_round_trip():
 
 def test_execute_holds_the_reference_on_the_125_hz_grid(wc):
     """physics.execute against a step-by-step servo that latches a new reference every
-    control period (the CB3's 125 Hz: every 4 physics steps of 2 ms) on the rollout's grid."""
+    control period (every k = 4 physics steps here) on the rollout's grid."""
     from hvs_jax.planner import trajectory
 
     q0 = jnp.asarray(wc.home_q, jnp.float32)
@@ -74,3 +74,93 @@ def test_execute_holds_the_reference_on_the_125_hz_grid(wc):
     np.testing.assert_allclose(np.asarray(got[0]), np.asarray(qpos), atol=1e-6)
     every_step = jax.jit(lambda: physics.execute(wc, seg, t0, q0, jnp.zeros(6), steps, 1, step0))()
     assert not np.allclose(np.asarray(got[0]), np.asarray(every_step[0]), atol=1e-7, rtol=0)
+
+
+STEP_8MS = {"sim.timestep_s": 0.008}  # one 125 Hz control period: 12.5 steps per 0.1 s tick
+TIP_PATH_TOL_M = 1e-3  # docs/physics_step.md: the default step's tip path within 1 mm of the 0.5 ms reference
+CUT_GRID_VS_C_TOL_RAD = 1e-4  # float32 MJX against float64 C over two ticks (26 steps)
+
+
+def _workcell_with(overrides):
+    from hvs_jax import config as config_lib
+    from hvs_jax import workcell
+
+    return workcell.load(config_lib.replace(config_lib.load(None), overrides))
+
+
+def test_tick_steps_cover_each_tick_on_the_grid():
+    """8 ms steps in 0.1 s ticks: 13 steps per tick, the 4 ms remainder cut at the tick's end on even
+    ticks and at its start on odd ones; every step inside one control period, whose end it references."""
+    from hvs_jax import config as config_lib
+
+    sim = config_lib.replace(config_lib.load(None), STEP_8MS).sim
+    quantum, dt, ctrl, span = physics.grid(sim)
+    assert (round(quantum * 1e6), dt, ctrl, span) == (4000, 2, 2, 25)
+    n = physics.steps_per_tick(sim)
+    assert n == 13
+    for tick in range(6):
+        h, ref = (np.asarray(x) for x in physics.tick_steps(tick, span, dt, ctrl, n))
+        assert h.sum() == span and set(h.tolist()) <= {1, 2}
+        assert (h[-1] if tick % 2 == 0 else h[0]) == 1
+        ends = tick * span + np.cumsum(h)  # absolute, in quanta
+        starts = ends - h
+        assert np.all((ends % dt == 0) | (ends == (tick + 1) * span))
+        np.testing.assert_array_equal(tick * span + ref, (starts // ctrl + 1) * ctrl)
+        assert np.all(tick * span + ref >= ends)
+    two_ms = config_lib.replace(config_lib.load(None), {"sim.timestep_s": 0.002}).sim
+    assert physics.steps_per_tick(two_ms) == 50 and physics.grid(two_ms)[1:] == (1, 4, 50)
+
+
+def test_execute_tick_matches_mujoco_c_on_the_cut_grid():
+    """Two ticks at 8 ms (26 steps, two of 4 ms) in MJX against MuJoCo C stepping the same lengths and references."""
+    from hvs_jax.planner import trajectory
+
+    wc8 = _workcell_with(STEP_8MS)
+    q0 = jnp.asarray(wc8.home_q, jnp.float32)
+    seg = trajectory.plan_segment(q0, q0 + 0.2, jnp.full(6, 2.0), jnp.full(6, 1.4))
+
+    def two_ticks(q, v):
+        for i in range(2):
+            q, v = physics.execute_tick(wc8, seg, 0.1 * i, q, v, i)
+        return q
+
+    got = np.asarray(jax.jit(two_ticks)(q0, jnp.zeros(6)))
+    quantum, dt, ctrl, span = physics.grid(wc8.config.sim)
+    n = physics.steps_per_tick(wc8.config.sim)
+    m = wc8.mj_model.__copy__()
+    d = mujoco.MjData(m)
+    d.qpos[:6] = np.asarray(q0)
+    for i in range(2):
+        h, ref = (np.asarray(x) for x in physics.tick_steps(i, span, dt, ctrl, n))
+        for h_j, ref_j in zip(h, ref):
+            m.opt.timestep = h_j * quantum
+            d.ctrl[:] = np.asarray(trajectory.sample(seg, 0.1 * i + ref_j * quantum)[0])
+            mujoco.mj_step(m, d)
+    assert np.max(np.abs(got - np.asarray(q0))) > 0.01  # the arm moved
+    np.testing.assert_allclose(got, d.qpos[:6], atol=CUT_GRID_VS_C_TOL_RAD)
+
+
+def test_default_step_tip_path_within_1_mm_of_the_reference(wc):
+    """One 1.5 s segment at full speed, executed tick by tick at the default step and at 0.5 ms (the
+    reference of docs/physics_step.md): the tool tip at each tick's start within TIP_PATH_TOL_M."""
+    from hvs_jax import kinematics
+    from hvs_jax.planner import trajectory
+
+    ref_wc = _workcell_with({"sim.timestep_s": 0.0005, "sim.integrator": "implicitfast"})
+    q0 = jnp.asarray(wc.home_q, jnp.float32)
+    seg = trajectory.plan_segment(
+        q0, q0 + jnp.array([0.6, -0.5, 0.6, -0.6, 0.5, 0.6]), *trajectory.limits_from_config(wc.config)
+    )
+
+    def tips(w):
+        def tick(c, i):
+            tip = kinematics.tip_pose(w, c[0])[0]
+            return physics.execute_tick(w, seg, 0.1 * i, c[0], c[1], i), tip
+
+        run = jax.jit(lambda q: jax.lax.scan(tick, (q, jnp.zeros(6)), jnp.arange(15))[1])
+        return np.asarray(run(q0))
+
+    fine, coarse = tips(ref_wc), tips(wc)
+    assert np.linalg.norm(fine[-1] - fine[0]) > 0.2  # the tip moved far
+    err = np.linalg.norm(coarse - fine, axis=-1)
+    assert err.max() < TIP_PATH_TOL_M, f"tip path {err.max() * 1e3:.3f} mm off the 0.5 ms reference"
