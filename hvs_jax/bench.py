@@ -178,13 +178,28 @@ def sensing_per_rollout_s(wc, batch: int, seed: int, repeats: int = 5) -> float:
     return best_time(lambda: jax.block_until_ready(f(*args)), repeats) / batch
 
 
-def loop_throughput(batch: int, horizon_s: float, seed: int, repeats: int = 2) -> dict:
-    """The full loop (ball touching, Hybrid) against a physics-only rollout of the same horizon."""
+# The physics setting before issue 14 (500 Hz implicitfast), measured beside the default in the
+# same run (`loop_vs_old_step`), and the paper-accurate reference step of docs/physics_step.md,
+# at which native mujoco.rollout is the yardstick of `loop_vs_native_rollout`.
+OLD_SIM = {"sim.timestep_s": 0.002, "sim.integrator": "implicitfast"}
+REFERENCE_SIM = {"sim.timestep_s": 0.0005, "sim.integrator": "implicitfast"}
 
+
+def config_with(overrides: dict | None = None):
+    from hvs_jax import config as config_lib
+
+    cfg = config_lib.load(None)
+    return config_lib.replace(cfg, overrides) if overrides else cfg
+
+
+def loop_callable(batch: int, horizon_s: float, seed: int, cfg=None, execution: str | None = None):
+    """The full loop (ball touching, Hybrid), jitted and warm: (run, robot_s, task, scenarios), where
+    run() blocks until the batch is done. cfg: the config (default: the defaults); execution='kinematic'
+    is the loop without its physics (the rest of the tick)."""
     from hvs_jax import loop
     from hvs_jax.experiments import servo
 
-    exp = servo.build("ball", horizon_s=horizon_s, repeats=-(-batch // 22), seed=seed)
+    exp = servo.build("ball", cfg, horizon_s=horizon_s, repeats=-(-batch // 22), seed=seed, execution=execution)
     task = exp.task
     sc = jax.tree.map(lambda x: x[:batch], exp.scenarios)
     p = loop.default_params(task.wc.config)
@@ -192,19 +207,34 @@ def loop_throughput(batch: int, horizon_s: float, seed: int, repeats: int = 2) -
     ps = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + jnp.shape(x)), p)
     args = parallel.shard_batch((ps, sc))
     jax.block_until_ready(f(*args))
-    loop_s = best_time(lambda: jax.block_until_ready(f(*args)), repeats)
+    return (lambda: jax.block_until_ready(f(*args))), batch * task.n_ticks * task.wc.config.sim.tick_s, task, sc
+
+
+def interleaved_best(fns: dict, rounds: int) -> dict:
+    """Best wall time of each callable, timed in turn round after round (a shared machine's load
+    then falls on all of them alike)."""
+    best = dict.fromkeys(fns, float("inf"))
+    for _ in range(rounds):
+        for k, fn in fns.items():
+            best[k] = min(best[k], best_time(fn, 1))
+    return best
+
+
+def loop_throughput(batch: int, horizon_s: float, seed: int, repeats: int = 2, cfg=None) -> dict:
+    """The full loop against a physics-only rollout of as many MJX steps (steps_per_tick per tick,
+    the loop's execute stage), timed interleaved."""
+    run_loop, robot_s, task, sc = loop_callable(batch, horizon_s, seed, cfg)
     steps = task.n_ticks * task.steps_per_tick
     q0 = parallel.shard_batch(sc.q0)
     q_ref = parallel.shard_batch(jnp.broadcast_to(sc.q0, (steps,) + sc.q0.shape), axis=1)
     g = sharded_rollout_fn(task.wc)
     jax.block_until_ready(g(q0, q_ref))
-    physics_s = best_time(lambda: jax.block_until_ready(g(q0, q_ref)), repeats)
-    robot_s = batch * task.n_ticks * task.wc.config.sim.tick_s
+    t = interleaved_best({"loop": run_loop, "physics": lambda: jax.block_until_ready(g(q0, q_ref))}, repeats)
     return {
-        "loop_robot_s_per_wall_s": robot_s / loop_s,
-        "loop_vs_physics_only": loop_s / physics_s,
-        "loop_wall_s": loop_s,
-        "loop_physics_only_wall_s": physics_s,
+        "loop_robot_s_per_wall_s": robot_s / t["loop"],
+        "loop_vs_physics_only": t["loop"] / t["physics"],
+        "loop_wall_s": t["loop"],
+        "loop_physics_only_wall_s": t["physics"],
         "loop_batch": batch,
         "loop_horizon_s": task.n_ticks * task.wc.config.sim.tick_s,
     }
@@ -247,16 +277,41 @@ def pk_reference():
     return importlib.import_module("benchmarks.pk_reference")
 
 
-def run(out_dir: Path, seed: int = 0, batch: int = 1024, steps: int = 200, progress=print) -> dict:
-    """Run every benchmark and write out_dir/summary.json; returns the summary."""
+def _sim_label(sim) -> str:
+    return f"{sim.integrator} {sim.timestep_s * 1e3:g} ms"
+
+
+def run(
+    out_dir: Path,
+    seed: int = 0,
+    batch: int = 1024,
+    steps: int = 200,
+    progress=print,
+    loop_batch: int = 1024,
+    compare_old: bool = True,
+) -> dict:
+    """Run every benchmark and write out_dir/summary.json; returns the summary.
+
+    batch, steps: the physics rollouts (MJX vs mujoco.rollout); loop_batch: the loop's rollouts
+    (also the batch of native mujoco.rollout at the reference step); compare_old: also time the
+    loop at OLD_SIM in the same run (`loop_vs_old_step`)."""
     wc = workcell_lib.load()
+    sim = wc.config.sim
     batch = parallel.padded_size(batch)
-    progress(f"physics: MJX vs mujoco.rollout, {batch} rollouts x {steps} steps")
+    progress(f"physics: MJX vs mujoco.rollout, {batch} rollouts x {steps} steps of {_sim_label(sim)}")
     mjx_sps, (mjx_q, _) = mjx_physics_steps_per_s(wc, batch, steps, seed)
     native_sps, native_q = native_physics_steps_per_s(wc, batch, steps, seed)
     progress(f"  MJX {mjx_sps:,.0f} steps/s, native {native_sps:,.0f} steps/s")
 
-    tick_steps = round(wc.config.sim.tick_s / wc.config.sim.timestep_s)
+    loop_batch = parallel.padded_size(loop_batch)
+    wc_ref = workcell_lib.load(config_with(REFERENCE_SIM))
+    ref_steps = max(1, round(steps * sim.timestep_s / wc_ref.config.sim.timestep_s))
+    progress(f"native mujoco.rollout at the reference step ({_sim_label(wc_ref.config.sim)}), {loop_batch} rollouts")
+    native_ref_sps, _ = native_physics_steps_per_s(wc_ref, loop_batch, ref_steps, seed)
+    native_ref_robot_s = native_ref_sps * wc_ref.config.sim.timestep_s
+    progress(f"  {native_ref_sps:,.0f} steps/s = {native_ref_robot_s:.1f} robot-s per wall-s")
+
+    tick_steps = physics.steps_per_tick(wc.config.sim)
     progress(f"sensing: five cameras once vs {tick_steps} physics steps (one {wc.config.sim.tick_s} s tick)")
     sense_s = sensing_per_rollout_s(wc, batch, seed)
     physics_tick_s = tick_steps / mjx_sps
@@ -280,12 +335,33 @@ def run(out_dir: Path, seed: int = 0, batch: int = 1024, steps: int = 200, progr
             f"  ours {ik_stats['jax_solves_per_s']:,.0f} /s, pytorch-kinematics {ik_stats['pk_solves_per_s']:,.0f} /s"
         )
 
-    progress("loop: ball touching, 1024 rollouts x 2 s, against physics only")
-    loop_stats = loop_throughput(parallel.padded_size(1024), 2.0, seed)
+    progress(f"loop: ball touching, {loop_batch} rollouts x 2 s ({_sim_label(sim)}), against physics only")
+    loop_stats = loop_throughput(loop_batch, 2.0, seed)
     progress(
         f"  {loop_stats['loop_robot_s_per_wall_s']:.1f} robot-s per wall-s, "
         f"{loop_stats['loop_vs_physics_only']:.2f} x physics only"
     )
+    cfg_old = config_with(OLD_SIM)
+    compare_old = compare_old and (cfg_old.sim.timestep_s, cfg_old.sim.integrator) != (sim.timestep_s, sim.integrator)
+    progress(
+        "loop beside itself without physics (planner.execution = kinematic: the rest of the tick)"
+        + (f" and at the old setting ({_sim_label(cfg_old.sim)})" if compare_old else "")
+        + ", timed in turn"
+    )
+    runs, robot = {}, {}
+    runs["new"], robot["new"], *_ = loop_callable(loop_batch, 2.0, seed)
+    runs["kinematic"], robot["kinematic"], *_ = loop_callable(loop_batch, 2.0, seed, execution="kinematic")
+    if compare_old:
+        runs["old"], robot["old"], *_ = loop_callable(loop_batch, 2.0, seed, cfg=cfg_old)
+    t = interleaved_best(runs, 3)
+    side = {k: robot[k] / t[k] for k in runs}
+    rest_share = t["kinematic"] / t["new"]
+    progress(
+        "  "
+        + ", ".join(f"{k} {v:.1f}" for k, v in side.items())
+        + f" robot-s per wall-s; the rest of the tick {rest_share:.2f} of the loop's time"
+    )
+    old = {"loop_robot_s_per_wall_s": side["old"], "new_beside_it": side["new"]} if compare_old else None
 
     progress("compile: cold and warm persistent cache, fresh processes")
     cold, warm = compile_times(batch, steps)
@@ -298,6 +374,10 @@ def run(out_dir: Path, seed: int = 0, batch: int = 1024, steps: int = 200, progr
         "ik_vs_pytorch_kinematics": ik_stats.get("ratio"),
         "loop_robot_s_per_wall_s": loop_stats["loop_robot_s_per_wall_s"],
         "loop_vs_physics_only": loop_stats["loop_vs_physics_only"],
+        "loop_vs_native_rollout": loop_stats["loop_robot_s_per_wall_s"] / native_ref_robot_s,
+        "loop_vs_old_step": (side["new"] / side["old"]) if old else None,
+        "loop_vs_native_rollout_same_step": loop_stats["loop_robot_s_per_wall_s"] / (native_sps * sim.timestep_s),
+        "loop_rest_of_tick_share": rest_share,
         "compile_cold_s": cold,
         "compile_warm_s": warm,
         "mjx_physics_steps_per_s": mjx_sps,
@@ -308,6 +388,14 @@ def run(out_dir: Path, seed: int = 0, batch: int = 1024, steps: int = 200, progr
         "sensing_per_rollout_us": sense_s * 1e6,
         "physics_tick_per_rollout_us": physics_tick_s * 1e6,
         "tick_s": wc.config.sim.tick_s,
+        "timestep_s": sim.timestep_s,
+        "integrator": sim.integrator,
+        "steps_per_tick": tick_steps,
+        "native_reference_timestep_s": wc_ref.config.sim.timestep_s,
+        "native_reference_steps_per_s": native_ref_sps,
+        "native_reference_robot_s_per_wall_s": native_ref_robot_s,
+        "loop_without_physics_robot_s_per_wall_s": side["kinematic"],
+        "old_setting": {**OLD_SIM, **(old or {})},
         "mjx_kinematics_jacobian_per_s": mjx_kps,
         "pytorch_kinematics_jacobian_per_s": pk_kps,
         "physics_batch": batch,

@@ -102,13 +102,24 @@ def cmd_bench(args) -> int:
     from hvs_jax import bench
 
     out = out_dir(args.out)
-    s = bench.run(out, seed=args.seed, batch=args.batch, steps=args.steps, progress=_status)
+    s = bench.run(
+        out,
+        seed=args.seed,
+        batch=args.batch,
+        steps=args.steps,
+        progress=_status,
+        loop_batch=args.loop_batch or args.batch,
+        compare_old=not args.no_old,
+    )
     for key in (
         "mjx_vs_native_physics",
         "kinematics_vs_pytorch_kinematics",
         "sensing_vs_physics_tick",
         "loop_robot_s_per_wall_s",
         "loop_vs_physics_only",
+        "loop_vs_native_rollout",
+        "loop_vs_old_step",
+        "loop_rest_of_tick_share",
         "ik_vs_pytorch_kinematics",
         "compile_cold_s",
         "compile_warm_s",
@@ -383,6 +394,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seed", type=seed_int, default=0)
     b.add_argument("--batch", type=positive_int, default=1024, help="physics rollouts (default 1024)")
     b.add_argument("--steps", type=positive_int, default=200, help="physics steps per rollout (default 200)")
+    b.add_argument("--loop-batch", type=positive_int, default=None, help="loop rollouts (default: --batch)")
+    b.add_argument("--no-old", action="store_true", help="skip the loop at the pre-issue-14 physics setting")
     b.set_defaults(fn=cmd_bench)
 
     t = sub.add_parser("tracking", help="paper Sec. 3.1 tracking accuracy (EtoH and EinH medians)")
