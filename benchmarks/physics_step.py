@@ -1,25 +1,32 @@
-"""How coarse can the physics step be? Tip path accuracy and speed against a 0.5 ms reference.
+"""How coarse can the physics step be? The ball experiment's tip path and speed against a 0.5 ms reference.
 
 The loop executes each planned segment (Sec. 2.3-2.4) by MJX position servos tracking the
-joint reference `trajectory.sample(segment, t)`, updated at the UR CB3's 125 Hz
-(`physics.execute`, the loop's execute stage). This script runs that execution, open loop,
-for a batch of segments planned from the home pose to random joint goals under the UR10's
-velocity and acceleration limits, at physics steps that divide the 8 ms control period (the
-reference is then the same at every step size, so the difference is the integration's
-alone) and, as a second block, with the reference updated at every physics step (the
-pre-125 Hz behaviour) at steps up to 20 ms. It compares the tool-tip path with the 0.5 ms
-run of the same block, sampled every 40 ms over the horizon:
+joint reference `trajectory.sample(segment, t)`, held per 125 Hz control period
+(`physics.execute_tick`, the loop's execute stage). This script:
 
-    python benchmarks/physics_step.py --out runs/physics_step   # table to stdout + JSON
+1. runs the default ball experiment (`servo.build('ball')`, 22 waypoints, both modes) through the
+   loop at the reference step (0.5 ms, implicitfast) and records each tick's running segment and
+   the time into it: the joint reference the servos tracked;
+2. replays that same joint reference, open loop, through `physics.execute_tick` at every
+   (integrator, step) of the study, and compares the tool tip at each tick's start with the
+   reference's (max and RMS over ticks and rollouts, mm): the integration's error alone, since the
+   reference and its 125 Hz hold are the same at every step that divides 8 ms;
+3. runs the closed loop at each setting (the same scenarios and noise keys): its tip path against
+   the reference loop's (plans and switches may then differ), the ball rows' success rates, and
+   the loop's speed (simulated robot-seconds per wall-second of the jitted batch, one warm run).
 
-Speed is the batched MJX rollout's simulated robot-seconds per wall-second at each step,
-measured in the same process, best of 3.
+Steps above the 8 ms control period run with the reference held per step (sim.control_dt_s =
+step: not the CB3's 125 Hz) and are there for stability only. RK4 0.5 ms is the converged
+solution the implicitfast reference is itself compared with (`error vs RK4 0.5 ms`).
+
+    python -m benchmarks.physics_step --out runs/physics_step   # table to stdout + JSON + md
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import time
 from pathlib import Path
 
 import jax
@@ -28,124 +35,197 @@ import numpy as np
 
 import hvs_jax  # noqa: F401  (XLA flags before jax starts)
 from hvs_jax import config as config_lib
-from hvs_jax import kinematics, parallel, physics, workcell
-from hvs_jax.bench import best_time
-from hvs_jax.planner import trajectory
+from hvs_jax import kinematics, loop, parallel, physics, stats
+from hvs_jax.experiments import servo
+from hvs_jax.sensing import kinect, stereo
 
-REFERENCE_DT_S = 0.0005
-CONTROL_STEPS_S = (0.0005, 0.001, 0.002, 0.004, 0.008)  # each divides the 8 ms control period
-PER_STEP_STEPS_S = (0.0005, 0.001, 0.002, 0.004, 0.005, 0.01, 0.02)  # reference at every step
-SAMPLE_EVERY_S = 0.04  # compare tip positions every 40 ms (a multiple of every step above)
-HORIZON_S = 2.0
+REFERENCE = ("implicitfast", 0.0005)
+CONVERGED = ("rk4", 0.0005)
+CASES = (
+    ("implicitfast", 0.0005),
+    ("implicitfast", 0.001),
+    ("implicitfast", 0.002),
+    ("implicitfast", 0.004),
+    ("implicitfast", 0.008),
+    ("rk4", 0.008),
+    ("implicitfast", 0.02),
+    ("rk4", 0.02),
+)
+DIVERGED_M = 0.05  # a tip 5 cm off the reference counts as diverged
 
 
-def workcell_at(dt_s: float, control_125_hz: bool = True):
-    """The default workcell at physics step dt_s. The open-loop study has no tick, so the tick is
-    rounded to a whole number of steps (0.096 s at 8 ms) only to satisfy the config's check;
-    without the 125 Hz reference the control period is the step."""
+def config_at(integrator: str, dt_s: float) -> config_lib.Config:
     cfg = config_lib.load(None)
-    return workcell.load(
-        config_lib.replace(
-            cfg,
-            {
-                "sim.timestep_s": dt_s,
-                "sim.control_dt_s": cfg.sim.control_dt_s if control_125_hz else dt_s,
-                "sim.tick_s": dt_s * max(1, round(cfg.sim.tick_s / dt_s)),
-            },
+    over = {"sim.timestep_s": dt_s, "sim.integrator": integrator}
+    if dt_s > cfg.sim.control_dt_s:
+        over["sim.control_dt_s"] = dt_s  # the reference held per step: not the CB3's 125 Hz
+    return config_lib.replace(cfg, over)
+
+
+def experiment_at(base: servo.Experiment, cfg: config_lib.Config) -> servo.Experiment:
+    """`base` (built once: its start poses need an IK compile) on the workcell of `cfg`."""
+    import dataclasses
+
+    from hvs_jax import workcell
+    from hvs_jax.sensing import sense
+
+    wc = workcell.load(servo._cfg_with(cfg, "touch"))
+    task = dataclasses.replace(base.task, wc=wc, sensing=sense.sensing_setup(wc, "ball"))
+    return dataclasses.replace(base, task=task)
+
+
+def loop_fn(task: loop.Task):
+    """jit(vmap): (params, scenario) -> (metrics, tip per tick, segment per tick, seg_t0_s per tick)."""
+    tick_s = task.wc.config.sim.tick_s
+
+    def one(p, sc):
+        k_reg, k_he, k_ticks = jax.random.split(sc.key, 3)
+        reg = kinect.registration(p.kinect, *kinect.registration_noise(k_reg))
+        he = stereo.hand_eye(p.stereo, *stereo.hand_eye_noise(k_he))
+        n = task.n_ticks
+        xs = (
+            jnp.arange(n),
+            sc.target_pos_m,
+            jnp.broadcast_to(sc.target_quat, (n, 4)),
+            jax.random.split(k_ticks, n),
+            jnp.broadcast_to(sc.goal_tick, (n,)),
         )
-    )
+
+        def step(c, x):
+            new, tr = loop.tick(task, p, reg, he, c, x)
+            # the plan stage's seg_t0_s: PlanState.seg_t_s is seg_t0_s + the tick
+            return new, (tr.tip_m, tr.segment, new.plan.seg_t_s - tick_s)
+
+        final, out = jax.lax.scan(step, loop.init_state(task, p, sc), xs)
+        return (final.metrics, *out)
+
+    return jax.jit(jax.vmap(one))
 
 
-def segments(wc, n: int, seed: int) -> trajectory.Segment:
-    """n segments from home to home + U(-0.6, 0.6) rad per joint, timed under the arm's limits."""
-    rng = np.random.default_rng(seed)
-    q0 = np.broadcast_to(wc.home_q, (n, 6)).astype(np.float32)
-    q1 = (q0 + rng.uniform(-0.6, 0.6, (n, 6))).astype(np.float32)
-    v, a = trajectory.limits_from_config(wc.config)
-    return jax.vmap(lambda s, g: trajectory.plan_segment(s, g, v, a))(jnp.asarray(q0), jnp.asarray(q1))
+def replay_fn(wc):
+    """jit(vmap): (q0, segments per tick, seg_t0_s per tick) -> tip at each tick's start, open loop."""
 
+    def one(q0, segs, t0s):
+        def step(c, x):
+            i, seg, t0 = x
+            tip = kinematics.tip_pose(wc, c[0])[0]
+            return physics.execute_tick(wc, seg, t0, c[0], c[1], i), tip
 
-def tip_path_fn(wc, horizon_s: float, control_every: int):
-    """jit: segments -> tip positions (n_samples, B, 3) every SAMPLE_EVERY_S, servoing in MJX."""
-    dt = wc.config.sim.timestep_s
-    per_sample = int(round(SAMPLE_EVERY_S / dt))
-    n_samples = int(round(horizon_s / SAMPLE_EVERY_S))
-
-    def one(seg):
-        def sample(c, k):
-            t0 = k * per_sample * dt
-            c = physics.execute(wc, seg, t0, c[0], c[1], per_sample, control_every, k * per_sample)
-            return c, kinematics.tip_pose(wc, c[0])[0]
-
-        _, tips = jax.lax.scan(sample, (seg.q_start, jnp.zeros(6)), jnp.arange(n_samples))
+        n = t0s.shape[0]
+        _, tips = jax.lax.scan(step, (q0, jnp.zeros(6)), (jnp.arange(n), segs, t0s))
         return tips
 
-    return jax.jit(jax.vmap(one, out_axes=1))
+    return jax.jit(jax.vmap(one))
 
 
-def study(batch: int, seed: int, horizon_s: float, progress=lambda m: print(m, flush=True)) -> dict:
-    batch = parallel.padded_size(batch)
+def _errors(tips, ref):
+    if not np.all(np.isfinite(tips)):
+        return float("inf"), float("inf")
+    e = np.linalg.norm(tips - ref, axis=-1)
+    return float(e.max() * 1e3), float(np.sqrt(np.mean(e**2)) * 1e3)
+
+
+def _timed(f, *args, repeats=1):
+    out = jax.block_until_ready(f(*args))
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        best = min(best, time.perf_counter() - t0)
+    return out, best
+
+
+def study(seed: int, horizon_s: float | None, cases=CASES, progress=lambda m: print(m, flush=True)) -> dict:
+    base = servo.build("ball", config_lib.load(None), seed=seed, horizon_s=horizon_s)
+    n = len(base.labels)
+    modes = servo.MODES
+    p0 = loop.default_params(base.task.wc.config)
+    p_all, sc_all = loop.cross([loop.with_mode(p0, m) for m in modes], base.scenarios)
+    size = parallel.padded_size(n * len(modes))
+    args = parallel.shard_batch(parallel.pad_batch((p_all, sc_all), size))
+    q0 = args[1].q0
+
+    def closed(case):
+        exp = experiment_at(base, config_at(*case))
+        (metrics, tips, segs, t0s), wall = _timed(loop_fn(exp.task), *args)
+        return exp, metrics, np.asarray(tips), segs, t0s, wall
+
+    progress(f"reference loop: ball, {n} rollouts x {len(modes)} modes, {REFERENCE[0]} {REFERENCE[1] * 1e3:g} ms")
+    _, _, ref_loop_tips, segs, t0s, _ = closed(REFERENCE)
+    replays = {}
+    for case in (REFERENCE, CONVERGED):
+        exp = experiment_at(base, config_at(*case))
+        replays[case] = np.asarray(replay_fn(exp.task.wc)(q0, segs, t0s))
     rows = []
-    for reference, steps_s in (("125 Hz", CONTROL_STEPS_S), ("every step", PER_STEP_STEPS_S)):
-        rows += _block(batch, seed, horizon_s, reference, steps_s, progress)
-    durations = np.asarray(segments(workcell_at(REFERENCE_DT_S), batch, seed).duration_s)
+    for case in cases:
+        exp, metrics, tips, _, _, wall = closed(case)
+        rep = replays.get(case)
+        if rep is None:
+            rep = np.asarray(replay_fn(exp.task.wc)(q0, segs, t0s))
+        real = slice(0, n * len(modes))
+        err_max, err_rms = _errors(rep[real], replays[REFERENCE][real])
+        conv_max, conv_rms = _errors(rep[real], replays[CONVERGED][real])
+        loop_max, loop_rms = _errors(tips[real], ref_loop_tips[real])
+        ok = np.asarray(metrics.success)[real] & ~np.asarray(metrics.failed)[real]
+        sim = exp.task.wc.config.sim
+        row = {
+            "integrator": case[0],
+            "timestep_ms": case[1] * 1e3,
+            "control_hz": 1.0 / sim.control_dt_s,
+            "steps_per_tick": exp.task.steps_per_tick,
+            "tip_error_max_mm": err_max,
+            "tip_error_rms_mm": err_rms,
+            "tip_error_vs_rk4_max_mm": conv_max,
+            "tip_error_vs_rk4_rms_mm": conv_rms,
+            "closed_loop_tip_diff_max_mm": loop_max,
+            "closed_loop_tip_diff_rms_mm": loop_rms,
+            "stable": bool(np.isfinite(err_max) and err_max < DIVERGED_M * 1e3),
+            "loop_robot_s_per_wall_s": size * exp.task.n_ticks * sim.tick_s / wall,
+        }
+        for k, mode in enumerate(modes):
+            s = ok[k * n : (k + 1) * n]
+            lo, hi = stats.wilson(int(s.sum()), n)
+            row[f"ball_{mode}_success"] = float(s.mean())
+            row[f"ball_{mode}_ci95"] = [lo, hi]
+            tg = np.asarray(metrics.time_to_goal_s)[real][k * n : (k + 1) * n][s]
+            row[f"ball_{mode}_time_to_goal_s"] = float(np.median(tg)) if tg.size else None
+        rows.append(row)
+        progress(
+            f"{case[0]:12s} {case[1] * 1e3:5.2f} ms: replay tip error max {err_max:8.3f} rms {err_rms:7.3f} mm "
+            f"(vs RK4 0.5 ms {conv_max:7.3f} / {conv_rms:6.3f}); closed loop {loop_max:8.2f} / {loop_rms:6.2f} mm; "
+            f"ball success {row['ball_hybrid_success']:.2f} / {row['ball_kinect_only_success']:.2f}; "
+            f"{row['loop_robot_s_per_wall_s']:7.1f} robot-s/wall-s"
+        )
     return {
         "rows": rows,
-        "batch": batch,
+        "rollouts": n * len(modes),
+        "batch": size,
         "seed": seed,
-        "horizon_s": horizon_s,
-        "reference_dt_ms": REFERENCE_DT_S * 1e3,
-        "segment_duration_s": {
-            "min": float(durations.min()),
-            "median": float(np.median(durations)),
-            "max": float(durations.max()),
-        },
+        "horizon_s": base.task.n_ticks * base.task.wc.config.sim.tick_s,
+        "reference": {"integrator": REFERENCE[0], "timestep_ms": REFERENCE[1] * 1e3},
     }
 
 
-def _block(batch, seed, horizon_s, reference, steps_s, progress) -> list[dict]:
-    rows, ref = [], None
-    for dt in sorted(steps_s):
-        wc = workcell_at(dt, reference == "125 Hz")
-        seg = parallel.shard_batch(segments(wc, batch, seed))
-        control_every = int(round(wc.config.sim.control_dt_s / dt)) if reference == "125 Hz" else 1
-        f = tip_path_fn(wc, horizon_s, control_every)
-        tips = np.asarray(jax.block_until_ready(f(seg)))
-        wall = best_time(lambda f=f, seg=seg: jax.block_until_ready(f(seg)))
-        if not np.all(np.isfinite(tips)):
-            err_max = err_rms = float("inf")
-        elif ref is None:
-            ref, err_max, err_rms = tips, 0.0, 0.0
-        else:
-            e = np.linalg.norm(tips - ref, axis=-1)
-            err_max, err_rms = float(e.max()), float(np.sqrt(np.mean(e**2)))
-        row = {
-            "reference": reference,
-            "timestep_ms": dt * 1e3,
-            "steps_per_tick": 0.1 / dt,
-            "tip_error_max_mm": err_max * 1e3,
-            "tip_error_rms_mm": err_rms * 1e3,
-            "robot_s_per_wall_s": batch * horizon_s / wall,
-            "stable": bool(np.all(np.isfinite(tips)) and err_max < 0.05),
-        }
-        rows.append(row)
-        progress(
-            f"{reference:10s} dt {dt * 1e3:5.2f} ms: tip error max {row['tip_error_max_mm']:8.3f} mm, rms "
-            f"{row['tip_error_rms_mm']:7.3f} mm, {row['robot_s_per_wall_s']:8.1f} robot-s/wall-s"
-        )
-    return rows
+def _num(x) -> str:
+    return "-" if x is None else f"{x:.2f}"
 
 
 def markdown(res: dict) -> str:
     lines = [
-        "| servo reference | step (ms) | steps per 0.1 s tick | tip error max (mm) | tip error RMS (mm) "
-        "| robot-s per wall-s |",
-        "|---|---|---|---|---|---|",
+        "| integrator | step (ms) | servo ref. (Hz) | MJX steps per tick | tip error max / RMS (mm) "
+        "| vs RK4 0.5 ms max / RMS (mm) | closed loop max / RMS (mm) | ball success hybrid / Kinect-only "
+        "| ball time to goal s hybrid / Kinect-only | loop robot-s per wall-s |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in res["rows"]:
         lines.append(
-            f"| {r['reference']} | {r['timestep_ms']:g} | {r['steps_per_tick']:g} | {r['tip_error_max_mm']:.3f} | "
-            f"{r['tip_error_rms_mm']:.3f} | {r['robot_s_per_wall_s']:.0f} |"
+            f"| {r['integrator']} | {r['timestep_ms']:g} | {r['control_hz']:g} | {r['steps_per_tick']} "
+            f"| {r['tip_error_max_mm']:.3f} / {r['tip_error_rms_mm']:.3f} "
+            f"| {r['tip_error_vs_rk4_max_mm']:.3f} / {r['tip_error_vs_rk4_rms_mm']:.3f} "
+            f"| {r['closed_loop_tip_diff_max_mm']:.2f} / {r['closed_loop_tip_diff_rms_mm']:.2f} "
+            f"| {r['ball_hybrid_success']:.2f} / {r['ball_kinect_only_success']:.2f} "
+            f"| {_num(r['ball_hybrid_time_to_goal_s'])} / {_num(r['ball_kinect_only_time_to_goal_s'])} "
+            f"| {r['loop_robot_s_per_wall_s']:.0f} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -153,11 +233,16 @@ def markdown(res: dict) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("runs/physics_step"))
-    ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--horizon-s", type=float, default=HORIZON_S)
+    ap.add_argument("--horizon-s", type=float, default=None, help="default: the ball experiment's 25 s")
+    ap.add_argument("--case", action="append", default=[], metavar="INTEGRATOR:STEP_S", help="only these cases")
+    ap.add_argument("--from-json", type=Path, help="only rewrite the table of an earlier run's physics_step.json")
     args = ap.parse_args(argv)
-    res = study(args.batch, args.seed, args.horizon_s)
+    if args.from_json:
+        print(markdown(json.loads(args.from_json.read_text())), end="")
+        return 0
+    cases = tuple((c.split(":")[0], float(c.split(":")[1])) for c in args.case) or CASES
+    res = study(args.seed, args.horizon_s, cases)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "physics_step.json").write_text(json.dumps(res, indent=2) + "\n")
     (args.out / "physics_step.md").write_text(markdown(res))
