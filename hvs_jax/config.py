@@ -161,7 +161,13 @@ class SimConfig:
     """Physics and control timing."""
 
     timestep_s: float = param(
-        0.002, "s", "assumed: 500 Hz physics (docs/fidelity.md F-ns-physics)", 1e-4, 0.02, role=STATIC
+        0.004,
+        "s",
+        "docs/physics_step.md: the coarsest step whose tip path stays within 1 mm of the 0.5 ms reference "
+        "(250 Hz physics; docs/fidelity.md F-ns-physics)",
+        1e-4,
+        0.02,
+        role=STATIC,
     )
     integrator: str = param(
         "implicitfast",

@@ -187,12 +187,24 @@ def _resolve_ids(m: mujoco.MjModel, cfg: config_lib.Config) -> Ids:
     )
 
 
+def _check_gravity(m: mujoco.MjModel) -> None:
+    """With gravity disabled (workcell.xml), every body that moves must be fully gravity-compensated:
+    the two then cancel exactly and skipping both changes nothing (docs/physics_step.md)."""
+    if not m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_GRAVITY:
+        return
+    moving = [b for b in range(1, m.nbody) if m.body_weldid[b] != 0 and m.body_mocapid[b] < 0]  # jointed
+    bad = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) for b in moving if m.body_gravcomp[b] != 1.0]
+    if bad:
+        raise ValueError(f"workcell disables gravity, but bodies {bad} are not fully gravity-compensated")
+
+
 def load(config: config_lib.Config | str | Path | None = None) -> Workcell:
     """Compile the workcell for `config` (a Config, a TOML path, or None for the defaults)."""
     cfg = config if isinstance(config, config_lib.Config) else config_lib.load(config)
     spec = mujoco.MjSpec.from_file(str(xml_path()))
     _apply_config(spec, cfg)
     mj_model = spec.compile()
+    _check_gravity(mj_model)
     ids = _resolve_ids(mj_model, cfg)
     assert ids.arm_qpos == tuple(range(6)), "the arm joints must be qpos[0:6] (interface contract)"
     problem = _lock.check_mjx_pair()

@@ -100,3 +100,17 @@ def test_targets_and_tools(wc):
     assert len(set(wc.ids.target_mocap.values())) == 4
     groups = {g: set(wc.mj_model.geom_group[wc.mj_model.geom_bodyid == wc.ids.tool_body]) for g in [0]}
     assert {1, 2, 3} <= groups[0]
+
+
+def test_gravity_is_off_only_because_every_jointed_body_is_compensated(wc):
+    """workcell.xml disables gravity (docs/physics_step.md): exact only while gravity compensation
+    cancels it on every jointed body; a body that is not fully compensated is refused."""
+    m = wc.mj_model
+    assert m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_GRAVITY
+    jointed = [b for b in range(1, m.nbody) if m.body_weldid[b] != 0 and m.body_mocapid[b] < 0]
+    assert len(jointed) == 7 and np.all(m.body_gravcomp[jointed] == 1.0)
+    bad = m.__copy__()
+    bad.body_gravcomp[jointed[2]] = 0.5
+    with pytest.raises(ValueError, match="forearm_link"):
+        workcell._check_gravity(bad)
+    workcell._check_gravity(m)

@@ -17,9 +17,12 @@
 -->
 <mujoco model="hvs_workcell">
   <compiler angle="radian" autolimits="true"/>
-  <!-- 2 ms step; implicitfast treats the actuators' kv damping implicitly. -->
-  <option timestep="0.002" integrator="implicitfast">
-    <flag contact="disable" limit="disable"/>
+  <!-- 4 ms step (docs/physics_step.md); implicitfast treats the actuators' kv damping implicitly.
+       Gravity off: every moving body has gravcomp="1" (the UR controller compensates gravity), so
+       gravity and its compensation cancel exactly and MJX skips both (docs/physics_step.md, MJX
+       settings); hvs_jax.workcell.load() refuses the flag if a moving body is not compensated. -->
+  <option timestep="0.004" integrator="implicitfast">
+    <flag contact="disable" limit="disable" gravity="disable"/>
   </option>
 
   <default>
