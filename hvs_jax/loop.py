@@ -264,7 +264,7 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
         task.criterion, task.geometry, task.success_tol_m, tip, aim, target_pos, d.xmat[s.target.body].reshape(3, 3)
     )
     m = st.metrics
-    at_rest = st.plan.seg_t_s >= st.plan.segment.duration_s  # the arm's reference has ended (tick start)
+    at_rest = st.plan.at_rest()  # the arm's reference has ended (tick start)
     settled = st.plan.settled()  # at rest after Eq. 1's last segment: converged (tick start)
     release = None
     if task.criterion == "deliver":  # one release, at the end of the final approach (Sec. 3.5)

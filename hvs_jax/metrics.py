@@ -79,9 +79,8 @@ class Metrics:
     # has not converged by the horizon, time_to_goal_s is the horizon and iterations are counted to it.
     time_to_goal_s: jax.Array  # s from the rollout's start to a successful action's end (the horizon if none)
     iterations: jax.Array  # segments started up to a successful action's end (0 if no success)
-    accuracy_m: (
-        jax.Array
-    )  # aim: in-plane tip to disc centre at the endpoint (Sec. 3.3); touch/mouth: tip to aim at the first success
+    # aim: in-plane tip to disc centre at the endpoint (Sec. 3.3); touch/mouth: tip to aim at the first success
+    accuracy_m: jax.Array
     final_distance_m: jax.Array  # tip to aim point at the last tick
     min_distance_m: jax.Array  # the criterion's distance, minimum over the action's counted ticks
     einh_ticks: jax.Array  # ticks spent in EinH

@@ -90,11 +90,15 @@ class PlanState:
             n_segments=jnp.asarray(0, jnp.int32),
         )
 
+    def at_rest(self) -> jax.Array:
+        """The running segment's reference has ended: the arm rests (segments are rest to rest)."""
+        return self.seg_t_s >= self.segment.duration_s
+
     def settled(self) -> jax.Array:
         """The arm rests at the end of Eq. 1's last segment: servoing has converged (Sec. 2.3, "This
         procedure iteratively leads the robot's end-effector to the target point until convergence.
         When the target is less than 2 cm away, the discount used is alpha = 1.0"). At a tick's start."""
-        return self.final_running & (self.seg_t_s >= self.segment.duration_s)
+        return self.final_running & self.at_rest()
 
 
 @register_dataclass
@@ -150,7 +154,7 @@ def plan_step(
     soft 2 cm rule's (relaxed loop)."""
     if planning not in PLANNING:
         raise ValueError(f"unknown planning {planning!r} (known: {', '.join(PLANNING)})")
-    at_rest = st.seg_t_s >= st.segment.duration_s
+    at_rest = st.at_rest()
     # Plan whenever no plan waits (Fig. 3): the tick after a segment starts, in both modes.
     plan_now = s_ok & ~st.have_next
     plan_t = jnp.where(plan_now, 0.0, st.plan_t_s)
