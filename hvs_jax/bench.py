@@ -23,6 +23,7 @@ import numpy as np
 
 from hvs_jax import _env, _lock, kinematics, parallel, physics
 from hvs_jax import workcell as workcell_lib
+from hvs_jax._files import atomic_write_text
 
 PACKAGES = (
     "jax",
@@ -407,5 +408,5 @@ def run(
         "versions": versions(),
     }
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    atomic_write_text(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import os
 import sys
@@ -211,13 +212,14 @@ def cmd_tracking(args) -> int:
     r = tracking.run(wc, jax.random.PRNGKey(args.seed), n_rollouts=args.rollouts)
     tracking.require_detections("hvs tracking", r["etoh_ok"], "Kinects (EtoH)")
     tracking.require_detections("hvs tracking", r["einh_ok"], "stereo (EinH)")
-    with open(out / "tracking_errors.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["sensor", "rollout", "sample", "error_mm", "detected"])
-        for sensor in ("etoh", "einh"):
-            err, ok = r[f"{sensor}_err_m"], r[f"{sensor}_ok"]
-            for (i, j), e in np.ndenumerate(err):
-                w.writerow([sensor, i, j, f"{e * 1e3:.4f}" if ok[i, j] else "", int(ok[i, j])])
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["sensor", "rollout", "sample", "error_mm", "detected"])
+    for sensor in ("etoh", "einh"):
+        err, ok = r[f"{sensor}_err_m"], r[f"{sensor}_ok"]
+        for (i, j), e in np.ndenumerate(err):
+            w.writerow([sensor, i, j, f"{e * 1e3:.4f}" if ok[i, j] else "", int(ok[i, j])])
+    atomic_write_text(out / "tracking_errors.csv", buf.getvalue())
 
     def rel(ours, paper):
         return None if ours is None else (ours - paper) / paper
@@ -402,12 +404,16 @@ def cmd_sweep(args) -> int:
 def cmd_tune(args) -> int:
     from hvs_jax import tune
 
-    spec = tune.load_spec(args.tune, sets=args.set)
+    spec = tune.load_spec(args.tune, sets=args.set, estimator=args.estimator)
     out = out_dir(args.out)
     s = tune.run(spec, out, progress=_status)
     check = s["gradient_check"]
-    print(f"gradient check {'passed' if check['passed'] else 'FAILED'} (rtol {check['rtol']})")
-    print(f"tuned at step {s['tuned_step']}: " + ", ".join(f"{k}={v:.4g}" for k, v in s["tuned"].items()))
+    if check is not None:
+        print(f"gradient check {'passed' if check['passed'] else 'FAILED'} (rtol {check['rtol']})")
+    print(
+        f"tuned ({s['estimator']}, {s['rollouts']['tuning']} rollouts): "
+        + ", ".join(f"{k}={v:.4g}" for k, v in s["tuned"].items())
+    )
     for r in s["held_out"]:
         print(
             f"  held-out {r['setting']:<9} success {r['success_rate']:.3f} [{r['ci95_lo']:.2f}, {r['ci95_hi']:.2f}]"
@@ -497,6 +503,11 @@ def build_parser() -> argparse.ArgumentParser:
     tu = sub.add_parser("tune", help="gradient tuning (optax) through the relaxed loop; held-out check")
     tu.add_argument("tune", help="tune TOML, e.g. sweeps/tune_alpha_hysteresis.toml")
     tu.add_argument("--out", required=True, help="output folder")
+    tu.add_argument(
+        "--estimator",
+        choices=("pathwise", "smoothed", "blend"),
+        help="gradient estimator (docs/estimators.md); default: the tune file's tune.estimator, else pathwise",
+    )
     tu.set_defaults(fn=cmd_tune)
     for cmd in (info, t, c, t1, r, rec, sw, tu):  # every command that takes a config
         cmd.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help=SET_HELP)

@@ -20,6 +20,19 @@ checked against central finite differences at the start; the tuned values are th
 by the hard metric -- the paper's loop with its hard rules and the configured execution
 (MJX physics by default) -- on held-out seeds, beside the paper's defaults and the best
 point of a small grid scored on the training seeds.
+
+Three gradient estimators (`--estimator`, hvs_jax/estimators.py, docs/estimators.md):
+
+  pathwise  reverse mode through the relaxed loop above, with kinematic execution or
+            (tune.execution = "physics") through MJX physics, so the gradient sees tracking lag
+  smoothed  the gradient of the Gaussian-smoothed *hard* objective (the paper's rules, the
+            configured execution), F(u) = E f(u + sigma eps), from antithetic pairs of rollouts
+            of one scenario each (common random numbers), one batch per step, where
+            f = mean of [ -success + w_time * time_to_goal_s / horizon_s ]
+  blend     w pathwise + (1 - w) smoothed, w from the two estimates' measured variances
+
+Adam takes `steps` steps; the tuned setting is the last iterate (a noisy estimate of J is
+no basis for picking the best step).
 """
 
 from __future__ import annotations
@@ -37,7 +50,7 @@ import numpy as np
 import optax
 
 from hvs_jax import config as config_lib
-from hvs_jax import loop, parallel, stats
+from hvs_jax import estimators, loop, parallel, stats
 from hvs_jax import spec as spec_lib
 from hvs_jax._files import atomic_write_text
 from hvs_jax.config import ConfigError
@@ -55,6 +68,11 @@ SEED_MAX = spec_lib.SEED_MAX
 GRAD_CHECK_RTOL = 0.1  # |autodiff - central FD| / max(|FD|, |autodiff|, floor), per parameter (gradient_check)
 GRAD_CHECK_FLOOR = 1e-3  # dJ/du below this (J over a parameter's whole range) counts as zero
 FD_STEP = 3e-5  # central-difference step in units of the range: most rollouts keep their discrete path
+ESTIMATORS = ("pathwise", "smoothed", "blend")  # hvs_jax/estimators.py
+EXECUTIONS = ("kinematic", "physics")  # the pathwise estimator's relaxed loop
+SIGMA = 0.05  # smoothing radius, in units of each parameter's range (alpha: 0.05; hysteresis: 2.5 cm)
+BLEND_GAMMA = 0.1  # the blend's bias budget on ||g_pathwise - g_smoothed||, in dJ per unit of range
+HARD_CHUNK = 264  # the hard loop's compiled batch (every hard evaluation runs in chunks of this size)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,6 +93,13 @@ class TuneSpec:
     relax: loop.Relaxation
     grid: dict  # dotted key -> list of values; {} for no grid
     base: config_lib.Config
+    estimator: str = "pathwise"  # ESTIMATORS
+    execution: str = "kinematic"  # the pathwise estimator's execution (EXECUTIONS)
+    sigma: float = SIGMA  # smoothing radius, units of the range
+    pairs: int | None = None  # antithetic pairs per step (smoothed, blend); None: one per training rollout
+    blend_gamma: float = BLEND_GAMMA
+    sample_seed: int = 0  # the smoothed estimator's perturbations (numpy Generator seed)
+    chunk: int = HARD_CHUNK
 
 
 def bounds(key: str) -> tuple[float, float]:
@@ -85,8 +110,16 @@ def bounds(key: str) -> tuple[float, float]:
     return float(meta["lo"]), float(meta["hi"])
 
 
-def load_spec(path: str | Path, sets=()) -> TuneSpec:
-    """Read and check a tune file (`sets`: --set items on its base config); ConfigError names what is wrong."""
+def _one_of(table: dict, key: str, default: str, allowed) -> str:
+    v = table.get(key, default)
+    if v not in allowed:
+        raise ConfigError(f"tune.{key}: unknown value {v!r} (known: {', '.join(allowed)})")
+    return v
+
+
+def load_spec(path: str | Path, sets=(), estimator: str | None = None) -> TuneSpec:
+    """Read and check a tune file (`sets`: --set items on its base config; `estimator`: the
+    command line's, over the file's); ConfigError names what is wrong."""
     path = Path(path)
     t = spec_lib.read(path, "tune", {"tune", "relax", "grid"})
     s = spec_lib.check_table(
@@ -105,6 +138,13 @@ def load_spec(path: str | Path, sets=()) -> TuneSpec:
             "time_weight",
             "fd_step",
             "config",
+            "estimator",
+            "execution",
+            "sigma",
+            "pairs",
+            "blend_gamma",
+            "sample_seed",
+            "chunk",
         },
     )
     exp = s.get("experiment", "ball")
@@ -158,6 +198,13 @@ def load_spec(path: str | Path, sets=()) -> TuneSpec:
         relax=relax,
         grid=dict(grid),
         base=base,
+        estimator=_one_of({"estimator": estimator} if estimator else s, "estimator", "pathwise", ESTIMATORS),
+        execution=_one_of(s, "execution", "kinematic", EXECUTIONS),
+        sigma=spec_lib.number(s, "sigma", SIGMA, 1e-4, 0.5),
+        pairs=None if s.get("pairs") is None else spec_lib.integer(s, "pairs", None, 1, 100_000),
+        blend_gamma=spec_lib.number(s, "blend_gamma", BLEND_GAMMA, 0.0, 1e3),
+        sample_seed=spec_lib.integer(s, "sample_seed", 0, 0, SEED_MAX),
+        chunk=spec_lib.integer(s, "chunk", HARD_CHUNK, 1, 65_536),
     )
     n = len(servo.build(exp, base, seed=train[0], horizon_s=horizon).labels)
     if spec.cases and max(spec.cases) >= n:
@@ -169,10 +216,10 @@ def load_spec(path: str | Path, sets=()) -> TuneSpec:
 
 
 def _build(spec: TuneSpec, seed: int, relaxed: bool) -> servo.Experiment:
-    """The experiment for one seed: relaxed (kinematic, soft rules) for training, else the hard loop."""
+    """The experiment for one seed: relaxed (soft rules, spec.execution) for pathwise, else the hard loop."""
     cfg = spec.base
     if relaxed:
-        exp = servo.build(spec.experiment, cfg, seed=seed, horizon_s=spec.horizon_s, execution="kinematic")
+        exp = servo.build(spec.experiment, cfg, seed=seed, horizon_s=spec.horizon_s, execution=spec.execution)
         exp = dataclasses.replace(exp, task=dataclasses.replace(exp.task, relax=spec.relax))
     else:
         exp = servo.build(spec.experiment, cfg, seed=seed, horizon_s=spec.horizon_s)
@@ -245,39 +292,41 @@ class Scale:
 
 
 class Objective:
-    """J(u) on the training rollouts, u the parameters in units of their range (`Scale`); jitted."""
+    """J(u) on the training rollouts through the relaxed loop, u the parameters in units of their
+    range (`Scale`); jitted. Each rollout's term and its own gradient come out of one pass (a
+    vmap of value_and_grad), so the pathwise estimate's variance is measured, not assumed."""
 
     def __init__(self, spec: TuneSpec):
         task, sc = _scenarios(spec, spec.train_seeds, relaxed=True)
         self.spec, self.scale = spec, Scale.of(spec.params)
         n = jax.tree.leaves(sc)[0].shape[0]
-        size = parallel.padded_size(n)
-        weight = jnp.arange(size) < n  # padding rollouts (repeats of the last) do not count
-        self._args = parallel.shard_batch(parallel.pad_batch((sc, weight.astype(jnp.float32)), size))
+        self._sc = parallel.shard_batch(parallel.pad_batch(sc, parallel.padded_size(n)))
         horizon_s = task.n_ticks * spec.base.sim.tick_s
 
-        def j(u, sc, w):
-            """The weighted mean of the rollouts' terms; aux: each term and its discrete-path checksum."""
+        def term(u, s):
+            """One rollout's term of J; aux: its discrete-path checksum."""
             p = with_values(spec.base, spec.mode, spec.params, self.scale.traced_values(u))
-            metrics = jax.vmap(lambda s: loop.rollout(task, p, s))(sc)
-            terms = surrogate(metrics, horizon_s, spec.time_weight)
-            return jnp.sum(terms * w) / jnp.sum(w), (terms, metrics.events)
+            metrics = loop.rollout(task, p, s)
+            return surrogate(metrics, horizon_s, spec.time_weight), metrics.events
 
         self.n = n
         # One compiled function for everything (values for finite differences included): a
         # second, forward-only compile of the loop would cost more than it saves.
-        self._value_and_grad = jax.jit(jax.value_and_grad(j, has_aux=True))
+        self._per_rollout = jax.jit(jax.vmap(jax.value_and_grad(term, has_aux=True), in_axes=(None, 0)))
+
+    def per_rollout(self, u):
+        """(each training rollout's term (n,), its gradient dterm/du (n, k), its checksum (n,)), numpy."""
+        (terms, events), g = self._per_rollout(jnp.asarray(u, jnp.float32), self._sc)
+        return tuple(parallel.to_host(x)[: self.n] for x in (terms, g, events))
 
     def evaluate(self, u, mask=None):
         """(J, dJ/du, each training rollout's term, its discrete-path checksum) in one pass.
 
         `mask` (n,) bool restricts J and its gradient to some rollouts (the terms are all of them).
         """
-        w = self._args[1]
-        if mask is not None:
-            w = parallel.shard_batch(parallel.pad_batch(jnp.asarray(mask, jnp.float32), w.shape[0]) * w)
-        (v, (terms, events)), g = self._value_and_grad(jnp.asarray(u, jnp.float32), self._args[0], w)
-        return float(v), np.asarray(g), parallel.to_host(terms)[: self.n], parallel.to_host(events)[: self.n]
+        terms, g, events = self.per_rollout(u)
+        m = np.ones(self.n, bool) if mask is None else np.asarray(mask, bool)
+        return float(terms[m].mean()), g[m].mean(axis=0), terms, events
 
     def terms(self, u):
         """Each training rollout's term of J and its discrete-path checksum (numpy, real rollouts)."""
@@ -304,10 +353,9 @@ def gradient_check(obj: Objective, u, step: float) -> dict:
     compared. The finite difference of the whole batch, jumps included, is reported beside it.
 
     The step is small (FD_STEP of the range) because the pieces are: at 1e-3 only 5 and 1 of
-    the 22 ball rollouts kept their path for alpha and the hysteresis. Measured on
-    sweeps/tune_alpha_hysteresis.toml at the defaults: step 3e-5, 20 and 18 of 22 rollouts
-    compared, alpha within 5.9%, the hysteresis within 0.7%; step 1e-5, 6.2% and 3.5%
-    (float32 rounding starts to show).
+    22 ball rollouts kept their path for alpha and the hysteresis (an earlier model). Measured
+    on sweeps/tune_alpha_hysteresis.toml at the defaults (66 rollouts, 4 ms physics step):
+    step 3e-5, 63 and 65 of 66 rollouts compared, alpha within 1.1%, the hysteresis within 3.2%.
     """
     u = np.asarray(u, np.float32)
     _, g_all, _, ev0 = obj.evaluate(u)
@@ -342,23 +390,114 @@ def gradient_check(obj: Objective, u, step: float) -> dict:
     return {"step": step, "rtol": GRAD_CHECK_RTOL, "params": rows, "passed": all(r["ok"] for r in rows)}
 
 
-def optimise(obj: Objective, u0, steps: int, learning_rate: float, progress=None) -> list[dict]:
-    """Adam on J(u), projected onto [0, 1]^k; one history row per step (step 0 = the start)."""
+class HardObjective:
+    """The hard objective: the paper's loop (hard rules, the configured execution) on the
+    training rollouts, each rollout's term -success + time_weight * time_to_goal_s / horizon_s.
+
+    Every hard evaluation of a tune run (the smoothed estimator's pairs, the grid, the held-out
+    check) goes through this one task in chunks of `spec.chunk` rollouts: one compile.
+    """
+
+    def __init__(self, spec: TuneSpec):
+        self.spec, self.scale = spec, Scale.of(spec.params)
+        self.task, self.scenarios = _scenarios(spec, spec.train_seeds, relaxed=False)
+        self.n = jax.tree.leaves(self.scenarios)[0].shape[0]
+        self.horizon_s = self.task.n_ticks * spec.base.sim.tick_s
+        keys, base, mode = spec.params, spec.base, spec.mode
+        self._params = jax.jit(jax.vmap(lambda u: with_values(base, mode, keys, self.scale.traced_values(u))))
+
+    def run(self, params: loop.LoopParams, scenarios: loop.Scenario) -> dict:
+        """Metrics (numpy) of a batch of (params, scenario) rollouts, chunk by chunk."""
+        n, c = jax.tree.leaves(scenarios)[0].shape[0], self.spec.chunk
+        parts = []
+        for i in range(0, n, c):
+            piece = jax.tree.map(lambda x, i=i: x[i : i + c], (params, scenarios))
+            parts.append(loop.run_batch(self.task, *piece, pad_to=c))
+        return {k: np.concatenate([m[k] for m in parts]) for k in parts[0]}
+
+    def terms(self, m: dict) -> np.ndarray:
+        ok = m["success"] & ~m["failed"]
+        return -ok.astype(np.float64) + self.spec.time_weight * m["time_to_goal_s"] / self.horizon_s
+
+    def at(self, u_batch, cases) -> np.ndarray:
+        """Each rollout's hard term at u_batch[j] (units of the range, clipped into [0, 1]) on
+        training rollout cases[j]."""
+        p = self._params(jnp.asarray(u_batch, jnp.float32))
+        sc = jax.tree.map(lambda x: x[np.asarray(cases)], self.scenarios)
+        return self.terms(self.run(p, sc))
+
+
+@dataclasses.dataclass
+class Smoothed:
+    """The smoothed estimator's state between steps: its perturbations' generator and the next
+    training rollout to pair (pairs cycle through the training rollouts in a fixed order)."""
+
+    hard: HardObjective
+    pairs: int
+    sigma: float
+    rng: np.random.Generator
+    next_case: int = 0
+
+    def estimate(self, u) -> dict:
+        """The antithetic estimate of grad F_sigma(u) from `pairs` pairs: one batch of 2 pairs rollouts."""
+        k, m, n = len(u), self.pairs, self.hard.n
+        cases = (self.next_case + np.arange(m)) % n
+        self.next_case = int((self.next_case + m) % n)
+        eps = self.rng.standard_normal((m, k))
+        u = np.asarray(u, np.float64)
+        f = self.hard.at(np.concatenate([u + self.sigma * eps, u - self.sigma * eps]), np.concatenate([cases, cases]))
+        g, v = estimators.mean_and_variance(estimators.antithetic_samples(f[:m], f[m:], eps, self.sigma))
+        return {"value": float(f.mean()), "grad": g, "variance": v, "rollouts": 2 * m}
+
+
+def pathwise_estimate(obj: Objective, u) -> dict:
+    """The pathwise estimate: the mean of the training rollouts' own gradients, and its variance."""
+    terms, g, _ = obj.per_rollout(u)
+    mean, v = estimators.mean_and_variance(g)
+    return {"value": float(terms.mean()), "grad": mean, "variance": v, "rollouts": obj.n}
+
+
+def estimator_fn(spec: TuneSpec, obj: Objective | None, hard: HardObjective | None):
+    """u -> {value, grad, variance, rollouts[, weight]} for spec.estimator."""
+    if spec.estimator == "pathwise":
+        return lambda u: pathwise_estimate(obj, u)
+    sm = Smoothed(hard, spec.pairs or hard.n, spec.sigma, np.random.default_rng(spec.sample_seed))
+    if spec.estimator == "smoothed":
+        return sm.estimate
+
+    def blended(u):
+        p, z = pathwise_estimate(obj, u), sm.estimate(u)
+        w = estimators.blend_weight(p["grad"], p["variance"], z["grad"], z["variance"], spec.blend_gamma)
+        g = estimators.blend(p["grad"], z["grad"], w)
+        v = w * w * p["variance"] + (1 - w) ** 2 * z["variance"]
+        return {"value": z["value"], "grad": g, "variance": v, "rollouts": p["rollouts"] + z["rollouts"], "weight": w}
+
+    return blended
+
+
+def optimise(estimate, params, scale: Scale, u0, steps: int, learning_rate: float, progress=None) -> list[dict]:
+    """Adam on J(u) from `estimate` (u -> {value, grad, variance, rollouts[, weight]}), projected
+    onto [0, 1]^k; one history row per step (step 0 = the start), with the rollouts used so far."""
     opt = optax.adam(learning_rate)
     u = jnp.asarray(u0, jnp.float32)
     state = opt.init(u)
-    history = []
+    history, used = [], 0
     t0 = time.perf_counter()
     for step in range(steps + 1):
-        value, g = obj.value_and_grad(u)
-        values = dict(zip(obj.spec.params, obj.scale.values(u).tolist()))
-        history.append({"step": step, "objective": value, **values})
+        est = estimate(np.asarray(u))
+        used += est["rollouts"]
+        g = np.asarray(est["grad"], np.float64)
+        values = dict(zip(params, scale.values(u).tolist()))
+        row = {"step": step, "objective": est["value"], "rollouts": used, "grad_norm": float(np.linalg.norm(g))}
+        row |= {"grad_std": float(np.sqrt(est["variance"])), "weight": est.get("weight", float("nan"))}
+        history.append(row | values)
         if progress:
             vals = ", ".join(f"{k}={v:.4g}" for k, v in values.items())
-            progress(f"step {step}/{steps}  J={value:.4f}  {vals}  ({time.perf_counter() - t0:.0f} s)")
+            took = time.perf_counter() - t0
+            progress(f"step {step}/{steps}  J={est['value']:.4f}  {vals}  ({used} rollouts, {took:.0f} s)")
         if step == steps:
             break
-        g = jnp.where(jnp.isfinite(g), g, 0.0)  # a non-finite gradient is no step, never a NaN parameter
+        g = jnp.where(jnp.isfinite(g), g, 0.0).astype(jnp.float32)  # a non-finite gradient is no step, never a NaN
         updates, state = opt.update(g, state, u)
         u = jnp.clip(optax.apply_updates(u, updates), 0.0, 1.0)
     return history
@@ -367,18 +506,27 @@ def optimise(obj: Objective, u0, steps: int, learning_rate: float, progress=None
 # ----------------------------------------------------------------------- hard-metric evaluation
 
 
-def hard_success(spec: TuneSpec, task: loop.Task, scenarios: loop.Scenario, settings: list[dict]) -> list[dict]:
+def hard_success(hard: HardObjective, scenarios: loop.Scenario, settings: list[dict]) -> list[dict]:
     """The hard success rate (the paper's rules, the configured execution) of each setting (dotted
-    key -> value) on `scenarios`, as one batch through `task`'s one compiled function."""
+    key -> value) on `scenarios`, through `hard`'s one compiled function."""
+    spec = hard.spec
     n = jax.tree.leaves(scenarios)[0].shape[0]
     ps = [loop.with_mode(loop.default_params(config_lib.replace(spec.base, st)), spec.mode) for st in settings]
-    m = loop.run_batch(task, *loop.cross(ps, scenarios))
+    m = hard.run(*loop.cross(ps, scenarios))
     ok = (m["success"] & ~m["failed"]).reshape(len(settings), n)
+    t = hard.terms(m).reshape(len(settings), n)
     out = []
-    for st, o in zip(settings, ok):
+    for st, o, term in zip(settings, ok, t):
         lo, hi = stats.wilson(int(o.sum()), o.size)
         out.append(
-            {"params": st, "success_rate": float(o.mean()), "ci95_lo": lo, "ci95_hi": hi, "rollouts": int(o.size)}
+            {
+                "params": st,
+                "success_rate": float(o.mean()),
+                "ci95_lo": lo,
+                "ci95_hi": hi,
+                "rollouts": int(o.size),
+                "hard_objective": float(term.mean()),
+            }
         )
     return out
 
@@ -388,53 +536,65 @@ def _g(x) -> str:
 
 
 def run(spec: TuneSpec, out: Path, progress=None) -> dict:
-    """Gradient check, Adam, the grid's best, held-out hard metrics; writes history.csv and summary.json."""
+    """Gradient check (pathwise, blend), Adam with spec.estimator, the grid's best, held-out hard
+    metrics; writes history.csv and summary.json."""
     say = progress or (lambda m: None)
     out.mkdir(parents=True, exist_ok=True)
     defaults = {k: float(config_lib.get(spec.base, k)) for k in spec.params}
-    obj = Objective(spec)
-    u0 = obj.scale.units([defaults[k] for k in spec.params])
-    say(f"gradient check at the defaults ({len(spec.params)} parameters, step {spec.fd_step} of each range)")
-    check = gradient_check(obj, u0, spec.fd_step)
-    for r in check["params"]:
-        say(
-            f"  {r['param']}: on {r['rollouts_compared']}/{r['rollouts']} rollouts of unchanged path: autodiff "
-            f"{_g(r['autodiff'])}, finite difference {_g(r['finite_difference'])}, relative error "
-            f"{_g(r['relative_error'])} ({'ok' if r['ok'] else 'FAIL'}); whole batch, jumps included: "
-            f"{_g(r['finite_difference_all'])}"
-        )
-    history = optimise(obj, u0, spec.steps, spec.learning_rate, say)
+    scale = Scale.of(spec.params)
+    u0 = scale.units([defaults[k] for k in spec.params])
+    obj = Objective(spec) if spec.estimator in ("pathwise", "blend") else None
+    hard = HardObjective(spec)
+    check = None
+    if obj is not None:
+        say(f"gradient check at the defaults ({len(spec.params)} parameters, step {spec.fd_step} of each range)")
+        check = gradient_check(obj, u0, spec.fd_step)
+        for r in check["params"]:
+            say(
+                f"  {r['param']}: on {r['rollouts_compared']}/{r['rollouts']} rollouts of unchanged path: autodiff "
+                f"{_g(r['autodiff'])}, finite difference {_g(r['finite_difference'])}, relative error "
+                f"{_g(r['relative_error'])} ({'ok' if r['ok'] else 'FAIL'}); whole batch, jumps included: "
+                f"{_g(r['finite_difference_all'])}"
+            )
+    say(f"estimator {spec.estimator}: {spec.steps} Adam steps")
+    history = optimise(estimator_fn(spec, obj, hard), spec.params, scale, u0, spec.steps, spec.learning_rate, say)
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=["step", "objective", *spec.params])
+    w = csv.DictWriter(buf, fieldnames=list(history[0]))
     w.writeheader()
     w.writerows(history)
     atomic_write_text(out / "history.csv", buf.getvalue())
-    best_step = min(history, key=lambda h: h["objective"])
-    tuned = {k: float(best_step[k]) for k in spec.params}
+    last = history[-1]
+    tuned = {k: float(last[k]) for k in spec.params}
 
-    hard_task, train_sc = _scenarios(spec, spec.train_seeds, relaxed=False)
-    grid_best = None
+    grid_best, grid_rollouts = None, 0
     grid = spec_lib.grid_settings(spec.grid) if spec.grid else []
     if grid:
         say(f"grid: {len(grid)} settings, hard metric on training seeds {list(spec.train_seeds)}")
-        scored = hard_success(spec, hard_task, train_sc, [{**defaults, **g} for g in grid])
-        best = max(scored, key=lambda r: r["success_rate"])
-        u = obj.scale.units([best["params"][k] for k in spec.params])
-        grid_best = {**best["params"], "objective": obj.value(u), "train_success_rate": best["success_rate"]}
+        scored = hard_success(hard, hard.scenarios, [{**defaults, **g} for g in grid])
+        grid_rollouts = sum(r["rollouts"] for r in scored)
+        best = max(scored, key=lambda r: (r["success_rate"], -r["hard_objective"]))
+        grid_best = {**best["params"], "hard_objective": best["hard_objective"]}
+        grid_best["train_success_rate"] = best["success_rate"]
+        # Beside the history's objective: the surrogate (pathwise) or the hard objective (smoothed, blend).
+        u = scale.units([best["params"][k] for k in spec.params])
+        grid_best["objective"] = obj.value(u) if spec.estimator == "pathwise" else best["hard_objective"]
     settings = {"tuned": tuned, "defaults": defaults}
     if grid_best:
         settings["grid_best"] = {k: grid_best[k] for k in spec.params}
     say(f"held-out seeds {list(spec.heldout_seeds)}: hard metric of {', '.join(settings)}")
     _, held_sc = _scenarios(spec, spec.heldout_seeds, relaxed=False)
-    held = hard_success(spec, hard_task, held_sc, list(settings.values()))
+    held = hard_success(hard, held_sc, list(settings.values()))
     summary = {
         "experiment": spec.experiment,
         "mode": spec.mode,
+        "estimator": spec.estimator,
+        "execution": spec.execution if obj is not None else None,
         "params": list(spec.params),
         "tuned": tuned,
-        "tuned_step": int(best_step["step"]),
+        "tuned_step": int(last["step"]),
         "defaults": defaults,
         "grid_best": grid_best,
+        "rollouts": {"tuning": int(last["rollouts"]), "grid": grid_rollouts},
         "held_out": [
             {"setting": name, **{k: v for k, v in r.items() if k != "params"}, "params": r["params"]}
             for name, r in zip(settings, held)
@@ -442,11 +602,17 @@ def run(spec: TuneSpec, out: Path, progress=None) -> dict:
         "gradient_check": check,
         "objective": {
             "start": history[0]["objective"],
-            "tuned": best_step["objective"],
-            "formula": "mean(-soft_success + time_weight * soft_time_s / horizon_s)",
+            "tuned": last["objective"],
+            "formula": {
+                "pathwise": "mean(-soft_success + time_weight * soft_time_s / horizon_s), relaxed loop",
+                "smoothed": "mean(-success + time_weight * time_to_goal_s / horizon_s) at u +- sigma eps, hard loop",
+                "blend": "the smoothed estimator's (hard loop)",
+            }[spec.estimator],
             "time_weight": spec.time_weight,
         },
         "relax": dataclasses.asdict(spec.relax),
+        "sigma": spec.sigma,
+        "pairs": spec.pairs or hard.n,
         "train_seeds": list(spec.train_seeds),
         "heldout_seeds": list(spec.heldout_seeds),
         "cases": None if spec.cases is None else list(spec.cases),

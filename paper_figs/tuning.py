@@ -4,11 +4,13 @@
 
 Reads RUNS/tune/history.csv and summary.json (`hvs tune FILE --out RUNS/tune`, run here when
 missing; FILE defaults to sweeps/tune_alpha_hysteresis.toml) and writes OUT/tuning.png: the
-smooth surrogate objective per step with the grid's best marked, each tuned parameter's path
+estimator's objective per step (the relaxed surrogate for pathwise, the hard objective for
+smoothed and blend) with the grid's best marked, each tuned parameter's path
 from its default, and the held-out success rates (hard loop) of the tuned, default and
 grid-best settings with 95% intervals.
 
-history.csv: step, objective, then one column per tuned parameter (dotted config key).
+history.csv: step, objective, rollouts, grad_norm, grad_std, weight, then one column per tuned
+parameter (dotted config key).
 summary.json: params, tuned, defaults, grid_best ({key: value, "objective": x} or null),
 held_out ([{setting, success_rate, ci95_lo, ci95_hi, rollouts}]).
 """
@@ -57,8 +59,8 @@ def plot(history: dict, summary: dict):
     ax_o = fig.add_subplot(gs[:, 0])
     step, obj = history["step"], history["objective"]
     ax_o.plot(step, obj, color=C.OURS, lw=2, label="tuned run")
-    k = int(np.argmin(obj))
-    ax_o.plot(step[k], obj[k], "o", color=C.OURS, ms=7, label=f"lowest: {obj[k]:.4g} at step {step[k]:g}")
+    k = len(obj) - 1  # the tuned setting is the last iterate (hvs_jax/tune.py)
+    ax_o.plot(step[k], obj[k], "o", color=C.OURS, ms=7, label=f"tuned (last step): {obj[k]:.4g}")
     gb = summary.get("grid_best")
     if gb and gb.get("objective") is not None:
         where = ", ".join(f"{p} {gb[p]:g}" for p in params if p in gb)
@@ -66,8 +68,10 @@ def plot(history: dict, summary: dict):
             gb["objective"], color=C.PAPER, ls="--", lw=1.5, label=f"grid best: {gb['objective']:.4g} ({where})"
         )
     ax_o.set_xlabel("optax step")
-    ax_o.set_ylabel("surrogate objective (lower is better)")
-    ax_o.set_title("Smooth surrogate objective per step")
+    est = summary.get("estimator", "pathwise")
+    kind = "surrogate (relaxed loop)" if est == "pathwise" else "hard objective at u +- sigma eps"
+    ax_o.set_ylabel(f"{kind} (lower is better)")
+    ax_o.set_title(f"Objective per step, {est} estimator")
     ax_o.legend(fontsize=8)
 
     for i, p in enumerate(params):
@@ -117,8 +121,8 @@ def plot(history: dict, summary: dict):
     if not held:
         ax_h.text(0.5, 0.5, "no held-out evaluation", ha="center", transform=ax_h.transAxes)
     fig.suptitle(
-        f"Gradient tuning of {', '.join(params)}: {len(step)} optax steps on a smooth relaxation of "
-        "the loop, checked on held-out hard rollouts",
+        f"Gradient tuning of {', '.join(params)}: {len(step) - 1} optax steps ({est} estimator), "
+        "checked on held-out hard rollouts",
         fontsize=12,
     )
     return fig

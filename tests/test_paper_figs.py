@@ -18,6 +18,7 @@ FIGS = Path(__file__).resolve().parents[1] / "paper_figs"
 sys.path.insert(0, str(FIGS))
 
 import _common  # noqa: E402
+import estimators as estimators_fig  # noqa: E402
 import heatmap  # noqa: E402
 import make_all  # noqa: E402
 import table1  # noqa: E402
@@ -163,6 +164,50 @@ def test_heatmap(tmp_path):
 def test_tuning(tmp_path, grid_best, held_out):
     write_tune(tmp_path / "runs", grid_best, held_out)
     assert_png(tuning.main(["--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out")]))
+
+
+def write_estimators(runs: Path) -> None:
+    """estimators.json of both studies as benchmarks/estimators.py writes it (the keys the figure reads)."""
+    for name in estimators_fig.STUDIES:
+        d = runs / "estimators" / name
+        d.mkdir(parents=True)
+        budgets = [
+            {
+                "budget": b,
+                **{
+                    e: {"bias": bias, "std": 2.0 / np.sqrt(b)}
+                    for e, bias in (("pathwise", 0.3), ("smoothed", 0.02), ("blend", 0.05))
+                },
+            }
+            for b in (44, 88, 176, 352)
+        ]
+        curve = lambda c: [{"rollouts": c * (s + 1), "objective": -0.7 - 0.01 * s} for s in range(8)]  # noqa: E731
+        held = {
+            s: {"success_rate": v, "ci95_lo": v - 0.07, "ci95_hi": min(1.0, v + 0.04), "rollouts": 88}
+            for s, v in (
+                ("pathwise", 0.93),
+                ("smoothed", 0.95),
+                ("blend", 0.94),
+                ("defaults", 0.92),
+                ("grid_best", 0.96),
+            )
+        }
+        study = {
+            "budgets": budgets,
+            "reference": {"stderr": [0.1, 0.05], "rollouts": 1056},
+            "tuning": {
+                "curves": {"pathwise": curve(66), "smoothed": curve(132), "blend": curve(198)},
+                "grid": {"rollouts": 4224, "best": {"hard_objective": -0.75}},
+                "held_out": held,
+            },
+        }
+        (d / "estimators.json").write_text(json.dumps(study))
+
+
+def test_estimators(tmp_path, monkeypatch):
+    monkeypatch.setattr(estimators_fig, "study_run", lambda args: pytest.fail(f"unexpected study run: {args}"))
+    write_estimators(tmp_path / "runs")
+    assert_png(estimators_fig.main(["--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out")]))
 
 
 def test_missing_input_runs_the_hvs_command(tmp_path, monkeypatch):

@@ -115,16 +115,34 @@ def test_gradient_check_passes(small_run):
     check = s["gradient_check"]
     assert check["passed"], check
     (row,) = check["params"]
-    assert row["autodiff"] < 0  # a larger alpha reaches the ball sooner: J falls
+    assert row["rollouts_compared"] >= 2 and row["rollouts"] == 4
 
 
 def test_tuning_beats_the_start_on_held_out_seeds(small_run):
-    """From alpha = 0.3 the gradient raises alpha, and the hard success rate on unseen seeds rises."""
+    """From alpha = 0.3 the blended gradient raises alpha, and the hard success rate on unseen seeds rises."""
     out, s = small_run
     held = {r["setting"]: r for r in s["held_out"]}
+    assert s["estimator"] == "blend"
     assert s["tuned"]["goal.alpha"] > s["defaults"]["goal.alpha"] == pytest.approx(0.3)
     assert held["tuned"]["success_rate"] > held["defaults"]["success_rate"]
     assert s["objective"]["tuned"] < s["objective"]["start"]
     lines = (out / "history.csv").read_text().splitlines()
-    assert lines[0] == "step,objective,goal.alpha" and len(lines) == 1 + 4 + 1
+    assert lines[0] == "step,objective,rollouts,grad_norm,grad_std,weight,goal.alpha" and len(lines) == 1 + 4 + 1
+    # Each of the 5 estimates: the 4 relaxed rollouts (pathwise) and 8 pairs of hard ones (smoothed).
+    assert s["rollouts"] == {"tuning": 5 * (4 + 16), "grid": 0}
     assert s["grid_best"] is None
+
+
+def test_pathwise_through_mjx_physics_passes_the_gradient_check():
+    """tune.execution = "physics": the relaxed loop differentiated through mjx.step (the servos'
+    tracking lag in the gradient); the reverse-mode gradient agrees with central differences on
+    the rollouts of unchanged discrete path, at an alpha where the 8 s actions reach the ball."""
+    import dataclasses
+
+    spec = dataclasses.replace(tune.load_spec(DATA / "tune_small.toml"), execution="physics")
+    obj = tune.Objective(spec)
+    u = obj.scale.units([0.7])
+    check = tune.gradient_check(obj, u, tune.FD_STEP)
+    (row,) = check["params"]
+    assert check["passed"], check
+    assert row["finite_difference"] != 0.0  # the surrogate has a slope here: the check compared something

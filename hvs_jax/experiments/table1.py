@@ -7,6 +7,7 @@ paper reports medians (Sec. 3.2); success rates with Wilson 95% intervals.
 from __future__ import annotations
 
 import csv
+import io
 import math
 from pathlib import Path
 
@@ -14,6 +15,7 @@ import numpy as np
 
 from hvs_jax import config as config_lib
 from hvs_jax import loop, parallel, sizes, stats
+from hvs_jax._files import atomic_write_text
 from hvs_jax.config import ConfigError
 from hvs_jax.experiments import servo
 
@@ -129,11 +131,12 @@ def _fmt(v, digits=2) -> str:
 
 def write(rows: list[dict], out: Path) -> None:
     """table1.csv and table1.md in `out`."""
-    with open(out / "table1.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=FIELDS)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: ("" if r[k] is None else r[k]) for k in FIELDS})
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=FIELDS)
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: ("" if r[k] is None else r[k]) for k in FIELDS})
+    atomic_write_text(out / "table1.csv", buf.getvalue())
     lines = [
         "| scenario | mode | n | success (ours / paper) | time to goal s (ours / paper) | iterations (ours / paper) "
         "| accuracy mm (ours / paper) |",
@@ -148,4 +151,4 @@ def write(rows: list[dict], out: Path) -> None:
             f"| {_fmt(r['iterations'], 0)} / {_fmt(r['paper_iterations'], 0)} "
             f"| {_fmt(r['accuracy_mm'], 1)} / {_fmt(r['paper_accuracy_mm'], 1)} |"
         )
-    (out / "table1.md").write_text("\n".join(lines) + "\n")
+    atomic_write_text(out / "table1.md", "\n".join(lines) + "\n")
