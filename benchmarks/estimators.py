@@ -88,9 +88,7 @@ def budget_rows(ref, samples: dict, gamma: float) -> list[dict]:
         if "pathwise" in stat and "smoothed" in stat:
             (gp, trp, _), (gs, trs, _) = stat["pathwise"], stat["smoothed"]
             vp, vs = trp / (b // 2), trs / (b // 4)  # half the budget each
-            w = estimators.blend_weight(gp, vp, gs, vs, gamma)
-            mean = estimators.blend(gp, gs, w)
-            var = w * w * vp + (1 - w) ** 2 * vs
+            mean, var, w = estimators.blend(gp, vp, gs, vs, gamma)
             bias = float(np.linalg.norm(mean - g_ref))
             out["blend"] = {
                 "bias": bias,
@@ -137,10 +135,7 @@ def main(argv=None) -> int:
 
     t = time.perf_counter()
     m = a.pool_draws * hard.n
-    cases = np.arange(m) % hard.n
-    eps = rng.standard_normal((m, len(u0)))
-    f = hard.at(np.concatenate([u0 + spec.sigma * eps, u0 - spec.sigma * eps]), np.concatenate([cases, cases]))
-    samples = {"smoothed": estimators.antithetic_samples(f[:m], f[m:], eps, spec.sigma)}
+    samples = {"smoothed": tune.Smoothed(hard, m, spec.sigma, rng).estimate(u0)["samples"]}
     wall["smoothed_pool"] = time.perf_counter() - t
     say(f"smoothed pool: mean {samples['smoothed'].mean(axis=0)} ({2 * m} rollouts, {wall['smoothed_pool']:.0f} s)")
 

@@ -73,6 +73,9 @@ def blend_weight(g_pathwise, v_pathwise: float, g_smoothed, v_smoothed: float, g
     return float(np.clip(budget / gap, 0.0, w)) if gap > 0 else float(w)
 
 
-def blend(g_pathwise, g_smoothed, w: float) -> np.ndarray:
-    """w g_pathwise + (1 - w) g_smoothed."""
-    return w * np.asarray(g_pathwise, np.float64) + (1.0 - w) * np.asarray(g_smoothed, np.float64)
+def blend(g_pathwise, v_pathwise: float, g_smoothed, v_smoothed: float, gamma: float):
+    """(g, v, w): the blended estimate w g_pathwise + (1 - w) g_smoothed, its variance
+    w^2 v_pathwise + (1 - w)^2 v_smoothed (independent estimates), and w = `blend_weight`."""
+    w = blend_weight(g_pathwise, v_pathwise, g_smoothed, v_smoothed, gamma)
+    g = w * np.asarray(g_pathwise, np.float64) + (1.0 - w) * np.asarray(g_smoothed, np.float64)
+    return g, w * w * v_pathwise + (1.0 - w) ** 2 * v_smoothed, w

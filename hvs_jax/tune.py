@@ -319,25 +319,13 @@ class Objective:
         (terms, events), g = self._per_rollout(jnp.asarray(u, jnp.float32), self._sc)
         return tuple(parallel.to_host(x)[: self.n] for x in (terms, g, events))
 
-    def evaluate(self, u, mask=None):
-        """(J, dJ/du, each training rollout's term, its discrete-path checksum) in one pass.
-
-        `mask` (n,) bool restricts J and its gradient to some rollouts (the terms are all of them).
-        """
-        terms, g, events = self.per_rollout(u)
-        m = np.ones(self.n, bool) if mask is None else np.asarray(mask, bool)
-        return float(terms[m].mean()), g[m].mean(axis=0), terms, events
-
     def terms(self, u):
         """Each training rollout's term of J and its discrete-path checksum (numpy, real rollouts)."""
-        return self.evaluate(u)[2:]
+        terms, _, events = self.per_rollout(u)
+        return terms, events
 
     def value(self, u) -> float:
-        return self.evaluate(u)[0]
-
-    def value_and_grad(self, u, mask=None):
-        """J and dJ/du by reverse mode; `mask` (n,) bool restricts the mean to some rollouts."""
-        return self.evaluate(u, mask)[:2]
+        return float(self.per_rollout(u)[0].mean())
 
 
 def gradient_check(obj: Objective, u, step: float) -> dict:
@@ -358,7 +346,7 @@ def gradient_check(obj: Objective, u, step: float) -> dict:
     step 3e-5, 63 and 65 of 66 rollouts compared, alpha within 1.1%, the hysteresis within 3.2%.
     """
     u = np.asarray(u, np.float32)
-    _, g_all, _, ev0 = obj.evaluate(u)
+    _, g0, ev0 = obj.per_rollout(u)  # each rollout's own gradient: any subset's mean is a mean of these
     rows = []
     for i, k in enumerate(obj.spec.params):
         e = np.zeros_like(u)
@@ -371,7 +359,7 @@ def gradient_check(obj: Objective, u, step: float) -> dict:
         fd, ad, rel = None, None, None
         if same.any():
             fd = float(np.mean((v_up - v_dn)[same])) / du
-            ad = float(obj.value_and_grad(u, mask=same)[1][i])
+            ad = float(g0[same, i].mean())
             rel = abs(ad - fd) / max(abs(fd), abs(ad), GRAD_CHECK_FLOOR)
         ok = rel is not None and rel <= GRAD_CHECK_RTOL and same.mean() >= 0.5
         rows.append(
@@ -383,7 +371,7 @@ def gradient_check(obj: Objective, u, step: float) -> dict:
                 "rollouts_compared": int(same.sum()),
                 "rollouts": int(same.size),
                 "ok": bool(ok),
-                "autodiff_all": float(g_all[i]),
+                "autodiff_all": float(g0[:, i].mean()),
                 "finite_difference_all": fd_all,
             }
         )
@@ -446,8 +434,9 @@ class Smoothed:
         eps = self.rng.standard_normal((m, k))
         u = np.asarray(u, np.float64)
         f = self.hard.at(np.concatenate([u + self.sigma * eps, u - self.sigma * eps]), np.concatenate([cases, cases]))
-        g, v = estimators.mean_and_variance(estimators.antithetic_samples(f[:m], f[m:], eps, self.sigma))
-        return {"value": float(f.mean()), "grad": g, "variance": v, "rollouts": 2 * m}
+        samples = estimators.antithetic_samples(f[:m], f[m:], eps, self.sigma)
+        g, v = estimators.mean_and_variance(samples)
+        return {"value": float(f.mean()), "grad": g, "variance": v, "rollouts": 2 * m, "samples": samples}
 
 
 def pathwise_estimate(obj: Objective, u) -> dict:
@@ -467,9 +456,7 @@ def estimator_fn(spec: TuneSpec, obj: Objective | None, hard: HardObjective | No
 
     def blended(u):
         p, z = pathwise_estimate(obj, u), sm.estimate(u)
-        w = estimators.blend_weight(p["grad"], p["variance"], z["grad"], z["variance"], spec.blend_gamma)
-        g = estimators.blend(p["grad"], z["grad"], w)
-        v = w * w * p["variance"] + (1 - w) ** 2 * z["variance"]
+        g, v, w = estimators.blend(p["grad"], p["variance"], z["grad"], z["variance"], spec.blend_gamma)
         return {"value": z["value"], "grad": g, "variance": v, "rollouts": p["rollouts"] + z["rollouts"], "weight": w}
 
     return blended

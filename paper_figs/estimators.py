@@ -20,6 +20,7 @@ std}}], tuning {curves {estimator: [{rollouts, objective}]}, grid {rollouts, bes
 
 from __future__ import annotations
 
+import subprocess
 import sys
 from pathlib import Path
 
@@ -44,11 +45,11 @@ ESTIMATOR = {
 
 
 def study_run(args: list) -> None:
-    """Make a missing estimators.json by running the study (benchmarks/estimators.py) here."""
-    from benchmarks import estimators
-
-    print(f"running: python -m benchmarks.estimators {' '.join(map(str, args))}", file=sys.stderr, flush=True)
-    if estimators.main([str(a) for a in args]) != 0:
+    """Make a missing estimators.json by running the study (`python -m benchmarks.estimators`,
+    from the checkout's root: benchmarks/ is not on this script's path)."""
+    cmd = [sys.executable, "-m", "benchmarks.estimators", *map(str, args)]
+    print(f"running: python -m benchmarks.estimators {' '.join(cmd[3:])}", file=sys.stderr, flush=True)
+    if subprocess.run(cmd, cwd=C.ROOT).returncode != 0:
         raise SystemExit("benchmarks.estimators failed")
 
 

@@ -1,6 +1,7 @@
 """The tuner's gradient estimators (hvs_jax/estimators.py, tune.Smoothed, tune.pathwise_estimate):
 against finite differences on smooth toy objectives, unbiased on the loop, and the blend's weight."""
 
+import dataclasses
 from pathlib import Path
 
 import jax
@@ -140,8 +141,6 @@ def test_blend_weight_tracks_the_measured_variances():
 
 
 def _toy_spec(**kw):
-    import dataclasses
-
     spec = tune.load_spec(DATA / "tune_small.toml")
     return dataclasses.replace(spec, sigma=SIGMA_TOY, **kw)
 

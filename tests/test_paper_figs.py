@@ -169,45 +169,67 @@ def test_tuning(tmp_path, grid_best, held_out):
 def write_estimators(runs: Path) -> None:
     """estimators.json of both studies as benchmarks/estimators.py writes it (the keys the figure reads)."""
     for name in estimators_fig.STUDIES:
-        d = runs / "estimators" / name
-        d.mkdir(parents=True)
-        budgets = [
-            {
-                "budget": b,
-                **{
-                    e: {"bias": bias, "std": 2.0 / np.sqrt(b)}
-                    for e, bias in (("pathwise", 0.3), ("smoothed", 0.02), ("blend", 0.05))
-                },
-            }
-            for b in (44, 88, 176, 352)
-        ]
-        curve = lambda c: [{"rollouts": c * (s + 1), "objective": -0.7 - 0.01 * s} for s in range(8)]  # noqa: E731
-        held = {
-            s: {"success_rate": v, "ci95_lo": v - 0.07, "ci95_hi": min(1.0, v + 0.04), "rollouts": 88}
-            for s, v in (
-                ("pathwise", 0.93),
-                ("smoothed", 0.95),
-                ("blend", 0.94),
-                ("defaults", 0.92),
-                ("grid_best", 0.96),
-            )
-        }
-        study = {
-            "budgets": budgets,
-            "reference": {"stderr": [0.1, 0.05], "rollouts": 1056},
-            "tuning": {
-                "curves": {"pathwise": curve(66), "smoothed": curve(132), "blend": curve(198)},
-                "grid": {"rollouts": 4224, "best": {"hard_objective": -0.75}},
-                "held_out": held,
+        write_study(runs / "estimators" / name)
+
+
+def write_study(d: Path) -> None:
+    """One study's estimators.json in folder d."""
+    d.mkdir(parents=True)
+    budgets = [
+        {
+            "budget": b,
+            **{
+                e: {"bias": bias, "std": 2.0 / np.sqrt(b)}
+                for e, bias in (("pathwise", 0.3), ("smoothed", 0.02), ("blend", 0.05))
             },
         }
-        (d / "estimators.json").write_text(json.dumps(study))
+        for b in (44, 88, 176, 352)
+    ]
+    curve = lambda c: [{"rollouts": c * (s + 1), "objective": -0.7 - 0.01 * s} for s in range(8)]  # noqa: E731
+    held = {
+        s: {"success_rate": v, "ci95_lo": v - 0.07, "ci95_hi": min(1.0, v + 0.04), "rollouts": 88}
+        for s, v in (
+            ("pathwise", 0.93),
+            ("smoothed", 0.95),
+            ("blend", 0.94),
+            ("defaults", 0.92),
+            ("grid_best", 0.96),
+        )
+    }
+    study = {
+        "budgets": budgets,
+        "reference": {"stderr": [0.1, 0.05], "rollouts": 1056},
+        "tuning": {
+            "curves": {"pathwise": curve(66), "smoothed": curve(132), "blend": curve(198)},
+            "grid": {"rollouts": 4224, "best": {"hard_objective": -0.75}},
+            "held_out": held,
+        },
+    }
+    (d / "estimators.json").write_text(json.dumps(study))
 
 
 def test_estimators(tmp_path, monkeypatch):
     monkeypatch.setattr(estimators_fig, "study_run", lambda args: pytest.fail(f"unexpected study run: {args}"))
     write_estimators(tmp_path / "runs")
     assert_png(estimators_fig.main(["--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out")]))
+
+
+def test_estimators_missing_input_runs_the_study(tmp_path, monkeypatch):
+    """A missing estimators.json runs `python -m benchmarks.estimators TUNE --out DIR` (here faked), once."""
+    calls = []
+
+    def fake(args):
+        args = [str(a) for a in args]
+        calls.append(args)
+        write_study(Path(args[args.index("--out") + 1]))
+
+    monkeypatch.setattr(estimators_fig, "study_run", fake)
+    runs = tmp_path / "runs"
+    assert_png(estimators_fig.main(["--runs", str(runs), "--out", str(tmp_path / "out")]))
+    want = [[str(f), "--out", str(runs / "estimators" / name)] for name, (_, f) in estimators_fig.STUDIES.items()]
+    assert calls == want
+    estimators_fig.main(["--runs", str(runs), "--out", str(tmp_path / "out")])
+    assert len(calls) == 2  # present now: not run again
 
 
 def test_missing_input_runs_the_hvs_command(tmp_path, monkeypatch):
