@@ -414,9 +414,29 @@ class MasterConfig:
     fusion: str = param(
         "closest2",
         "-",
-        "paper Sec. 2.2: the two closest Kinects that see it, all four if that fails (docs/fidelity.md F-2.2-closest2)",
-        choices=("closest2", "all", "inverse_variance"),
+        "paper Sec. 2.2: the two closest Kinects that see it, all four if that fails (docs/fidelity.md "
+        "F-2.2-closest2); kalman_all: every sensor into one Kalman filter, the paper's rejected alternative "
+        "(docs/fidelity.md F-2.1-no-kalman)",
+        choices=("closest2", "all", "inverse_variance", "kalman_all"),
         role=STATIC,
+    )
+    prediction: str = param(
+        "off",
+        "-",
+        "beyond the paper (Eq. 1 plans on the last estimate): 'constant_velocity', a Kalman filter on the estimate "
+        "stream, latency compensated, gives Eq. 1 the target predicted for the segment's end (docs/fidelity.md "
+        "F-ns-prediction)",
+        choices=("off", "constant_velocity"),
+        role=STATIC,
+    )
+    prediction_q_m2_s3: float = param(
+        0.1,
+        "m^2/s^3",
+        "assumed: master.prediction's white-acceleration spectral density q; a ball carried on ~0.3 m curves at up to "
+        "0.3 m/s accelerates by ~0.3 m/s^2, correlated over ~1 s: q ~ 0.3^2 x 1 (docs/fidelity.md F-ns-prediction)",
+        0.0,
+        100.0,
+        role=TRACED,
     )
 
 
@@ -479,8 +499,9 @@ class PlannerConfig:
         "-",
         "paper Conclusions 3: the real arm stopped before each new plan, a ~1 Hz cycle (planner.cycle_s); "
         "'parallel': Fig. 3 / Sec. 2.4, the next segment starts once execution and planning are complete "
-        "(docs/fidelity.md F-2.4-parallel)",
-        choices=("parallel", "stop_and_go"),
+        "(docs/fidelity.md F-2.4-parallel); 'velocity': beyond the paper (Conclusions 3), the stop-and-go cycle "
+        "while far and a resolved-rate law for the final approach on EinH (docs/fidelity.md F-4-velocity-control)",
+        choices=("parallel", "stop_and_go", "velocity"),
         role=STATIC,
     )
     planning_s: float = param(
@@ -497,6 +518,43 @@ class PlannerConfig:
         "s",
         "paper Conclusions 3: 'limits the servoing cycle to ~1 Hz in practice'; stop_and_go: a segment starts at "
         "least this after the previous one started (docs/fidelity.md F-4-cycle)",
+        0.0,
+        10.0,
+        role=TRACED,
+    )
+    velocity_gain_1_s: float = param(
+        4.0,
+        "1/s",
+        "assumed (beyond the paper): planning=velocity, the resolved-rate gain K on the tip and axis error; "
+        "monotone below 1 / control_dt_s (docs/fidelity.md F-ns-velocity-gain)",
+        0.1,
+        500.0,
+        role=TUNABLE,
+    )
+    velocity_damping_m: float = param(
+        0.05,
+        "m",
+        "assumed (beyond the paper): planning=velocity, the damped least-squares lambda of J^T (J J^T + lambda^2 I)^-1 "
+        "(docs/fidelity.md F-ns-velocity-damping)",
+        1e-4,
+        1.0,
+        role=TUNABLE,
+    )
+    velocity_switch_m: float = param(
+        0.0,
+        "m",
+        "assumed (beyond the paper): planning=velocity, the law also takes over on EtoH when the estimate is this "
+        "close to the tip; 0 = on EinH only (docs/fidelity.md F-ns-velocity-switch)",
+        0.0,
+        2.0,
+        role=TUNABLE,
+    )
+    velocity_settle_s: float = param(
+        1.0,
+        "s",
+        "assumed (beyond the paper): planning=velocity, converged once the commanded tip has stayed within "
+        "goal.near_m of one point this long; 1 s = 4 time constants 1 / K of the default gain (docs/fidelity.md "
+        "F-ns-velocity-settle)",
         0.0,
         10.0,
         role=TRACED,
@@ -524,8 +582,18 @@ class ExperimentConfig:
     name: str = param(
         "ball",
         "-",
-        "paper Sec. 3.2 ball, 3.3 bullseye, 3.4 straw, 3.5 hand; free motion (docs/fidelity.md F-3-experiments)",
-        choices=("ball", "bullseye", "straw", "hand", "free"),
+        "paper Sec. 3.2 ball, 3.3 bullseye, 3.4 straw, 3.5 hand; free motion; moving: beyond the paper, the ball "
+        "carried without pause (docs/fidelity.md F-3-experiments)",
+        choices=("ball", "bullseye", "straw", "hand", "free", "moving"),
+        role=STATIC,
+    )
+    target_speed_m_s: float = param(
+        0.10,
+        "m/s",
+        "paper Sec. 3.1: the demonstrator moved the ball at ~10 cm/s; the speed the ball, hand, free and moving "
+        "targets are carried at (docs/fidelity.md F-3.1-speed)",
+        0.0,
+        0.5,
         role=STATIC,
     )
     repeats: int = param(

@@ -9,6 +9,8 @@ its own small state, in the module of its paper section:
   plan     planner.segments.plan_step   segment boundaries; Eq. 1 -> Eq. 2 -> a timed joint
                                         trajectory, parallel (Fig. 3) or stop-and-go (Concl. 3)
   execute  physics.execute              MJX physics tracking the 125 Hz reference (or kinematic)
+           planner.rate (planning =     the resolved-rate law for the final approach on EinH, beyond
+           velocity)                    the paper (Conclusions 3): its reference instead of the segment's
   measure  metrics.measure              the experiment's criterion on the true scene (Sec. 3):
                                         the bulls-eye's endpoint, the gripper's release
 
@@ -33,12 +35,14 @@ import jax
 import jax.numpy as jnp
 from jax.tree_util import register_dataclass
 
+from hvs_jax import goal as goal_lib
 from hvs_jax import kinematics, parallel, physics
 from hvs_jax import metrics as metrics_lib
 from hvs_jax.metrics import INTERNAL_METRICS, SUCCESS_TOL_M, Metrics, soft_progress  # noqa: F401  (loop API)
 from hvs_jax.params import LoopParams, default_params, replace_values, with_mode  # noqa: F401  (loop API)
-from hvs_jax.planner import segments, trajectory
-from hvs_jax.sensing import kinect, master, sense, stereo
+from hvs_jax.planner import ik, rate, segments, trajectory
+from hvs_jax.sensing import kinect, master, predict, sense, stereo
+from hvs_jax.vec import safe_norm
 from hvs_jax.workcell import IDENTITY_QUAT, PARK_Z_M, Workcell
 
 
@@ -79,9 +83,10 @@ class Task:
     operator_holds: bool = True  # the operator's arm follows the target
     relax: Relaxation | None = None  # None: the paper's hard rules; set: the relaxation for gradients
     execution: str | None = None  # physics | kinematic; None: planner.execution
-    planning: str | None = None  # parallel | stop_and_go; None: planner.planning
+    planning: str | None = None  # parallel | stop_and_go | velocity; None: planner.planning
     path: str | None = None  # cartesian | joint; None: planner.path
     action_end: str | None = None  # converged | contact (metrics.ACTION_ENDS); None: experiment.action_end
+    prediction: str | None = None  # off | constant_velocity (sensing.predict); None: master.prediction
 
     def __post_init__(self):
         cfg = self.wc.config.planner
@@ -89,6 +94,9 @@ class Task:
         object.__setattr__(self, "planning", self.planning or cfg.planning)
         object.__setattr__(self, "path", self.path or cfg.path)
         object.__setattr__(self, "action_end", self.action_end or self.wc.config.experiment.action_end)
+        object.__setattr__(self, "prediction", self.prediction or self.wc.config.master.prediction)
+        if self.prediction not in predict.PREDICTIONS:
+            raise ValueError(f"unknown prediction {self.prediction!r} (known: {', '.join(predict.PREDICTIONS)})")
 
     @property
     def steps_per_tick(self) -> int:
@@ -132,7 +140,9 @@ class LoopState:
     qvel: jax.Array  # (6,) rad/s
     sense: sense.SenseState
     master: master.MasterState
+    predict: predict.PredictState  # the target-motion filter (master.prediction; idle when off)
     plan: segments.PlanState
+    rate: rate.RateState  # the velocity law (planning = velocity; idle otherwise)
     metrics: Metrics
 
 
@@ -143,7 +153,8 @@ class Trace:
 
     tip_m: jax.Array  # (3,) world: the tool tip, at the tick's start
     target_m: jax.Array  # (3,) world: the target's aim site
-    s_m: jax.Array  # (3,) world: the estimate in use
+    s_m: jax.Array  # (3,) world: the estimate in use (the Master's)
+    s_plan_m: jax.Array  # (3,) world: the estimate Eq. 1 got (= s_m unless master.prediction / kalman_all)
     mode: jax.Array  # int32: master.ETOH / EINH
     p_einh: jax.Array  # probability of EinH (relaxed); = mode in the hard loop
     distance_m: jax.Array  # the criterion's distance
@@ -163,6 +174,7 @@ class Trace:
     kinect_m: jax.Array  # (4, 3) world
     kinect_ok: jax.Array  # (4,)
     segment: trajectory.Segment  # the running segment
+    velocity_law: jax.Array  # bool: the resolved-rate law drove the arm this tick (planning = velocity)
 
 
 def _operator_mocap(task: Task, mocap, target_pos):
@@ -187,7 +199,9 @@ def init_state(task: Task, p: LoopParams, sc: Scenario) -> LoopState:
         qvel=jnp.zeros(6),
         sense=sense.SenseState.init(task.schedule),
         master=master.MasterState.init(y0),
+        predict=predict.PredictState.init(y0),
         plan=segments.PlanState.init(q0, y0, R0[:, 2], v.arm.max_velocity_rad_s, v.arm.max_acceleration_rad_s2),
+        rate=rate.RateState.init(q0, R0[:, 2]),
         metrics=metrics_lib.init_metrics(task.n_ticks * wc.config.sim.tick_s),
     )
 
@@ -235,15 +249,18 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
         None if relax is None else relax.switch_temperature_m,
         v.master.exit_margin_m,
     )
+    velocity = task.planning == "velocity"
+    position_planning = "stop_and_go" if velocity else task.planning  # velocity: the paper's cycle while far
+    predict_st, s_plan, s_now = _predict(task, p, st, master_st, seen, position_planning)
     plan_st, planned = segments.plan_step(
         wc,
-        task.planning,
+        position_planning,
         task.path,
         task.approach,
         task.standoff_m,
         None if relax is None else relax.discount_temperature_m,
         st.plan,
-        master_st.s_m,
+        s_plan,
         master_st.s_ok,
         p.goal,
         p.weights,
@@ -254,9 +271,13 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
         v.arm.max_acceleration_rad_s2,
         tick_s,
     )
-    qpos, qvel = physics.execute_tick(
-        wc, plan_st.segment, planned.seg_t0_s, st.qpos, st.qvel, i, task.execution == "kinematic"
-    )
+    if velocity:
+        qpos, qvel, plan_st, planned, rate_st = _velocity_execute(task, p, st, master_st, s_now, plan_st, planned, i)
+    else:
+        qpos, qvel = physics.execute_tick(
+            wc, plan_st.segment, planned.seg_t0_s, st.qpos, st.qvel, i, task.execution == "kinematic"
+        )
+        rate_st = st.rate
 
     # measure, from the true scene at the tick's start
     tip, aim = d.site_xpos[wc.ids.tip_site], d.site_xpos[s.target.aim_site]
@@ -266,6 +287,9 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
     m = st.metrics
     at_rest = st.plan.at_rest()  # the arm's reference has ended (tick start)
     settled = st.plan.settled()  # at rest after Eq. 1's last segment: converged (tick start)
+    if velocity:  # or the law has held the tip at the aim (planner.rate)
+        at_rest = at_rest & ~st.rate.running
+        settled = settled | st.rate.settled(_settle_ticks(v.planner.velocity_settle_s, tick_s))
     release = None
     if task.criterion == "deliver":  # one release, at the end of the final approach (Sec. 3.5)
         release = metrics_lib.release_step(m.released, settled)
@@ -299,11 +323,21 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
         action_end=task.action_end,
     )
 
-    new = LoopState(qpos=qpos, qvel=qvel, sense=sense_st, master=master_st, plan=plan_st, metrics=metrics)
+    new = LoopState(
+        qpos=qpos,
+        qvel=qvel,
+        sense=sense_st,
+        master=master_st,
+        predict=predict_st,
+        plan=plan_st,
+        rate=rate_st,
+        metrics=metrics,
+    )
     trace = Trace(
         tip_m=tip,
         target_m=aim,
         s_m=master_st.s_m,
+        s_plan_m=s_plan,
         mode=master_st.mode,
         p_einh=master_st.p_einh,
         distance_m=dist,
@@ -321,8 +355,115 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
         kinect_m=seen.kinects.position_m,
         kinect_ok=seen.kinects.detected,
         segment=plan_st.segment,
+        velocity_law=rate_st.running,
     )
     return new, trace
+
+
+def _predict(task: Task, p: LoopParams, st: LoopState, master_st, seen: sense.Sensed, planning: str):
+    """The Kalman filter (sensing.predict) on the estimates, when master.prediction is on or master.fusion is
+    kalman_all: (its state, the estimate for Eq. 1, the estimate for now). Off (the paper): the Master's
+    estimate for both.
+
+    prediction: the filter takes in the Master's estimate (EtoH or EinH, as it switches) and Eq. 1 gets
+    the target predicted for the end of the segment planned now: it starts once the running one has
+    ended and its start rule allows, and is assumed to last as long as the running one. kalman_all:
+    the filter takes in every EtoH and EinH estimate as it arrives, each with its own noise, and the
+    estimate is the filter's (for now; predicted as above when prediction is on too), whatever the
+    Master's mode (which still decides the velocity law's take-over).
+    """
+    kalman_all = task.sensing.fusion == "kalman_all"
+    if task.prediction == "off" and not kalman_all:
+        return st.predict, master_st.s_m, master_st.s_m
+    v, tick_s, sched = p.values, task.wc.config.sim.tick_s, task.schedule
+    lat = jnp.array([sched.kinect_delay * tick_s, sched.stereo_delay * tick_s])  # by source: ETOH, EINH
+    sig = jnp.stack([seen.etoh_sigma_m, seen.einh_sigma_m])
+    if kalman_all:
+        zs = jnp.stack([seen.etoh_m, seen.einh_m])
+        sources = jnp.array([master.ETOH, master.EINH], jnp.int32)
+        fresh = jnp.stack(
+            [
+                seen.etoh_ok & predict.is_new(st.predict, seen.etoh_m, master.ETOH),
+                seen.einh_ok & ~p.kinect_only & predict.is_new(st.predict, seen.einh_m, master.EINH),
+            ]
+        )
+        latency_s, sigma_m = lat[sources], sig[sources]
+    else:
+        source = jnp.where((master_st.mode == master.EINH) & seen.einh_ok, master.EINH, master.ETOH).astype(jnp.int32)
+        zs, sources = master_st.s_m[None], source[None]
+        fresh = (master_st.s_ok & predict.is_new(st.predict, master_st.s_m, source))[None]
+        latency_s, sigma_m = lat[sources], sig[sources]
+    pst = predict.step(
+        st.predict, zs, fresh, sources, latency_s, sigma_m, tick_s, v.master.prediction_q_m2_s3, not kalman_all
+    )
+    if task.prediction == "off":
+        return pst, pst.p_m, pst.p_m
+    seg = st.plan.segment
+    remaining = jnp.maximum(seg.duration_s - st.plan.seg_t_s, 0.0)
+    wait = segments.start_delay_s(
+        planning, st.plan.seg_t_s, st.plan.n_segments, 0.0, v.planner.planning_s, v.planner.cycle_s
+    )
+    return pst, predict.predicted(pst, jnp.maximum(remaining, wait) + seg.duration_s), pst.p_m
+
+
+def _settle_ticks(settle_s, tick_s) -> jax.Array:
+    """planner.velocity_settle_s in whole ticks (rounded up; 1 s = 10 ticks of 0.1 s)."""
+    return jnp.ceil(settle_s / tick_s - 1e-4).astype(jnp.int32)
+
+
+def _velocity_execute(task: Task, p: LoopParams, st: LoopState, master_st, s_m, plan_st, planned, i):
+    """planning = velocity: the execute stage with the resolved-rate law (planner.rate) on EinH.
+
+    The law takes over from the running segment's reference at the tick's first control instant
+    (its position and velocity there), steers the tip to Eq. 1's aim point while engaged, brakes to
+    rest when not, and then leaves the arm to the position cycle at rest where it stopped
+    (`PlanState.hold`): while the law runs, the plan stage's outcome is discarded (no segment
+    starts or is counted, no plan is made). s_m: the estimate for now (predicted, with
+    master.prediction). Returns (qpos, qvel, plan state, Planned, rate state).
+    """
+    wc, v = task.wc, p.values
+    pl = v.planner
+    seg_q, seg_qd, c0 = rate.segment_reference(plan_st.segment, planned.seg_t0_s, wc.config.sim, i)
+    r = st.rate
+    r = r.replace(
+        q_cmd_rad=jnp.where(r.running, r.q_cmd_rad, seg_q[0]),
+        qd_cmd_rad_s=jnp.where(r.running, r.qd_cmd_rad_s, seg_qd[0]),
+        a_goal=jnp.where(r.running, r.a_goal, plan_st.a_goal),
+    )
+    y_cmd, _ = ik.tip_and_axis(wc, r.q_cmd_rad)
+    g = goal_lib.goal(
+        y_cmd,
+        s_m,
+        p.goal,
+        a_prev=r.a_goal,
+        yaw_hold_m=v.goal.yaw_hold_m,
+        standoff_m=task.standoff_m,
+        approach=task.approach,
+    )
+    aim = s_m - task.standoff_m * g.a
+    engaged = master_st.s_ok & ((master_st.mode == master.EINH) | (safe_norm(aim - y_cmd) < pl.velocity_switch_m))
+    running = engaged | (st.rate.running & rate.moving(r))
+    law, _, r_next = rate.tick_reference(
+        wc,
+        r,
+        aim,
+        g.a,
+        engaged,
+        i,
+        pl.velocity_gain_1_s,
+        pl.velocity_damping_m,
+        v.arm.max_velocity_rad_s,
+        v.arm.max_acceleration_rad_s2,
+    )
+    refs = jnp.where(running, law, seg_q)
+    qpos, qvel = physics.execute_held(wc, refs, c0, st.qpos, st.qvel, i, task.execution == "kinematic")
+    y_end, a_end = ik.tip_and_axis(wc, r_next.q_cmd_rad)
+    held = st.plan.hold(r_next.q_cmd_rad, y_end, a_end, wc.config.sim.tick_s)
+    plan_st = jax.tree.map(lambda a, b: jnp.where(running, a, b), held, plan_st)
+    planned = dataclasses.replace(planned, boundary=planned.boundary & ~running, plan_now=planned.plan_now & ~running)
+    dwell, anchor = rate.dwell_step(r.dwell_ticks, r.anchor_m, y_cmd, st.rate.engaged & engaged, p.goal.near_m)
+    rate_st = r_next.replace(a_goal=g.a, running=running, engaged=engaged, dwell_ticks=dwell, anchor_m=anchor)
+    return qpos, qvel, plan_st, planned, rate_st
 
 
 def rollout(task: Task, p: LoopParams, sc: Scenario, trace: bool = False):

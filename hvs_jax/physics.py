@@ -135,3 +135,30 @@ def tick_steps(tick, span: int, dt: int, ctrl: int, n: int):
     lo = jnp.maximum(t0, (t0 // dt + j) * dt)
     hi = jnp.minimum(t0 + span, (t0 // dt + j + 1) * dt)
     return jnp.maximum(hi - lo, 0), (lo // ctrl + 1) * ctrl - t0
+
+
+def execute_held(wc: Workcell, q_ref_rad, c0, qpos, qvel, tick, kinematic: bool = False):
+    """The execute stage over tick `tick` (int) with the reference given per control period: q_ref_rad
+    (K + 1, 6), [k] the reference sent for the period that ends at control instant c0 + k (the rollout's
+    grid, `grid`), held through that period as in `execute` (planner.rate.tick_reference gives them).
+    `kinematic`: the arm lands on the reference in force at the tick's end, at rest. Returns (qpos, qvel)."""
+    sim = wc.config.sim
+    _, dt, ctrl, span = grid(sim)
+    n = steps_per_tick(sim)
+    tick = jnp.asarray(tick, jnp.int32)
+    h, ref = tick_steps(tick, span, dt, ctrl, n)
+    index = jnp.clip((ref + tick * span) // ctrl - c0, 0, q_ref_rad.shape[0] - 1)
+    if kinematic:
+        last = jnp.max(jnp.where(h > 0, index, 0))
+        return q_ref_rad[last], jnp.zeros(6)
+    m = wc.mjx_model
+    whole = span % dt == 0
+    quantum = grid(sim)[0]
+
+    def step_j(c, x):
+        h_j, i_j = x
+        mh = m if whole else m.replace(opt=m.opt.replace(timestep=h_j.astype(jnp.float32) * jnp.float32(quantum)))
+        return _step(mh, c[0], c[1], q_ref_rad[i_j]), None
+
+    (qpos, qvel), _ = jax.lax.scan(step_j, (qpos, qvel), (h, index))
+    return qpos, qvel

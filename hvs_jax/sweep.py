@@ -46,6 +46,7 @@ METRIC_OF = {
     "straw": "success_rate",
     "hand": "success_rate",
     "free": "success_rate",
+    "moving": "success_rate",
 }
 COLUMNS = [
     "chunk",

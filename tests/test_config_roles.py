@@ -11,6 +11,7 @@ TUNABLE: additionally, a traced value of it gives the same LoopParams as the con
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 
 import jax
@@ -107,10 +108,12 @@ def _static_fingerprint(cfg: C.Config, monkeypatch) -> tuple:
         task.path,
         task.execution,
         task.action_end,
+        task.prediction,
         s.fusion,
         s.hysteresis_on,
         exp.name,
         tuple(exp.labels),  # the protocol's cases (the ball's waypoint order names its starts)
+        hashlib.sha256(np.asarray(exp.scenarios.target_pos_m).tobytes()).hexdigest(),  # the targets' paths
         exp.task.n_ticks,
     )
 
@@ -124,14 +127,19 @@ def test_static_key_is_read_by_the_static_code(key, monkeypatch):
 
 @pytest.fixture(scope="module")
 def used_leaves():
-    """LoopParams leaf paths the ball rollout's metrics depend on (jaxpr dead-code elimination)."""
-    exp = servo.build("ball", C.Config(), horizon_s=0.3)
-    p = loop.default_params(exp.task.wc.config)
-    sc = jax.tree.map(lambda x: x[0], exp.scenarios)
-    closed = jax.make_jaxpr(lambda p_: loop.rollout(exp.task, p_, sc))(p)
-    _, used = pe.dce_jaxpr(closed.jaxpr, [True] * len(closed.jaxpr.outvars))
-    paths = [jax.tree_util.keystr(k) for k, _ in jax.tree_util.tree_flatten_with_path(p)[0]]
-    return {path for path, u in zip(paths, used) if u}, paths
+    """LoopParams leaf paths the ball rollout's metrics depend on (jaxpr dead-code elimination), in the
+    default planning or in planning = velocity with prediction on (whose keys only those modes read)."""
+    found = set()
+    beyond = C.replace(C.Config(), {"planner.planning": "velocity", "master.prediction": "constant_velocity"})
+    for cfg in (C.Config(), beyond):
+        exp = servo.build("ball", cfg, horizon_s=0.3)
+        p = loop.default_params(exp.task.wc.config)
+        sc = jax.tree.map(lambda x: x[0], exp.scenarios)
+        closed = jax.make_jaxpr(functools.partial(loop.rollout, exp.task, sc=sc))(p)
+        _, used = pe.dce_jaxpr(closed.jaxpr, [True] * len(closed.jaxpr.outvars))
+        paths = [jax.tree_util.keystr(k) for k, _ in jax.tree_util.tree_flatten_with_path(p)[0]]
+        found |= {path for path, u in zip(paths, used) if u}
+    return found, paths
 
 
 def _changed_leaves(key) -> set:

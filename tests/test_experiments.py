@@ -30,6 +30,31 @@ def test_moving_path_speed_and_arrival():
     assert np.diff(p[:, 0]).max() == pytest.approx(0.01, abs=1e-6)
 
 
+def test_smooth_path_keeps_its_speed_and_box():
+    rng = np.random.default_rng(0)
+    lo, hi = np.array([-0.5, -0.4, 0.45]), np.array([0.5, 0.1, 0.95])
+    for speed in (0.1, 0.3):
+        p = servo.smooth_path(rng, [0.0, -0.15, 0.7], 150, 0.1, speed, lo, hi)
+        assert p.shape == (150, 3) and np.allclose(p[0], [0.0, -0.15, 0.7])
+        assert (p >= lo - 1e-6).all() and (p <= hi + 1e-6).all()
+        step = np.linalg.norm(np.diff(p, axis=0), axis=1)
+        moving = step > 1e-6
+        # constant speed along the spline: a chord is at most the arc, and close to it on a smooth curve
+        assert step.max() <= speed * 0.1 * (1 + 1e-4)
+        assert np.median(step[moving]) > 0.97 * speed * 0.1
+    still = servo.smooth_path(rng, [0.1, 0.0, 0.6], 20, 0.1, 0.0, lo, hi)
+    assert np.allclose(still, [0.1, 0.0, 0.6])
+
+
+def test_moving_starts_away_from_the_tip():
+    cfg = C.load(ROOT / "configs" / "moving.toml")
+    exp = servo.build("moving", cfg)
+    tips = servo.ball_waypoints()
+    gap = np.linalg.norm(np.asarray(exp.scenarios.target_pos_m)[:, 0] - tips, axis=1)
+    assert (gap >= servo.MOVING_START_GAP_M).all()
+    assert exp.task.action_end == "contact" and (np.asarray(exp.scenarios.goal_tick) == 0).all()
+
+
 @pytest.mark.parametrize("name", servo.EXPERIMENTS)
 def test_every_experiment_config_builds(name):
     cfg = C.load(ROOT / "configs" / f"{name}.toml")
@@ -38,7 +63,7 @@ def test_every_experiment_config_builds(name):
     n = len(exp.labels)
     assert exp.scenarios.q0.shape == (n, 6) and exp.scenarios.target_pos_m.shape == (n, exp.task.n_ticks, 3)
     assert np.all(np.isfinite(np.asarray(exp.scenarios.q0)))
-    expected = {"ball": 22, "bullseye": 24, "straw": 24, "hand": 12, "free": 8}[name]
+    expected = {"ball": 22, "bullseye": 24, "straw": 24, "hand": 12, "free": 8, "moving": 22}[name]
     assert n == expected  # the paper's protocol sizes (bulls-eye: 3 x 4 x 2; straw: 24; hand: 12)
 
 

@@ -21,6 +21,7 @@ import _common  # noqa: E402
 import estimators as estimators_fig  # noqa: E402
 import heatmap  # noqa: E402
 import make_all  # noqa: E402
+import moving  # noqa: E402
 import table1  # noqa: E402
 import timeline  # noqa: E402
 import tracking  # noqa: E402
@@ -158,6 +159,31 @@ def test_heatmap(tmp_path):
     assert (name, metric, keys) == ("ball", "success_rate", ["goal.alpha", "master.hysteresis_m"])
     assert val.shape == (3, 2) and val[1, 1] == pytest.approx(0.7)  # alpha 0.8, 5 cm
     assert_png(heatmap.main(["--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out")]))
+
+
+def write_moving_sweep(runs: Path) -> None:
+    """A results.csv of the moving sweep: 2 speeds x 2 planning x 2 prediction x 4 actions, as hvs sweep writes it."""
+    d = runs / "sweep_moving_speed"
+    d.mkdir(parents=True)
+    keys = ["experiment.target_speed_m_s", "master.prediction", "planner.planning"]
+    with open(d / "results.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["chunk", "experiment", "setting", "mode", "seed", "case", "success", "time_to_goal_s"] + keys)
+        for speed in (0.0, 0.2):
+            for pred in ("off", "constant_velocity"):
+                for plan in ("stop_and_go", "velocity"):
+                    for case in range(4):
+                        ok = case < (3 if plan == "velocity" else 1)
+                        t = f"{2.0 + case:.3f}" if ok else ""
+                        w.writerow(["c", "moving", 0, "hybrid", 0, case, int(ok), t, speed, pred, plan])
+
+
+def test_moving(tmp_path):
+    write_moving_sweep(tmp_path / "runs")
+    tab = moving.table(tmp_path / "runs" / "sweep_moving_speed" / "results.csv")
+    assert tab[("velocity", "off")][0.2] == (3, 4, 3.0)  # 3 of 4, median of 2, 3, 4 s
+    assert tab[("stop_and_go", "constant_velocity")][0.0] == (1, 4, 2.0)
+    assert_png(moving.main(["--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out")]))
 
 
 @pytest.mark.parametrize("grid_best,held_out", [(True, True), (False, False)])

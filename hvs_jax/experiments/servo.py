@@ -26,7 +26,9 @@ from hvs_jax.sensing import sense
 MODES = ("hybrid", "kinect_only")
 TOWARD_OPERATOR = np.array(workcell_lib.TOWARD_OPERATOR, np.float32)
 DOWN = np.array(workcell_lib.DOWN, np.float32)
-MOVE_SPEED_M_S = 0.10  # the demonstrator moves targets at ~10 cm/s (paper Sec. 3.1; assumed elsewhere)
+MOVE_SPEED_M_S = 0.10  # experiment.target_speed_m_s's default: ~10 cm/s (paper Sec. 3.1; assumed elsewhere)
+MOVING_POINTS = 12  # assumed: random points each moving-target path passes through (a spline)
+MOVING_START_GAP_M = 0.3  # assumed: the moving target's path starts at least this far from the tip
 IDENTITY_QUAT = np.array(workcell_lib.IDENTITY_QUAT, np.float32)
 
 # Paper Table 1 and Sec. 3.4-3.5 (None: not reported).
@@ -41,8 +43,11 @@ PAPER = {
     ("hand", "kinect_only"): dict(success_rate=0.58, time_to_goal_s=None, iterations=None, accuracy_mm=None),
     ("free", "hybrid"): dict(success_rate=None, time_to_goal_s=None, iterations=None, accuracy_mm=None),
     ("free", "kinect_only"): dict(success_rate=None, time_to_goal_s=None, iterations=None, accuracy_mm=None),
+    ("moving", "hybrid"): dict(success_rate=None, time_to_goal_s=None, iterations=None, accuracy_mm=None),
+    ("moving", "kinect_only"): dict(success_rate=None, time_to_goal_s=None, iterations=None, accuracy_mm=None),
 }
-EXPERIMENTS = ("ball", "bullseye", "straw", "hand", "free")
+PAPER_EXPERIMENTS = ("ball", "bullseye", "straw", "hand", "free")  # Table 1 and Sec. 3.4-3.5 (and free motion)
+EXPERIMENTS = PAPER_EXPERIMENTS + ("moving",)  # moving: beyond the paper, a target that never stops
 
 
 def ball_waypoints(centre_m=(0.0, -0.15, 0.7), size_m=(1.0, 0.5, 0.5)) -> np.ndarray:
@@ -90,6 +95,32 @@ def moving_path(start_m, end_m, n_ticks: int, tick_s: float, speed_m_s=MOVE_SPEE
     dist = np.linalg.norm(end - start)
     f = np.clip(t * speed_m_s / max(dist, 1e-9), 0.0, 1.0)[:, None]
     return (start + f * (end - start)).astype(np.float32)
+
+
+def catmull_rom(points_m, per_span: int = 64) -> np.ndarray:
+    """A dense polyline (per_span (P - 1) + 1, 3) of the Catmull-Rom spline through points_m (P, 3) (ends doubled)."""
+    P = np.asarray(points_m, np.float64)
+    ext = np.concatenate([P[:1], P, P[-1:]])
+    u = np.linspace(0.0, 1.0, per_span, endpoint=False)[:, None]
+    out = []
+    for i in range(len(P) - 1):
+        p0, p1, p2, p3 = ext[i : i + 4]
+        out.append(
+            0.5 * (2 * p1 + (p2 - p0) * u + (2 * p0 - 5 * p1 + 4 * p2 - p3) * u**2 + (3 * p1 - p0 - 3 * p2 + p3) * u**3)
+        )
+    return np.concatenate(out + [P[-1:]])
+
+
+def smooth_path(rng: np.random.Generator, start_m, n_ticks: int, tick_s: float, speed_m_s: float, lo_m, hi_m):
+    """(n_ticks, 3): a target carried from start_m at a constant speed_m_s along the Catmull-Rom spline
+    through MOVING_POINTS points drawn uniformly in the box [lo_m, hi_m] (clipped to it), pausing at
+    its end if the horizon outlasts it; speed 0 holds start_m (assumed: the moving experiment's paths)."""
+    lo, hi = np.asarray(lo_m, np.float64), np.asarray(hi_m, np.float64)
+    pts = np.concatenate([np.asarray(start_m, np.float64)[None], rng.uniform(lo, hi, (MOVING_POINTS - 1, 3))])
+    line = np.clip(catmull_rom(pts), lo, hi)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
+    s = np.minimum(np.arange(n_ticks) * tick_s * speed_m_s, arc[-1])
+    return np.stack([np.interp(s, arc, line[:, k]) for k in range(3)], axis=1).astype(np.float32)
 
 
 def _ik_starts(wc, tips_m, axes, q_seed):
@@ -184,29 +215,39 @@ def build(
     wc = workcell_lib.load(_cfg_with(cfg, tool))
     tick = cfg.sim.tick_s
     home = wc.home_q
+    speed = cfg.experiment.target_speed_m_s
 
-    if name in ("ball", "free"):
-        horizon_s = horizon_s or 25.0
+    if name in ("ball", "free", "moving"):
+        horizon_s = horizon_s or (15.0 if name == "moving" else 25.0)
         n = int(round(horizon_s / tick))
         pts = ball_waypoints()
-        if name == "ball" and cfg.experiment.ball_order == "random":
+        if name == "moving":  # beyond the paper: the ball carried without pause (experiment.target_speed_m_s)
+            lo, hi = pts.min(axis=0), pts.max(axis=0)  # the ball's 100 x 50 x 50 cm box (Sec. 3.2)
+            starts, paths = pts, []
+            for tip in starts:  # the tip touching a ball at each waypoint; the target away from it
+                first = rng.uniform(lo, hi)
+                while np.linalg.norm(first - tip) < MOVING_START_GAP_M:
+                    first = rng.uniform(lo, hi)
+                paths.append(smooth_path(rng, first, n, tick, speed, lo, hi))
+            labels = [f"moving from waypoint {i}" for i in range(22)]
+        elif name == "ball" and cfg.experiment.ball_order == "random":
             # Each action from a waypoint drawn among the other 21, per repeat (Sec. 3.2, "moved randomly").
             src = random_starts(rng, 22, repeats)
             goal = np.repeat(np.arange(22), repeats)
             labels = [f"waypoint {i} from {j}" for i, j in zip(goal, src)]
-            paths = [moving_path(pts[j], pts[i], n, tick, hold_ticks=5) for i, j in zip(goal, src)]
+            paths = [moving_path(pts[j], pts[i], n, tick, speed, hold_ticks=5) for i, j in zip(goal, src)]
             starts = pts[src]
             repeats = 1  # drawn per rollout above
         elif name == "ball":  # tour: each action starts where the previous waypoint's action ended
             prev, cur = np.roll(pts, 1, axis=0), pts
             labels = [f"waypoint {i}" for i in range(22)]
-            paths = [moving_path(a, b, n, tick, hold_ticks=5) for a, b in zip(prev, cur)]
+            paths = [moving_path(a, b, n, tick, speed, hold_ticks=5) for a, b in zip(prev, cur)]
             starts = prev
         else:  # free motion: the ball carried by hand through 4 random waypoints with pauses (assumed)
             labels, paths, starts = [], [], []
             for k in range(8):
                 wp = pts[rng.choice(22, 4, replace=False)]
-                seg = [moving_path(a, b, n // 4, tick, hold_ticks=10) for a, b in zip(wp[:-1], wp[1:])]
+                seg = [moving_path(a, b, n // 4, tick, speed, hold_ticks=10) for a, b in zip(wp[:-1], wp[1:])]
                 path = np.concatenate(seg + [np.repeat(seg[-1][-1:], n - 3 * (n // 4), axis=0)])
                 paths.append(path[:n])
                 starts.append(wp[0])
@@ -221,6 +262,7 @@ def build(
             execution=execution,
             planning=planning,
             criterion="touch",
+            action_end="contact" if name == "moving" else None,  # moving never pauses: the first touch
         )
     elif name == "bullseye":
         horizon_s = horizon_s or 15.0
@@ -282,7 +324,7 @@ def build(
         # 12 hand locations, the hand moving from one to the next (assumed; Sec. 3.5).
         locs = np.array([[x, y, z] for z in (0.45, 0.6) for y in (-0.2, 0.15) for x in (-0.35, 0.0, 0.35)], np.float32)
         prev = np.roll(locs, 1, axis=0)
-        paths = [moving_path(a, b, n, tick, hold_ticks=5) for a, b in zip(prev, locs)]
+        paths = [moving_path(a, b, n, tick, speed, hold_ticks=5) for a, b in zip(prev, locs)]
         # Gripper tip above the palm at release (assumed): 13 cm puts the palm 5 cm inside the
         # stereo's 20-40 cm frustum, so the Master can switch to EinH over the hand (Sec. 2.1).
         release_m = 0.13

@@ -98,7 +98,11 @@ def protocol_repeats(rollouts: int, cases: dict) -> dict:
 
 
 def run(
-    cfg: config_lib.Config, seed: int = 0, rollouts: int | None = None, experiments=servo.EXPERIMENTS, progress=None
+    cfg: config_lib.Config,
+    seed: int = 0,
+    rollouts: int | None = None,
+    experiments=servo.PAPER_EXPERIMENTS,
+    progress=None,
 ) -> list[dict]:
     """Every experiment in both modes; `rollouts` (per experiment and mode, exactly) sets the repeats.
 

@@ -30,7 +30,7 @@ import numpy as np
 
 from hvs_jax import kinematics, sizes, stats, workcell
 from hvs_jax.planner import ik
-from hvs_jax.sensing import fusion, kinect, sense, stereo
+from hvs_jax.sensing import fusion, kinect, master, predict, sense, stereo
 from hvs_jax.workcell import PARK_Z_M, Workcell
 
 PAPER_ETOH_MEDIAN_MM = 38.0  # paper Sec. 3.1
@@ -125,9 +125,38 @@ def _parked_mocap(wc: Workcell):
     return mocap.at[:, 2].set(PARK_Z_M)  # nobody in the cell: every target and the operator away
 
 
-def etoh_errors_m(wc, ts: TrackingSetup, kp: kinect.KinectParams, key, n_rollouts: int, method: str = "closest2"):
+def kalman_track(est_m, ok, sigma_m, frame, latency_s, tick_s, q_m2_s3):
+    """master.fusion = kalman_all on one stream of frames: the filter's estimate (T', 3) and whether it
+    has started (T',) at each tick at which a frame is held (`held_frame`'s `frame`: the frame held
+    then; a frame is taken in on the tick it first reaches the Master; sensing.predict.step)."""
+    new = jnp.concatenate([jnp.array([True]), frame[1:] != frame[:-1]])
+
+    def f(st, x):
+        i, fresh = x
+        st = predict.step(
+            st,
+            est_m[i][None],
+            (fresh & ok[i])[None],
+            jnp.array([master.ETOH], jnp.int32),
+            jnp.array([latency_s]),
+            sigma_m[i][None],
+            tick_s,
+            q_m2_s3,
+            False,
+        )
+        return st, (st.p_m, st.started)
+
+    _, out = jax.lax.scan(f, predict.PredictState.init(jnp.zeros(3)), (jnp.asarray(frame), new))
+    return out
+
+
+def etoh_errors_m(
+    wc, ts: TrackingSetup, kp: kinect.KinectParams, key, n_rollouts: int, method: str = "closest2", q_m2_s3=0.1
+):
     """(n_rollouts, T') EtoH error [m] at each tick of the path: the fused estimate the Master
-    holds (last frame, after latency) against the tooltip ball now (NaN-free; lost -> False)."""
+    holds (last frame, after latency) against the tooltip ball now (NaN-free; lost -> False).
+    method kalman_all: the Kalman filter's estimate over the frames instead (`kalman_track`),
+    with white-acceleration density q_m2_s3 (master.prediction_q_m2_s3)."""
     s = sense.sensing_setup(wc, "ball")
     mocap0 = _parked_mocap(wc)
     ball_r = float(wc.mj_model.geom("ball").size[0])
@@ -141,7 +170,8 @@ def etoh_errors_m(wc, ts: TrackingSetup, kp: kinect.KinectParams, key, n_rollout
 
     def one_frame(q, reg, k):
         d = sense.scene_kinematics(wc, q, mocap0.at[s.target.mocap].set(ball_at(q)))
-        return fusion.fuse(sense.sense_kinects(s, kp, reg, d, k), method)
+        dets = sense.sense_kinects(s, kp, reg, d, k)
+        return (*fusion.fuse(dets, method), fusion.fused_sigma_m(dets, method))
 
     reference = jax.vmap(ball_at)(qs[ticks])
 
@@ -149,7 +179,10 @@ def etoh_errors_m(wc, ts: TrackingSetup, kp: kinect.KinectParams, key, n_rollout
         k_reg, k_ticks = jax.random.split(k)
         reg = kinect.registration(kp, *kinect.registration_noise(k_reg))
         keys = jax.random.split(k_ticks, frame_q.shape[0])
-        est, ok = jax.vmap(lambda q, kk: one_frame(q, reg, kk))(frame_q, keys)
+        est, ok, sigma = jax.vmap(lambda q, kk: one_frame(q, reg, kk))(frame_q, keys)
+        if method == "kalman_all":  # the filter over the frames as they arrive, read at every tick
+            est, ok = kalman_track(est, ok, sigma, frame, ts.kinect_delay * ts.etoh_dt_s, ts.etoh_dt_s, q_m2_s3)
+            return jnp.linalg.norm(est - reference, axis=-1), ok
         return jnp.linalg.norm(est[frame] - reference, axis=-1), ok[frame]
 
     return jax.vmap(one_rollout)(jax.random.split(key, n_rollouts))
@@ -259,7 +292,8 @@ def run(wc: Workcell, key, n_rollouts: int = 32) -> dict:
     kp = kinect.KinectParams.from_config(wc.config)
     sp = stereo.StereoParams.from_config(wc.config)
     k_etoh, k_einh, k_reg = jax.random.split(key, 3)
-    e_etoh, ok_etoh = jax.jit(lambda k: etoh_errors_m(wc, ts, kp, k, n_rollouts, wc.config.master.fusion))(k_etoh)
+    q = wc.config.master.prediction_q_m2_s3
+    e_etoh, ok_etoh = jax.jit(lambda k: etoh_errors_m(wc, ts, kp, k, n_rollouts, wc.config.master.fusion, q))(k_etoh)
     diff, ok = jax.jit(lambda k: einh_diffs_m(wc, ts, sp, k, n_rollouts))(k_einh)
     e_einh, ok_einh = einh_errors_m(diff, ok)
     diff, ok = jax.jit(lambda k: einh_diffs_m(wc, ts, static_params(sp), k, n_rollouts))(k_einh)

@@ -104,7 +104,7 @@ class IKResult:
     status: jax.Array  # int32: STATUS_CONVERGED, STATUS_NOT_CONVERGED or STATUS_STALLED
 
 
-def _solve_spd(A: jax.Array, b: jax.Array) -> jax.Array:
+def solve_spd(A: jax.Array, b: jax.Array) -> jax.Array:
     """A^-1 b for a symmetric positive definite A (n, n): Cholesky, unrolled to scalars.
 
     For the 6x6 damped normal equations this is ~7x faster under vmap on XLA:CPU than
@@ -158,6 +158,11 @@ def tip_and_axis(wc: Workcell, q: jax.Array, tool: str | None = None):
     """y(q) (3,) and a(q) (3,) of Eq. 2 at one joint vector: tip position, flange z axis."""
     y, rot = chain_lib.fk(arm_chain(wc), q, _tip_site(wc, tool))
     return y, rot[:, 2]
+
+
+def pose_and_jacobian(wc: Workcell, q: jax.Array, tool: str | None = None):
+    """y (3,), a (3,) and the world Jacobians (3, 6) of y and of the rotation at the tool tip (`_pose_and_jacobian`)."""
+    return _pose_and_jacobian(wc, q, _tip_site(wc, tool))
 
 
 def _pose_and_jacobian(wc: Workcell, q: jax.Array, site: int):
@@ -229,7 +234,7 @@ def solve_one(
         q, f, H, g, task, ya, lam, task_window = carry
         dH = jnp.diagonal(H)
         dH = jnp.maximum(dH, 1e-6 * jnp.max(dH) + _EPS)
-        dq = -_solve_spd(H + lam * jnp.diag(dH), g)
+        dq = -solve_spd(H + lam * jnp.diag(dH), g)
         dq = jnp.where(jnp.all(jnp.isfinite(dq)), dq, 0.0)
         dq = dq * jnp.minimum(1.0, _MAX_STEP_RAD / (jnp.max(jnp.abs(dq)) + _EPS))
         q_new = jnp.clip(q + dq, lo, hi)

@@ -90,6 +90,25 @@ class PlanState:
             n_segments=jnp.asarray(0, jnp.int32),
         )
 
+    def hold(self, q_rad, y_m, a, tick_span_s) -> PlanState:
+        """This state a tick later, at rest at q_rad (tip y_m, axis a), nothing planned, the segments
+        counted so far kept: where the position cycle resumes once the velocity law (planner.rate)
+        has braked to rest."""
+        seg = trajectory.plan_segment(q_rad, q_rad, jnp.ones(6), jnp.ones(6))
+        return self.replace(
+            segment=seg,
+            seg_t_s=jnp.maximum(self.seg_t_s, 0.0) + tick_span_s,
+            plan_t_s=self.plan_t_s + tick_span_s,
+            y_goal_m=y_m,
+            a_goal=a,
+            q_next=q_rad,
+            y_next_m=y_m,
+            a_next=a,
+            have_next=jnp.array(False),
+            final_next=jnp.array(False),
+            final_running=jnp.array(False),
+        )
+
     def at_rest(self) -> jax.Array:
         """The running segment's reference has ended: the arm rests (segments are rest to rest)."""
         return self.seg_t_s >= self.segment.duration_s

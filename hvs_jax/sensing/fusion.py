@@ -14,7 +14,7 @@ import jax.numpy as jnp
 
 from hvs_jax.sensing.detection import Detection
 
-METHODS = ("closest2", "all", "inverse_variance")
+METHODS = ("closest2", "all", "inverse_variance", "kalman_all")
 
 
 def closest_ranks(range_m, candidate) -> jax.Array:
@@ -43,18 +43,27 @@ def fusion_weights(dets: Detection, method: str = "closest2") -> jax.Array:
 
     closest2: the mean of `closest2_selection` (Sec. 2.2). all: every detecting Kinect.
     inverse_variance: weights 1 / sigma_m^2 over the detecting Kinects (each detection's
-    expected frame-to-frame error, `Detection.sigma_m`).
+    expected frame-to-frame error, `Detection.sigma_m`); kalman_all (master.fusion: every sensor
+    into one Kalman filter, loop.py): the same, the Kalman update of one frame's four detections.
     """
     det = dets.detected
     if method == "closest2":
         w = closest2_selection(dets).astype(jnp.float32)
     elif method == "all":
         w = det.astype(jnp.float32)
-    elif method == "inverse_variance":
+    elif method in ("inverse_variance", "kalman_all"):
         w = jnp.where(det, 1.0 / jnp.maximum(dets.sigma_m, 1e-4) ** 2, 0.0)
     else:
         raise ValueError(f"unknown fusion method {method!r} (known: {', '.join(METHODS)})")
     return w / jnp.maximum(jnp.sum(w), 1e-12)
+
+
+def fused_sigma_m(dets: Detection, method: str = "closest2") -> jax.Array:
+    """The fused estimate's frame-to-frame error per axis, sqrt(sum_i w_i^2 sigma_i^2) (independent
+    detections; 1 / sqrt(sum_i 1 / sigma_i^2) for the inverse-variance weights); 1 m if none detects."""
+    w = fusion_weights(dets, method)
+    var = jnp.sum(jnp.square(w * dets.sigma_m))
+    return jnp.where(jnp.any(dets.detected), jnp.sqrt(jnp.maximum(var, 1e-12)), 1.0)
 
 
 def fuse(dets: Detection, method: str = "closest2") -> tuple[jax.Array, jax.Array]:

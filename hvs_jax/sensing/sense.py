@@ -161,15 +161,16 @@ class Schedule:
 @register_dataclass
 @dataclass(frozen=True)
 class SenseState:
-    """Delay lines of detections in flight, oldest first: rows [x, y, z, ok] (world, m)."""
+    """Delay lines of detections in flight, oldest first: rows [x, y, z, ok, sigma] (world, m; sigma the
+    estimate's frame-to-frame error per axis, `Detection.sigma_m`)."""
 
-    kinect_buf: jax.Array  # (kinect_delay + 1, 4): EtoH fused estimates
-    stereo_buf: jax.Array  # (stereo_delay + 1, 4): EinH estimates
+    kinect_buf: jax.Array  # (kinect_delay + 1, 5): EtoH fused estimates
+    stereo_buf: jax.Array  # (stereo_delay + 1, 5): EinH estimates
 
     @classmethod
     def init(cls, schedule: Schedule) -> SenseState:
         return cls(
-            kinect_buf=jnp.zeros((schedule.kinect_delay + 1, 4)), stereo_buf=jnp.zeros((schedule.stereo_delay + 1, 4))
+            kinect_buf=jnp.zeros((schedule.kinect_delay + 1, 5)), stereo_buf=jnp.zeros((schedule.stereo_delay + 1, 5))
         )
 
 
@@ -182,6 +183,8 @@ class Sensed:
     etoh_ok: jax.Array  # bool
     einh_m: jax.Array  # (3,) world: the EinH estimate, after rate and latency
     einh_ok: jax.Array  # bool
+    etoh_sigma_m: jax.Array  # the EtoH estimate's frame-to-frame error per axis (fusion.fused_sigma_m)
+    einh_sigma_m: jax.Array  # the EinH estimate's (stereo: disparity noise and depth planes)
     etoh_margin_m: jax.Array  # (2,) [inside, range]: etoh_m in the EinH frustum (Sec. 2.1; einh_entry_margins_m)
     einh_margin_m: jax.Array  # how far inside it einh_m lies
     kinects: Detection  # (4, ...) each Kinect's detection as sensed this tick
@@ -217,10 +220,14 @@ def sense(
     kin_det = sense_kinects(s, pk, reg, d, k_kin)
     etoh_now, etoh_ok_now = fusion.fuse(kin_det, s.fusion)
     fresh = (tick % schedule.kinect_every) == 0
-    kin_entry = jnp.where(fresh, jnp.append(etoh_now, etoh_ok_now.astype(jnp.float32)), st.kinect_buf[-1])
+    etoh_sigma = fusion.fused_sigma_m(kin_det, s.fusion)
+    kin_now = jnp.concatenate([etoh_now, etoh_ok_now.astype(jnp.float32)[None], etoh_sigma[None]])
+    kin_entry = jnp.where(fresh, kin_now, st.kinect_buf[-1])
     etoh, kinect_buf = push(st.kinect_buf, kin_entry)
     st_det = sense_stereo(s, ps, he, d, k_st, dither=dither)
-    st_entry = jnp.append(st_det.position_m, st_det.detected.astype(jnp.float32))
+    st_entry = jnp.concatenate(
+        [st_det.position_m, st_det.detected.astype(jnp.float32)[None], jnp.asarray(st_det.sigma_m, jnp.float32)[None]]
+    )
     stereo_rays = st_det.rays
     if schedule.stereo_every > 1:
         st_fresh = (tick % schedule.stereo_every) == 0
@@ -232,6 +239,8 @@ def sense(
         etoh_ok=etoh[3] > 0.5,
         einh_m=einh[:3],
         einh_ok=einh[3] > 0.5,
+        etoh_sigma_m=etoh[4],
+        einh_sigma_m=einh[4],
         etoh_margin_m=einh_entry_margins_m(ps, d, s, etoh[:3]),
         einh_margin_m=einh_margin_m(ps, d, s, einh[:3]),
         kinects=kin_det,

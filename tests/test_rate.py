@@ -1,0 +1,220 @@
+"""The velocity law for the final approach (hvs_jax.planner.rate, planner.planning = "velocity"; beyond the
+paper, Conclusions 3): its pieces against numpy, its stability bound K dt < 1 on the arm's kinematics, the
+control grid, and the loop with it on a ball under physics.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hvs_jax import loop, physics
+from hvs_jax.planner import ik, rate, trajectory
+from hvs_jax.sensing import master, sense
+
+DAMPING_M = 0.05  # the default planner.velocity_damping_m
+DLS_RTOL = 1e-4  # float32 Cholesky against float64 numpy
+SIGN_FLOOR_M = 5e-7  # an error smaller than this has no sign worth counting (float32 tip ~1e-7 m)
+CONVERGED_M = 1e-6  # the law has closed the error (to float32 kinematics)
+LAW_STEPS = 400  # 3.2 s at 125 Hz: > 100 time constants at K dt = 0.5
+
+
+@pytest.fixture(scope="module")
+def arm(wc):
+    cfg = wc.config
+    q0 = jnp.asarray(cfg.arm.home_q_rad, jnp.float32)
+    y0, a0 = ik.tip_and_axis(wc, q0)
+    return dict(
+        q0=q0,
+        y0=y0,
+        a0=a0,
+        v_max=jnp.asarray(cfg.arm.max_velocity_rad_s, jnp.float32),
+        a_max=jnp.asarray(cfg.arm.max_acceleration_rad_s2, jnp.float32),
+        dt=cfg.sim.control_dt_s,
+    )
+
+
+def test_dls_step_is_the_damped_pseudo_inverse(wc, arm):
+    rng = np.random.default_rng(0)
+    for _ in range(4):
+        q = arm["q0"] + jnp.asarray(rng.normal(0, 0.3, 6), jnp.float32)
+        e = rng.normal(0, 0.01, 6)
+        _, _, jac = rate.tip_error(wc, q, arm["y0"], arm["a0"])
+        J = np.asarray(jac, np.float64)
+        expect = J.T @ np.linalg.solve(J @ J.T + DAMPING_M**2 * np.eye(6), e)
+        got = np.asarray(rate.dls_step(jac, jnp.asarray(e, jnp.float32), DAMPING_M))
+        np.testing.assert_allclose(got, expect, rtol=DLS_RTOL, atol=1e-7)
+
+
+def test_tip_error_is_aim_minus_tip_and_the_axis_cross(wc, arm):
+    q = arm["q0"] + 0.1
+    y, a = ik.tip_and_axis(wc, q)
+    a_star = jnp.array([0.0, 1.0, 0.0])
+    e, y_e, _ = rate.tip_error(wc, q, arm["y0"], a_star)
+    np.testing.assert_allclose(np.asarray(e[:3]), np.asarray(arm["y0"] - y), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(e[3:]), np.cross(np.asarray(a), [0.0, 1.0, 0.0]), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(y_e), np.asarray(y), atol=1e-7)
+
+
+def test_limits_hold_and_the_direction_is_kept(arm):
+    rng = np.random.default_rng(1)
+    v, a, dt = np.asarray(arm["v_max"]), np.asarray(arm["a_max"]), arm["dt"]
+    for trial in range(50):
+        dq = rng.normal(0, 10.0 ** rng.uniform(-5, 0), 6).astype(np.float32)
+        qd_prev = rng.normal(0, 0.5, 6).astype(np.float32) * (trial % 2)
+        K = 10.0 ** rng.uniform(0, 2.5)
+        qd = np.asarray(rate.limit_velocity(jnp.asarray(qd_prev), jnp.asarray(dq), K, arm["v_max"], arm["a_max"], dt))
+        assert np.isfinite(qd).all()
+        assert (np.abs(qd - qd_prev) <= a * dt * (1 + 1e-5) + 1e-7).all()  # acceleration
+        assert (np.abs(qd) <= np.maximum(v, np.abs(qd_prev)) * (1 + 1e-5)).all()  # velocity (or slowing)
+        if trial % 2 == 0 and np.abs(qd).max() > 0:  # from rest: along dq, never beyond K dq
+            cos = qd @ dq / (np.linalg.norm(qd) * np.linalg.norm(dq))
+            assert cos > 1 - 1e-5
+            assert np.linalg.norm(qd) <= K * np.linalg.norm(dq) * (1 + 1e-5)
+    zero = rate.limit_velocity(jnp.zeros(6), jnp.zeros(6), 4.0, arm["v_max"], arm["a_max"], dt)
+    assert np.asarray(zero).tolist() == [0.0] * 6
+
+
+def _closed_loop(wc, arm, k_dt: float, offset_m: float):
+    """The law on the arm's kinematics at 125 Hz towards a static aim offset_m along x from the home tip:
+    the x error of the commanded tip after each update (LAW_STEPS,)."""
+    aim = arm["y0"] + jnp.array([offset_m, 0.0, 0.0])
+    K = k_dt / arm["dt"]
+
+    def f(c, _):
+        q, qd = rate.control_step(wc, *c, aim, arm["a0"], True, K, DAMPING_M, arm["v_max"], arm["a_max"], arm["dt"])
+        return (q, qd), ik.tip_and_axis(wc, q)[0] - aim
+
+    _, e = jax.lax.scan(f, (arm["q0"], jnp.zeros(6)), None, length=LAW_STEPS)
+    return np.asarray(e[:, 0])
+
+
+def _sign_changes(e) -> int:
+    big = e[np.abs(e) > SIGN_FLOOR_M]
+    return int(np.sum(np.diff(np.sign(big)) != 0))
+
+
+@pytest.mark.parametrize("offset_m", [1e-3, 0.02])
+def test_the_law_is_monotone_below_its_bound_and_oscillates_above(wc, arm, offset_m):
+    """docs/beyond.md: the reference of a control period is computed at its start from the commanded
+    joints, so the loop's delay is one period dt; linear and unsaturated, e_{c+1} = (1 - K dt) e_c:
+    monotone for K dt < 1, an overshoot that alternates in sign for K dt > 1. The braking cap keeps
+    each step short of 2 e, so beyond K dt = 2 it still oscillates rather than diverging. Far from
+    the aim the cap and the acceleration limit shape the approach; the bound governs its end."""
+    below, above, far_above = (_closed_loop(wc, arm, k, offset_m) for k in (0.5, 1.5, 2.5))
+    assert _sign_changes(below) == 0
+    assert np.abs(below[-50:]).max() < CONVERGED_M
+    assert _sign_changes(above) >= 2
+    assert np.abs(above[-50:]).max() < CONVERGED_M
+    assert _sign_changes(far_above) >= 2
+
+
+def test_control_instants_cover_the_rollout_once(wc):
+    sim = wc.config.sim
+    quantum, _, ctrl, span = physics.grid(sim)
+    seen = []
+    for tick in range(12):
+        first, count, n_max = (int(x) if not isinstance(x, int) else x for x in rate.control_instants(sim, tick))
+        assert 1 <= count <= n_max
+        times = [(first + k) * ctrl for k in range(count)]
+        assert all(tick * span <= t < (tick + 1) * span for t in times)
+        seen += [first + k for k in range(count)]
+    assert seen == list(range(len(seen)))  # every 125 Hz instant once, in order
+    assert n_max == -(-round(sim.tick_s / sim.control_dt_s * 1e6) // 10**6)
+
+
+def test_a_segment_through_execute_held_is_execute_tick(wc):
+    """The held path (velocity mode) runs a segment's reference as the segment path does."""
+    v, a = trajectory.limits_from_config(wc.config)
+    q0 = jnp.asarray(wc.home_q, jnp.float32)
+    seg = trajectory.plan_segment(q0, q0 + jnp.array([0.3, -0.2, 0.2, 0.1, 0.1, 0.1]), v, a)
+
+    def both(tick, seg_t0):
+        q_ref, _, c0 = rate.segment_reference(seg, seg_t0, wc.config.sim, tick)
+        held = physics.execute_held(wc, q_ref, c0, q0, jnp.zeros(6), tick)
+        return held, physics.execute_tick(wc, seg, seg_t0, q0, jnp.zeros(6), tick)
+
+    f = jax.jit(both)
+    for tick, t0 in [(0, 0.0), (1, 0.1), (3, 0.05)]:
+        (qh, vh), (qs, vs) = f(tick, t0)
+        np.testing.assert_allclose(np.asarray(qh), np.asarray(qs), atol=2e-6)
+        np.testing.assert_allclose(np.asarray(vh), np.asarray(vs), atol=2e-4)
+
+
+N_TICKS = 80
+BALL_OFFSET_M = np.array([0.3, -0.1, -0.1], np.float32)  # as tests/test_loop.py: ~33 cm from the home tip
+
+
+@pytest.fixture(scope="module")
+def velocity_run(wc):
+    """planning = velocity under physics on a noisy static ball, two seeds, traced; run twice."""
+    sensing = sense.sensing_setup(wc, "ball")
+    task = loop.Task(wc=wc, sensing=sensing, n_ticks=N_TICKS, execution="physics", planning="velocity")
+    home_tip = np.asarray(ik.tip_and_axis(wc, jnp.asarray(wc.home_q, jnp.float32))[0])
+    ball = jnp.asarray(home_tip + BALL_OFFSET_M)
+
+    def sc(seed):
+        return loop.Scenario(
+            q0=jnp.asarray(wc.home_q, jnp.float32),
+            target_pos_m=jnp.broadcast_to(ball, (N_TICKS, 3)),
+            target_quat=jnp.array([1.0, 0.0, 0.0, 0.0], jnp.float32),
+            key=jax.random.PRNGKey(seed),
+            goal_tick=jnp.asarray(0, jnp.int32),
+        )
+
+    p = loop.default_params(wc.config)
+    params = jax.tree.map(lambda x: jnp.stack([x, x]), p)
+    scs = jax.tree.map(lambda *x: jnp.stack(x), sc(3), sc(4))
+    f = jax.jit(jax.vmap(lambda p, s: loop.rollout(task, p, s, trace=True)))
+    first = jax.tree.map(np.asarray, f(params, scs))
+    again = jax.tree.map(np.asarray, f(params, scs))
+    return dict(task=task, p=p, first=first, again=again)
+
+
+def test_velocity_mode_takes_over_on_einh_and_touches(wc, velocity_run):
+    m, tr = velocity_run["first"]
+    for k in range(2):
+        law = tr.velocity_law[k]
+        assert law.any()
+        start = int(np.argmax(law))
+        assert tr.mode[k, start] == master.EINH  # engaged on EinH (velocity_switch_m = 0)
+        assert not law[:start].any()
+        assert tr.boundary[k, :start].any()  # the position cycle brought the arm there
+        assert not tr.boundary[k][law].any()  # no segment starts while the law drives the arm
+        assert bool(m.success[k])
+        assert np.isfinite(tr.tip_m[k]).all() and np.isfinite(tr.qpos[k]).all()
+        # The law keeps to the UR10's joint speeds (the servos add a little overshoot).
+        speed = np.abs(np.diff(tr.qpos[k], axis=0)) / wc.config.sim.tick_s
+        assert (speed[law[1:]] <= 1.05 * np.asarray(wc.config.arm.max_velocity_rad_s)).all()
+
+
+def test_velocity_mode_is_deterministic(velocity_run):
+    for a, b in zip(jax.tree.leaves(velocity_run["first"]), jax.tree.leaves(velocity_run["again"])):
+        np.testing.assert_array_equal(a, b)
+
+
+GRAD_RTOL = 0.02  # jax.grad of the law against central differences (float32; hvs tune's check uses 1-4 %)
+
+
+def test_the_law_is_differentiable_in_its_gain_and_damping(wc, arm):
+    """hvs tune's pathwise estimator differentiates through the law (sweeps/tune_velocity.toml): the
+    commanded tip's distance to the aim after 0.4 s from 2 cm away, against central differences in
+    K and lambda (the acceleration limit and the braking cap are active on this approach)."""
+    aim = arm["y0"] + jnp.array([0.02, 0.0, 0.0])
+
+    def distance(gain, damping):
+        def f(c, _):
+            q, qd = rate.control_step(
+                wc, *c, aim, arm["a0"], True, gain, damping, arm["v_max"], arm["a_max"], arm["dt"]
+            )
+            return (q, qd), None
+
+        (q, _), _ = jax.lax.scan(f, (arm["q0"], jnp.zeros(6)), None, length=50)
+        return jnp.linalg.norm(ik.tip_and_axis(wc, q)[0] - aim)
+
+    g = jax.jit(jax.grad(distance, argnums=(0, 1)))(4.0, 0.05)
+    d = jax.jit(distance)
+    for got, (x, h) in zip(g, [((4.0, 0.05), (0.05, 0.0)), ((4.0, 0.05), (0.0, 0.002))]):
+        fd = (d(x[0] + h[0], x[1] + h[1]) - d(x[0] - h[0], x[1] - h[1])) / (2 * max(h))
+        assert np.isfinite(float(got)) and abs(float(fd)) > 1e-5
+        np.testing.assert_allclose(float(got), float(fd), rtol=GRAD_RTOL)
