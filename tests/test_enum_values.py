@@ -30,6 +30,7 @@ def test_the_enum_keys_are_the_ones_covered():
         "master.mode",
         "master.fusion",
         "master.hysteresis_on",
+        "master.prediction",
         "planner.planning",
         "planner.path",
         "planner.execution",
