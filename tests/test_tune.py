@@ -22,6 +22,9 @@ TUNED_VALUES = {
     "planner.w1_m": 2e-3,
     "planner.w2_rad": 0.03,
     "planner.c_rad": 0.5,
+    "planner.velocity_gain_1_s": 6.0,
+    "planner.velocity_damping_m": 0.08,
+    "planner.velocity_switch_m": 0.1,
 }
 WEIGHT_RTOL = 1e-6  # 1 / v^2 in float32 on the device against float64 on the host, then cast
 
