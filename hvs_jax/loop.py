@@ -387,14 +387,12 @@ def _predict(task: Task, p: LoopParams, st: LoopState, master_st, seen: sense.Se
                 seen.einh_ok & ~p.kinect_only & predict.is_new(st.predict, seen.einh_m, master.EINH),
             ]
         )
-        latency_s, sigma_m = lat[sources], sig[sources]
     else:
         source = jnp.where((master_st.mode == master.EINH) & seen.einh_ok, master.EINH, master.ETOH).astype(jnp.int32)
         zs, sources = master_st.s_m[None], source[None]
         fresh = (master_st.s_ok & predict.is_new(st.predict, master_st.s_m, source))[None]
-        latency_s, sigma_m = lat[sources], sig[sources]
     pst = predict.step(
-        st.predict, zs, fresh, sources, latency_s, sigma_m, tick_s, v.master.prediction_q_m2_s3, not kalman_all
+        st.predict, zs, fresh, sources, lat[sources], sig[sources], tick_s, v.master.prediction_q_m2_s3, not kalman_all
     )
     if task.prediction == "off":
         return pst, pst.p_m, pst.p_m

@@ -114,15 +114,21 @@ def execute_tick(wc: Workcell, segment: trajectory.Segment, seg_t0_s, qpos, qvel
         q_end, _, _ = trajectory.sample(segment, seg_t0_s + span * quantum)
         return q_end, jnp.zeros(6)
     h, ref = tick_steps(jnp.asarray(tick, jnp.int32), span, dt, ctrl, n)
+    return _scan_steps(wc, qpos, qvel, h, ref, lambda r: trajectory.sample(segment, seg_t0_s + r * quantum)[0])
+
+
+def _scan_steps(wc: Workcell, qpos, qvel, h, xs, reference, whole: bool = False):
+    """The MJX steps of one tick (`tick_steps`): step j lasts h[j] quanta (the model's own timestep when
+    `whole`, every step a full one) and tracks reference(xs[j]) (6,) rad. Returns (qpos, qvel)."""
     m = wc.mjx_model
+    quantum = jnp.float32(grid(wc.config.sim)[0])
 
     def step_j(c, x):
-        h_j, ref_j = x
-        q_ref, _, _ = trajectory.sample(segment, seg_t0_s + ref_j.astype(jnp.float32) * quantum)
-        mh = m.replace(opt=m.opt.replace(timestep=h_j.astype(jnp.float32) * jnp.float32(quantum)))
-        return _step(mh, c[0], c[1], q_ref), None
+        h_j, x_j = x
+        mh = m if whole else m.replace(opt=m.opt.replace(timestep=h_j.astype(jnp.float32) * quantum))
+        return _step(mh, c[0], c[1], reference(x_j)), None
 
-    (qpos, qvel), _ = jax.lax.scan(step_j, (qpos, qvel), (h, ref))
+    (qpos, qvel), _ = jax.lax.scan(step_j, (qpos, qvel), (h, xs))
     return qpos, qvel
 
 
@@ -144,21 +150,10 @@ def execute_held(wc: Workcell, q_ref_rad, c0, qpos, qvel, tick, kinematic: bool 
     `kinematic`: the arm lands on the reference in force at the tick's end, at rest. Returns (qpos, qvel)."""
     sim = wc.config.sim
     _, dt, ctrl, span = grid(sim)
-    n = steps_per_tick(sim)
     tick = jnp.asarray(tick, jnp.int32)
-    h, ref = tick_steps(tick, span, dt, ctrl, n)
+    h, ref = tick_steps(tick, span, dt, ctrl, steps_per_tick(sim))
     index = jnp.clip((ref + tick * span) // ctrl - c0, 0, q_ref_rad.shape[0] - 1)
     if kinematic:
         last = jnp.max(jnp.where(h > 0, index, 0))
         return q_ref_rad[last], jnp.zeros(6)
-    m = wc.mjx_model
-    whole = span % dt == 0
-    quantum = grid(sim)[0]
-
-    def step_j(c, x):
-        h_j, i_j = x
-        mh = m if whole else m.replace(opt=m.opt.replace(timestep=h_j.astype(jnp.float32) * jnp.float32(quantum)))
-        return _step(mh, c[0], c[1], q_ref_rad[i_j]), None
-
-    (qpos, qvel), _ = jax.lax.scan(step_j, (qpos, qvel), (h, index))
-    return qpos, qvel
+    return _scan_steps(wc, qpos, qvel, h, index, lambda i: q_ref_rad[i], whole=span % dt == 0)

@@ -150,13 +150,11 @@ def kalman_track(est_m, ok, sigma_m, frame, latency_s, tick_s, q_m2_s3):
     return out
 
 
-def etoh_errors_m(
-    wc, ts: TrackingSetup, kp: kinect.KinectParams, key, n_rollouts: int, method: str = "closest2", q_m2_s3=0.1
-):
+def etoh_errors_m(wc, ts: TrackingSetup, kp: kinect.KinectParams, key, n_rollouts: int, method: str = "closest2"):
     """(n_rollouts, T') EtoH error [m] at each tick of the path: the fused estimate the Master
     holds (last frame, after latency) against the tooltip ball now (NaN-free; lost -> False).
     method kalman_all: the Kalman filter's estimate over the frames instead (`kalman_track`),
-    with white-acceleration density q_m2_s3 (master.prediction_q_m2_s3)."""
+    with the workcell config's white-acceleration density (master.prediction_q_m2_s3)."""
     s = sense.sensing_setup(wc, "ball")
     mocap0 = _parked_mocap(wc)
     ball_r = float(wc.mj_model.geom("ball").size[0])
@@ -170,8 +168,7 @@ def etoh_errors_m(
 
     def one_frame(q, reg, k):
         d = sense.scene_kinematics(wc, q, mocap0.at[s.target.mocap].set(ball_at(q)))
-        dets = sense.sense_kinects(s, kp, reg, d, k)
-        return (*fusion.fuse(dets, method), fusion.fused_sigma_m(dets, method))
+        return fusion.fuse_with_sigma(sense.sense_kinects(s, kp, reg, d, k), method)
 
     reference = jax.vmap(ball_at)(qs[ticks])
 
@@ -181,7 +178,8 @@ def etoh_errors_m(
         keys = jax.random.split(k_ticks, frame_q.shape[0])
         est, ok, sigma = jax.vmap(lambda q, kk: one_frame(q, reg, kk))(frame_q, keys)
         if method == "kalman_all":  # the filter over the frames as they arrive, read at every tick
-            est, ok = kalman_track(est, ok, sigma, frame, ts.kinect_delay * ts.etoh_dt_s, ts.etoh_dt_s, q_m2_s3)
+            latency_s, q_m2_s3 = ts.kinect_delay * ts.etoh_dt_s, wc.config.master.prediction_q_m2_s3
+            est, ok = kalman_track(est, ok, sigma, frame, latency_s, ts.etoh_dt_s, q_m2_s3)
             return jnp.linalg.norm(est - reference, axis=-1), ok
         return jnp.linalg.norm(est[frame] - reference, axis=-1), ok[frame]
 
@@ -292,8 +290,7 @@ def run(wc: Workcell, key, n_rollouts: int = 32) -> dict:
     kp = kinect.KinectParams.from_config(wc.config)
     sp = stereo.StereoParams.from_config(wc.config)
     k_etoh, k_einh, k_reg = jax.random.split(key, 3)
-    q = wc.config.master.prediction_q_m2_s3
-    e_etoh, ok_etoh = jax.jit(lambda k: etoh_errors_m(wc, ts, kp, k, n_rollouts, wc.config.master.fusion, q))(k_etoh)
+    e_etoh, ok_etoh = jax.jit(lambda k: etoh_errors_m(wc, ts, kp, k, n_rollouts, wc.config.master.fusion))(k_etoh)
     diff, ok = jax.jit(lambda k: einh_diffs_m(wc, ts, sp, k, n_rollouts))(k_einh)
     e_einh, ok_einh = einh_errors_m(diff, ok)
     diff, ok = jax.jit(lambda k: einh_diffs_m(wc, ts, static_params(sp), k, n_rollouts))(k_einh)

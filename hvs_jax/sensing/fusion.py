@@ -58,19 +58,23 @@ def fusion_weights(dets: Detection, method: str = "closest2") -> jax.Array:
     return w / jnp.maximum(jnp.sum(w), 1e-12)
 
 
-def fused_sigma_m(dets: Detection, method: str = "closest2") -> jax.Array:
-    """The fused estimate's frame-to-frame error per axis, sqrt(sum_i w_i^2 sigma_i^2) (independent
-    detections; 1 / sqrt(sum_i 1 / sigma_i^2) for the inverse-variance weights); 1 m if none detects."""
+def fuse_with_sigma(dets: Detection, method: str = "closest2") -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The fused EtoH estimate (3,) world [m], whether any Kinect detected the target (Sec. 2.2), and the
+    estimate's frame-to-frame error per axis, sqrt(sum_i w_i^2 sigma_i^2) [m] (independent detections;
+    1 / sqrt(sum_i 1 / sigma_i^2) for the inverse-variance weights; 1 m if none detects), from one set
+    of weights.
+
+    dets: the four Kinects' detections (fields (4, ...): position_m (4, 3) world, detected,
+    in_view (4,), view_range_m, sigma_m (4,) [m]); method: one of METHODS.
+    """
     w = fusion_weights(dets, method)
+    ok = jnp.any(dets.detected)
     var = jnp.sum(jnp.square(w * dets.sigma_m))
-    return jnp.where(jnp.any(dets.detected), jnp.sqrt(jnp.maximum(var, 1e-12)), 1.0)
+    sigma = jnp.where(ok, jnp.sqrt(jnp.maximum(var, 1e-12)), 1.0)
+    return jnp.sum(w[:, None] * dets.position_m, axis=0), ok, sigma
 
 
 def fuse(dets: Detection, method: str = "closest2") -> tuple[jax.Array, jax.Array]:
-    """The fused EtoH estimate (3,) world [m] and whether any Kinect detected the target (Sec. 2.2).
-
-    dets: the four Kinects' detections (fields (4, ...): position_m (4, 3) world, detected,
-    in_view (4,), view_range_m, sigma_m (4,) [m]); method: closest2 | all | inverse_variance.
-    """
-    w = fusion_weights(dets, method)
-    return jnp.sum(w[:, None] * dets.position_m, axis=0), jnp.any(dets.detected)
+    """The fused EtoH estimate (3,) world [m] and whether any Kinect detected the target (Sec. 2.2);
+    `fuse_with_sigma` without the error."""
+    return fuse_with_sigma(dets, method)[:2]

@@ -13,7 +13,7 @@ capture. This filter, per axis with one shared covariance (the noise is isotropi
 
 q = master.prediction_q_m2_s3 (m^2/s^3); R = sigma^2 of the source: each estimate's own
 frame-to-frame error from the sensor models (`Detection.sigma_m`: the Kinects' temporal and depth
-noise, fused as `fusion.fused_sigma_m`; the stereo's disparity noise and depth planes); the fixed
+noise, fused as `fusion.fuse_with_sigma`; the stereo's disparity noise and depth planes); the fixed
 registration and hand-eye errors are biases the filter cannot see. A new estimate is one that
 differs from the last taken in from its source (the sense stage holds estimates between
 firings). With prediction, a change of source restarts the position (the sources' biases

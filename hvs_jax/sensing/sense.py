@@ -183,7 +183,7 @@ class Sensed:
     etoh_ok: jax.Array  # bool
     einh_m: jax.Array  # (3,) world: the EinH estimate, after rate and latency
     einh_ok: jax.Array  # bool
-    etoh_sigma_m: jax.Array  # the EtoH estimate's frame-to-frame error per axis (fusion.fused_sigma_m)
+    etoh_sigma_m: jax.Array  # the EtoH estimate's frame-to-frame error per axis (fusion.fuse_with_sigma)
     einh_sigma_m: jax.Array  # the EinH estimate's (stereo: disparity noise and depth planes)
     etoh_margin_m: jax.Array  # (2,) [inside, range]: etoh_m in the EinH frustum (Sec. 2.1; einh_entry_margins_m)
     einh_margin_m: jax.Array  # how far inside it einh_m lies
@@ -218,9 +218,8 @@ def sense(
     """
     k_kin, k_st = jax.random.split(key)
     kin_det = sense_kinects(s, pk, reg, d, k_kin)
-    etoh_now, etoh_ok_now = fusion.fuse(kin_det, s.fusion)
+    etoh_now, etoh_ok_now, etoh_sigma = fusion.fuse_with_sigma(kin_det, s.fusion)
     fresh = (tick % schedule.kinect_every) == 0
-    etoh_sigma = fusion.fused_sigma_m(kin_det, s.fusion)
     kin_now = jnp.concatenate([etoh_now, etoh_ok_now.astype(jnp.float32)[None], etoh_sigma[None]])
     kin_entry = jnp.where(fresh, kin_now, st.kinect_buf[-1])
     etoh, kinect_buf = push(st.kinect_buf, kin_entry)
