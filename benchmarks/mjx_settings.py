@@ -43,7 +43,7 @@ VARIANTS = {
 
 
 def run(batch: int, steps: int, rounds: int, seed: int = 0) -> list[dict]:
-    wc0 = workcell.load()
+    wc0 = workcell.load(bench.config_with({"sim.physics": "workcell"}))  # mjx.step on the model as varied
     m0 = wc0.mj_model
     arm = [b for b in range(1, m0.nbody) if m0.body_weldid[b] != 0 and m0.body_mocapid[b] < 0]  # jointed
     print(

@@ -119,10 +119,11 @@ def mjx_physics_steps_per_s(wc, batch: int, steps: int, seed: int, repeats: int 
 
 
 def native_physics_steps_per_s(wc, batch: int, steps: int, seed: int, repeats: int = 3):
-    """mujoco.rollout on all cores, same model, same initial states and references."""
+    """mujoco.rollout on all cores, the model MJX steps (Workcell.physics_mj_model), same initial
+    states and references."""
     from mujoco import rollout
 
-    m = wc.mj_model
+    m = wc.physics_mj_model
     q0, q_ref = _physics_inputs(wc, batch, steps, seed)
     kind = mujoco.mjtState.mjSTATE_FULLPHYSICS
     state0 = np.zeros((batch, mujoco.mj_stateSize(m, kind)))
@@ -182,7 +183,8 @@ def sensing_per_rollout_s(wc, batch: int, seed: int, repeats: int = 5) -> float:
 # The physics setting before issue 14 (500 Hz implicitfast), measured beside the default in the
 # same run (`loop_vs_old_step`), and the paper-accurate reference step of docs/physics_step.md,
 # at which native mujoco.rollout is the yardstick of `loop_vs_native_rollout`.
-OLD_SIM = {"sim.timestep_s": 0.002, "sim.integrator": "implicitfast"}
+# The physics before issue 14: 2 ms steps of mjx.step on the whole workcell.
+OLD_SIM = {"sim.timestep_s": 0.002, "sim.integrator": "implicitfast", "sim.physics": "workcell"}
 REFERENCE_SIM = {"sim.timestep_s": 0.0005, "sim.integrator": "implicitfast"}
 
 
@@ -279,7 +281,7 @@ def pk_reference():
 
 
 def _sim_label(sim) -> str:
-    return f"{sim.integrator} {sim.timestep_s * 1e3:g} ms"
+    return f"{sim.integrator} {sim.timestep_s * 1e3:g} ms, {sim.physics} model"
 
 
 def run(
@@ -296,6 +298,8 @@ def run(
     batch, steps: the physics rollouts (MJX vs mujoco.rollout); loop_batch: the loop's rollouts
     (also the batch of native mujoco.rollout at the reference step); compare_old: also time the
     loop at OLD_SIM in the same run (`loop_vs_old_step`)."""
+    from hvs_jax import config as config_lib
+
     wc = workcell_lib.load()
     sim = wc.config.sim
     batch = parallel.padded_size(batch)
@@ -343,7 +347,7 @@ def run(
         f"{loop_stats['loop_vs_physics_only']:.2f} x physics only"
     )
     cfg_old = config_with(OLD_SIM)
-    compare_old = compare_old and (cfg_old.sim.timestep_s, cfg_old.sim.integrator) != (sim.timestep_s, sim.integrator)
+    compare_old = compare_old and any(config_lib.get(cfg_old, k) != config_lib.get(wc.config, k) for k in OLD_SIM)
     progress(
         "loop beside itself without physics (planner.execution = kinematic: the rest of the tick)"
         + (f" and at the old setting ({_sim_label(cfg_old.sim)})" if compare_old else "")

@@ -176,6 +176,16 @@ class SimConfig:
         choices=("euler", "implicitfast", "rk4"),
         role=STATIC,
     )
+    physics: str = param(
+        "arm",
+        "-",
+        "docs/physics_step.md: 'arm' steps the arm's own model (the workcell less every body, geom, camera "
+        "and light that is not the arm's) through the MJX stages an unconstrained arm uses "
+        "(physics.arm_step; implicitfast only, else mjx.step); 'workcell' is mjx.step on the whole "
+        "workcell (before issue 14, and for constraints or forces the arm model has not)",
+        choices=("arm", "workcell"),
+        role=STATIC,
+    )
     control_dt_s: float = param(
         0.008, "s", "UR CB3 servo rate, 125 Hz (docs/fidelity.md F-ns-servo-rate)", 1e-3, 0.1, role=STATIC
     )

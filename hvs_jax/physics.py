@@ -5,8 +5,14 @@ a tick that is not a whole number of steps (0.1 s of 8 ms steps) cuts its first 
 its ends (`execute_tick`), so the sensors still see the arm at each tick's start.
 
 The physics state carried between steps is (qpos, qvel) only; every other `mjx.Data`
-field is recomputed by `mjx.step`, so XLA drops what the state does not need (camera and
+field is recomputed each step, so XLA drops what the state does not need (camera and
 geom poses) from the physics path. Mocap poses (targets, operator) do not act on the arm.
+
+sim.physics = "arm" (the default) steps the arm's own model (`Workcell.physics_mjx_model`,
+workcell.arm_only) through `arm_step`: the MJX stages an arm without constraints, tendons or
+applied forces uses, then MJX's implicitfast update. It is `mjx.step` on the whole workcell
+less the work that changes nothing (docs/physics_step.md, "The arm's own model": 1.7x the
+steps per second, joints within 2.4e-7 rad); "workcell" is `mjx.step` on it all.
 """
 
 from __future__ import annotations
@@ -15,21 +21,54 @@ import math
 
 import jax
 import jax.numpy as jnp
+import mujoco
 from mujoco import mjx
 
 from hvs_jax.planner import trajectory
 from hvs_jax.workcell import Workcell
 
 
-def _step(m: mjx.Model, qpos: jax.Array, qvel: jax.Array, q_ref: jax.Array):
+def arm_step(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+    """`mjx.step` with implicitfast for a model without constraint rows, tendons or applied forces:
+    MJX's position, velocity and actuation stages, then its implicit update
+
+        (M - h dqfrc/dqvel) qacc = qfrc_passive - qfrc_bias + qfrc_actuator,
+        qvel' = qvel + h qacc,   qpos' = qpos + h qvel'
+
+    What `mjx.step` does besides (the constraint solver, sensors, and `fwd_acceleration`'s
+    Jacobians of xfrc_applied, which is zero here) changes nothing for such a model; XLA
+    cannot drop the last by itself. `uses_arm_step` says when it applies."""
+    d = mjx.fwd_position(m, d)
+    d = mjx.fwd_velocity(m, d)
+    d = mjx.fwd_actuation(m, d)
+    d = d.replace(qfrc_smooth=d.qfrc_passive - d.qfrc_bias + d.qfrc_actuator)
+    return mjx.implicit(m, d)
+
+
+def uses_arm_step(wc: Workcell) -> bool:
+    """Whether the execute stage steps by `arm_step` (sim.physics = "arm" with implicitfast; any
+    other integrator, or "workcell", goes through `mjx.step`). workcell.load has checked that the
+    arm's model has no tendons or equality constraints; contacts and limits are off in the
+    workcell (no constraint rows)."""
+    m = wc.physics_mj_model
+    rows = m.opt.disableflags & (mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_LIMIT)
+    return (
+        wc.config.sim.physics == "arm"
+        and wc.config.sim.integrator == "implicitfast"
+        and rows == (mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_LIMIT)
+        and not m.ntendon
+    )
+
+
+def _step(m: mjx.Model, qpos: jax.Array, qvel: jax.Array, q_ref: jax.Array, stages: bool = False):
     d = mjx.make_data(m).replace(qpos=qpos, qvel=qvel, ctrl=q_ref)
-    d = mjx.step(m, d)
+    d = arm_step(m, d) if stages else mjx.step(m, d)
     return d.qpos, d.qvel
 
 
 def step(wc: Workcell, qpos: jax.Array, qvel: jax.Array, q_ref: jax.Array):
     """One physics step of one arm: the servos track `q_ref` (6,) [rad]; returns (qpos, qvel)."""
-    return _step(wc.mjx_model, qpos, qvel, q_ref)
+    return _step(wc.physics_mjx_model, qpos, qvel, q_ref, uses_arm_step(wc))
 
 
 def grid(sim) -> tuple[float, int, int, int]:
@@ -120,13 +159,13 @@ def execute_tick(wc: Workcell, segment: trajectory.Segment, seg_t0_s, qpos, qvel
 def _scan_steps(wc: Workcell, qpos, qvel, h, xs, reference, whole: bool = False):
     """The MJX steps of one tick (`tick_steps`): step j lasts h[j] quanta (the model's own timestep when
     `whole`, every step a full one) and tracks reference(xs[j]) (6,) rad. Returns (qpos, qvel)."""
-    m = wc.mjx_model
+    m, stages = wc.physics_mjx_model, uses_arm_step(wc)
     quantum = jnp.float32(grid(wc.config.sim)[0])
 
     def step_j(c, x):
         h_j, x_j = x
         mh = m if whole else m.replace(opt=m.opt.replace(timestep=h_j.astype(jnp.float32) * quantum))
-        return _step(mh, c[0], c[1], reference(x_j)), None
+        return _step(mh, c[0], c[1], reference(x_j), stages), None
 
     (qpos, qvel), _ = jax.lax.scan(step_j, (qpos, qvel), (h, xs))
     return qpos, qvel

@@ -21,6 +21,7 @@ from hvs_jax import _lock
 from hvs_jax import config as config_lib
 
 ARM_JOINTS = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
+ARM_ROOT_BODY = "ur10_base"  # the arm's root: the world's only child in `arm_only`
 KINECTS = ("kinect_0", "kinect_1", "kinect_2", "kinect_3")
 EINH_CAMERA = "einh_stereo"
 TOOL_TIPS = {"touch": "tip_touch", "straw": "tip_straw", "gripper": "tip_gripper"}
@@ -74,6 +75,18 @@ class Workcell:
     mj_model: mujoco.MjModel
     mjx_model: mjx.Model
     ids: Ids
+    arm_mj_model: mujoco.MjModel | None = None  # the arm alone (`arm_only`): what sim.physics = "arm" steps
+    arm_mjx_model: mjx.Model | None = None
+
+    @property
+    def physics_mjx_model(self) -> mjx.Model:
+        """The model the execute stage steps (sim.physics): the arm's own, or the whole workcell's."""
+        return self.arm_mjx_model if self.config.sim.physics == "arm" else self.mjx_model
+
+    @property
+    def physics_mj_model(self) -> mujoco.MjModel:
+        """`physics_mjx_model` as a MuJoCo model (the native reference of `hvs bench`)."""
+        return self.arm_mj_model if self.config.sim.physics == "arm" else self.mj_model
 
     @property
     def home_q(self) -> np.ndarray:
@@ -129,7 +142,7 @@ def look_at_quat(pos, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
 
 def _apply_config(spec: mujoco.MjSpec, cfg: config_lib.Config) -> None:
     wc, arm, sim = cfg.workcell, cfg.arm, cfg.sim
-    spec.body("ur10_base").pos = [0.0, 0.0, wc.mount_height_m]
+    spec.body(ARM_ROOT_BODY).pos = [0.0, 0.0, wc.mount_height_m]
     for name, pos in zip(KINECTS, wc.kinect_positions_m):
         quat = look_at_quat(pos, wc.kinect_look_at_m)
         cam = spec.camera(name)
@@ -198,6 +211,32 @@ def _check_gravity(m: mujoco.MjModel) -> None:
         raise ValueError(f"workcell disables gravity, but bodies {bad} are not fully gravity-compensated")
 
 
+def arm_only(spec: mujoco.MjSpec) -> mujoco.MjSpec:
+    """The arm's own model: `spec` less every child of the world but the arm's root body (the Kinects,
+    table, targets and operator: static or mocap, they exert nothing on the arm with contacts off) and
+    the world's geoms, cameras, sites and lights. The arm's bodies, joints, actuators and options are
+    untouched, so its dynamics are the workcell's; MJX then has fewer bodies to carry through every
+    stage (docs/physics_step.md, "The arm's own model")."""
+    for body in list(spec.worldbody.bodies):
+        if body.name != ARM_ROOT_BODY:
+            spec.delete(body)
+    for kind in ("geoms", "cameras", "sites", "lights"):
+        for element in list(getattr(spec.worldbody, kind)):
+            spec.delete(element)
+    return spec
+
+
+def _check_arm_model(arm: mujoco.MjModel, full: mujoco.MjModel) -> None:
+    """The arm model's joints, actuators and inertias are the workcell's arm's, and nothing else acts."""
+    same = (arm.nq, arm.nv, arm.nu, arm.na) == (full.nq, full.nv, full.nu, full.na)
+    names = [mujoco.mj_id2name(arm, mujoco.mjtObj.mjOBJ_BODY, b) for b in range(1, arm.nbody)]
+    ids = [mujoco.mj_name2id(full, mujoco.mjtObj.mjOBJ_BODY, n) for n in names]
+    same = same and np.array_equal(arm.body_mass[1:], full.body_mass[ids])
+    same = same and np.array_equal(arm.body_inertia[1:], full.body_inertia[ids])
+    if not same or arm.ntendon or arm.neq:
+        raise ValueError("the arm's own model differs from the workcell's arm (workcell.arm_only)")
+
+
 def load(config: config_lib.Config | str | Path | None = None) -> Workcell:
     """Compile the workcell for `config` (a Config, a TOML path, or None for the defaults)."""
     cfg = config if isinstance(config, config_lib.Config) else config_lib.load(config)
@@ -212,5 +251,17 @@ def load(config: config_lib.Config | str | Path | None = None) -> Workcell:
         raise RuntimeError(problem)
     # This process's first device: mjx's default, jax.devices()[0], belongs to process 0 only
     # under jax.distributed (a constant no other host could read).
-    mjx_model = mjx.put_model(mj_model, device=jax.local_devices()[0])
-    return Workcell(config=cfg, mj_model=mj_model, mjx_model=mjx_model, ids=ids)
+    device = jax.local_devices()[0]
+    mjx_model = mjx.put_model(mj_model, device=device)
+    arm_spec = mujoco.MjSpec.from_file(str(xml_path()))
+    _apply_config(arm_spec, cfg)
+    arm_mj_model = arm_only(arm_spec).compile()
+    _check_arm_model(arm_mj_model, mj_model)
+    return Workcell(
+        config=cfg,
+        mj_model=mj_model,
+        mjx_model=mjx_model,
+        ids=ids,
+        arm_mj_model=arm_mj_model,
+        arm_mjx_model=mjx.put_model(arm_mj_model, device=device),
+    )

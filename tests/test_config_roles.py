@@ -21,7 +21,7 @@ import pytest
 from jax._src.interpreters import partial_eval as pe
 
 from hvs_jax import config as C
-from hvs_jax import loop, workcell
+from hvs_jax import loop, physics, workcell
 from hvs_jax.experiments import servo
 from hvs_jax.sensing import sense
 
@@ -98,6 +98,8 @@ def _static_fingerprint(cfg: C.Config, monkeypatch) -> tuple:
     exp = servo.from_config(cfg)
     return (
         _model_digest(wc.mj_model),
+        _model_digest(wc.physics_mj_model),  # what the execute stage steps (sim.physics)
+        physics.uses_arm_step(wc),
         tuple(np.round(wc.home_q, 9)),
         wc.ids.tip_site,
         wc.ids.tool_geom_group,

@@ -27,6 +27,7 @@ def test_the_enum_keys_are_the_ones_covered():
     assert set(ENUM_KEYS) == {
         "workcell.tool",
         "sim.integrator",
+        "sim.physics",
         "master.mode",
         "master.fusion",
         "master.hysteresis_on",

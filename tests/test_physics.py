@@ -11,6 +11,7 @@ from hvs_jax import parallel, physics
 STEPS = 150  # 0.6 s at the default 4 ms
 MJX_VS_C_TOL_RAD = 1e-3  # float32 MJX against float64 C over 150 implicit steps
 TRACK_TOL_RAD = 0.01  # servo steady-state error after 0.3 s for a 0.1 rad step
+ARM_VS_WORKCELL_TOL_RAD = 1e-5  # float32 rounding of two orderings of the same sums (2.4e-7 seen)
 
 
 @pytest.fixture(scope="module")
@@ -36,6 +37,30 @@ def test_mjx_matches_mujoco_c(wc, rolled):
         for _ in range(STEPS):
             mujoco.mj_step(m, d)
         np.testing.assert_allclose(qpos[i], d.qpos[:6], atol=MJX_VS_C_TOL_RAD)
+
+
+def test_arm_step_is_mjx_step_on_the_whole_workcell(wc):
+    """sim.physics = "arm" (physics.arm_step on the arm's own model) against mjx.step on the whole
+    workcell, the path before issue 14: same joints over 150 steps towards random references, one of
+    them twice as long (the model's timestep replaced, as execute_tick does for a cut step)."""
+    from hvs_jax import config as config_lib
+    from hvs_jax import workcell
+
+    whole = workcell.load(config_lib.replace(wc.config, {"sim.physics": "workcell"}))
+    assert physics.uses_arm_step(wc) and not physics.uses_arm_step(whole)
+    assert whole.physics_mjx_model is whole.mjx_model and wc.physics_mj_model.nbody < wc.mj_model.nbody
+    rng = np.random.default_rng(2)
+    q0 = (wc.home_q + rng.uniform(-0.2, 0.2, (4, 6))).astype(np.float32)
+    q_ref = (q0 + rng.uniform(-0.3, 0.3, (4, 6))).astype(np.float32)
+    h = jnp.ones(STEPS, jnp.int32).at[7].set(2)  # in the grid's quanta (4 ms): step 7 lasts 8 ms
+
+    def run(w):
+        def one(q, ref):
+            return physics._scan_steps(w, q, jnp.zeros(6), h, jnp.zeros(STEPS), lambda _: ref)[0]
+
+        return np.asarray(jax.jit(jax.vmap(one))(q0, q_ref))
+
+    np.testing.assert_allclose(run(wc), run(whole), atol=ARM_VS_WORKCELL_TOL_RAD, rtol=0)
 
 
 def test_servos_track_the_reference(rolled):
