@@ -7,7 +7,9 @@ its own small state, in the module of its paper section:
                                         through its latency; EtoH fusion (Sec. 2.2, 3)
   switch   sensing.master.master_step   EtoH or EinH with hysteresis; the estimate s (Sec. 2.1)
   plan     planner.segments.plan_step   segment boundaries; Eq. 1 -> Eq. 2 -> a timed joint
-                                        trajectory, parallel (Fig. 3) or stop-and-go (Concl. 3)
+                                        trajectory, parallel (Fig. 3) or stop-and-go (Concl. 3);
+                                        the IK and segment only for the rollouts that plan on
+                                        the tick (batching.where_needed)
   execute  physics.execute              MJX physics tracking the 125 Hz reference (or kinematic)
            planner.rate (planning =     the resolved-rate law for the final approach on EinH, beyond
            velocity)                    the paper (Conclusions 3): its reference instead of the segment's
@@ -270,6 +272,7 @@ def tick(task: Task, p: LoopParams, reg: kinect.Registration, he: stereo.HandEye
         v.arm.max_velocity_rad_s,
         v.arm.max_acceleration_rad_s2,
         tick_s,
+        dense=relax is not None,  # the relaxed loop is differentiated (hvs tune)
     )
     if velocity:
         qpos, qvel, plan_st, planned, rate_st = _velocity_execute(task, p, st, master_st, s_now, plan_st, planned, i)
@@ -487,8 +490,22 @@ def rollout(task: Task, p: LoopParams, sc: Scenario, trace: bool = False):
 
 @functools.lru_cache(maxsize=16)
 def batched_rollout(task: Task):
-    """jit(vmap(rollout)) over (LoopParams, Scenario) batches; one compiled function per task."""
-    return jax.jit(jax.vmap(lambda p, sc: rollout(task, p, sc)))
+    """jit(vmap(rollout)) over (LoopParams, Scenario) batches; one compiled function per task.
+
+    The batch is vmapped as (devices, rollouts per device) when the device count divides it
+    (`parallel.padded_size`), so that the plan stage's gathering of the rollouts that plan on a
+    tick (`batching.where_needed`) runs on each device's own rollouts: the outer axis is the one
+    the batch is sharded along."""
+    one = jax.vmap(lambda p, sc: rollout(task, p, sc))
+
+    def batched(p, sc):
+        n = jax.tree.leaves(sc)[0].shape[0]
+        k = parallel.n_devices() if n % parallel.n_devices() == 0 else 1
+        split = functools.partial(jax.tree.map, lambda x: x.reshape((k, n // k) + x.shape[1:]))
+        out = jax.vmap(one)(split(p), split(sc))
+        return jax.tree.map(lambda x: x.reshape((n,) + x.shape[2:]), out)
+
+    return jax.jit(batched)
 
 
 def cross(params: list[LoopParams], scenarios: Scenario) -> tuple[LoopParams, Scenario]:

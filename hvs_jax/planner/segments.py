@@ -38,6 +38,7 @@ import jax
 import jax.numpy as jnp
 from jax.tree_util import register_dataclass
 
+from hvs_jax import batching
 from hvs_jax import goal as goal_lib
 from hvs_jax.planner import cartesian, ik, trajectory
 from hvs_jax.workcell import Workcell
@@ -166,11 +167,14 @@ def plan_step(
     v_max_rad_s,
     a_max_rad_s2,
     tick_span_s,
+    dense: bool = True,
 ) -> tuple[PlanState, Planned]:
     """The plan stage of one tick (module docstring). path: cartesian | joint, the waypoints'
     line (planner.cartesian); tick_span_s: the execution time this tick adds to the clocks;
     planning_s, cycle_s: planner.planning_s, planner.cycle_s; temperature_m: None, or the
-    soft 2 cm rule's (relaxed loop)."""
+    soft 2 cm rule's (relaxed loop). dense: the IK and the segment are computed for every
+    rollout and selected; else, under vmap, only for the rollouts that plan or start a segment
+    this tick (`batching.where_needed`, the same values; no reverse-mode derivative)."""
     if planning not in PLANNING:
         raise ValueError(f"unknown planning {planning!r} (known: {', '.join(PLANNING)})")
     at_rest = st.at_rest()
@@ -188,14 +192,32 @@ def plan_step(
         approach=approach,
     )
     q_prev = st.segment.q_goal
-    r = ik.solve_one(wc, q_prev, g.y_m, g.a, weights, q_ref=q_prev, iterations=IK_ITERATIONS)
-    q_next = jnp.where(plan_now, r.q, st.q_next)
+
+    def solve(q, y, a, w):
+        r = ik.solve_one(wc, q, y, a, w, q_ref=q, iterations=IK_ITERATIONS)
+        return r.q, r.converged
+
+    # Not planning: the waiting plan stays; `converged` is meaningful only when plan_now.
+    q_next, converged = batching.where_needed(
+        plan_now, solve, (q_prev, g.y_m, g.a, weights), (st.q_next, jnp.bool_(True)), dense=dense
+    )
     y_next = jnp.where(plan_now, g.y_m, st.y_next_m)
     have_next = st.have_next | plan_now
     delay = start_delay_s(planning, st.seg_t_s, st.n_segments, plan_t, planning_s, cycle_s)
     boundary = at_rest & have_next & (delay < tick_span_s - START_EPS_S)
-    new_seg = cartesian.plan_segment(wc, st.segment.q_goal, q_next, v_max_rad_s, a_max_rad_s2, weights, path)
-    segment = jax.tree.map(lambda a, b: jnp.where(boundary, a, b), new_seg, st.segment)
+    segment = batching.where_needed(
+        boundary,
+        lambda q0, q1, v, a, w: cartesian.plan_segment(wc, q0, q1, v, a, w, path),
+        (
+            st.segment.q_goal,
+            q_next,
+            jnp.asarray(v_max_rad_s, jnp.float32),
+            jnp.asarray(a_max_rad_s2, jnp.float32),
+            weights,
+        ),
+        st.segment,
+        dense=dense,
+    )
     seg_t = jnp.where(boundary, -delay, st.seg_t_s)
     y_goal = jnp.where(boundary, y_next, st.y_goal_m)
     a_next = jnp.where(plan_now, g.a, st.a_next)
@@ -220,7 +242,7 @@ def plan_step(
         seg_t0_s=seg_t,
         plan_now=plan_now,
         boundary=boundary,
-        converged=r.converged,
+        converged=converged,
         yaw_held=g.yaw_held,
         final=final,
     )

@@ -1,0 +1,87 @@
+"""batching.where_needed against the plain `jnp.where` it stands for, and the loop on both paths."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hvs_jax import batching, loop
+from hvs_jax import config as C
+from hvs_jax.experiments import servo
+
+LOOP_SPARSE_VS_DENSE_TOL = 1e-5  # m, rad: float32 rounding of the same solves in another fusion (4e-7 seen)
+
+
+def _fn(x, w):
+    """Something with a loop and a pytree output, like the IK: a few Newton steps on x**2 = w."""
+    y = jax.lax.fori_loop(0, 5, lambda _, y: 0.5 * (y + w / y), x)
+    return {"root": y, "ok": jnp.abs(y * y - w) < 1e-3}
+
+
+def _reference(needed, x, w, other):
+    return jax.tree.map(lambda a, b: jnp.where(needed, a, b), jax.vmap(_fn)(x, w), other)
+
+
+@pytest.mark.parametrize("batch, chunk", [(7, 3), (12, 4), (5, 32)])
+def test_where_needed_is_where_of_fn(batch, chunk):
+    rng = np.random.default_rng(batch)
+    x = jnp.asarray(rng.uniform(0.5, 2.0, batch), jnp.float32)
+    w = jnp.asarray(rng.uniform(1.0, 4.0, batch), jnp.float32)
+    other = {"root": jnp.full(batch, -1.0), "ok": jnp.zeros(batch, bool)}
+    f = jax.jit(jax.vmap(lambda n, x, w, o: batching.where_needed(n, _fn, (x, w), o, chunk=chunk)))
+    masks = [np.zeros(batch, bool), np.ones(batch, bool), rng.random(batch) < 0.4, rng.random(batch) < 0.8]
+    for needed in masks:
+        got = f(jnp.asarray(needed), x, w, other)
+        want = _reference(jnp.asarray(needed), x, w, other)
+        np.testing.assert_array_equal(got["ok"], want["ok"])
+        np.testing.assert_allclose(got["root"], want["root"], rtol=1e-6, atol=0)
+        np.testing.assert_array_equal(np.asarray(got["root"])[~needed], -1.0)  # untouched where not needed
+
+
+def test_where_needed_unbatched_and_with_unbatched_arguments():
+    """Unbatched it is a lax.cond; an argument shared by the batch (w) is broadcast."""
+    one = jax.jit(lambda n, x: batching.where_needed(n, _fn, (x, jnp.float32(2.0)), {"root": x, "ok": False}))
+    np.testing.assert_allclose(one(True, jnp.float32(1.0))["root"], np.sqrt(2.0), rtol=1e-6)
+    assert float(one(False, jnp.float32(1.0))["root"]) == 1.0
+    x = jnp.asarray([1.0, 1.5, 0.7], jnp.float32)
+    needed = jnp.asarray([True, False, True])
+    got = jax.vmap(lambda n, xi: batching.where_needed(n, _fn, (xi, jnp.float32(2.0)), {"root": xi, "ok": False}))(
+        needed, x
+    )
+    np.testing.assert_allclose(got["root"], [np.sqrt(2.0), 1.5, np.sqrt(2.0)], rtol=1e-6)
+
+
+def test_where_needed_dense_is_plain_where():
+    x = jnp.asarray([1.0, 3.0], jnp.float32)
+    other = {"root": jnp.zeros(2), "ok": jnp.zeros(2, bool)}
+    f = jax.vmap(lambda n, xi, o: batching.where_needed(n, _fn, (xi, xi), o, dense=True))
+    got = f(jnp.asarray([True, False]), x, other)
+    want = _reference(jnp.asarray([True, False]), x, x, other)
+    np.testing.assert_array_equal(got["root"], want["root"])
+
+
+def test_the_loop_plans_the_same_on_the_gathered_path(monkeypatch):
+    """The loop with the plan stage's IK and Cartesian segment computed only for the rollouts that
+    plan on a tick, against every rollout computing them (dense): the same plans, switches, paths
+    and metrics, to float32 rounding, on a batch whose rollouts plan on different ticks."""
+    cfg = C.replace(C.Config(), {"planner.planning": "parallel"})  # stop-and-go plans on a common 1 s beat
+    exp = servo.build("ball", cfg, horizon_s=3.0, repeats=1, seed=3)
+    sc = jax.tree.map(lambda x: x[:8], exp.scenarios)
+    params = loop.cross([loop.default_params(exp.task.wc.config)], sc)[0]
+
+    def run():  # traced anew each call, so the monkeypatch below takes effect
+        return jax.jit(jax.vmap(lambda p, s: loop.rollout(exp.task, p, s, trace=True)))(params, sc)
+
+    gathered = run()
+    where = batching.where_needed
+    monkeypatch.setattr(batching, "where_needed", lambda *a, **k: where(*a, **{**k, "dense": True}))
+    dense = run()
+    boundary = np.asarray(gathered[1].boundary)
+    assert boundary.any(axis=0).sum() > boundary.all(axis=0).sum(), "the rollouts should plan on different ticks"
+    leaves = jax.tree_util.tree_leaves_with_path(gathered)
+    for (path, a), b in zip(leaves, jax.tree.leaves(dense), strict=True):
+        a, b = np.asarray(a), np.asarray(b)
+        if a.dtype.kind in "bi":
+            np.testing.assert_array_equal(a, b, err_msg=jax.tree_util.keystr(path))
+        else:
+            np.testing.assert_allclose(a, b, atol=LOOP_SPARSE_VS_DENSE_TOL, rtol=0, err_msg=jax.tree_util.keystr(path))
