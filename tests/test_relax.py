@@ -7,7 +7,7 @@ import jax
 import numpy as np
 import pytest
 
-from hvs_jax import config, loop, metrics
+from hvs_jax import batching, config, loop, metrics
 from hvs_jax.experiments import servo
 
 TOL_M = loop.SUCCESS_TOL_M
@@ -51,10 +51,14 @@ def test_event_code_sets_one_bit_per_flag():
     assert int(metrics.event_code(False, False, False, True)) == 0b1000
 
 
-def test_relaxed_at_vanishing_temperatures_is_the_hard_loop():
+def test_relaxed_at_vanishing_temperatures_is_the_hard_loop(monkeypatch):
     """Relaxation(1e-6 m everywhere, the depth planes kept): the Master's probability is 0 or 1,
     the discount steps at 2 cm, so every metric (bar the checksum, which leaves out the relaxed
-    Master's choice) and the estimate s per tick are the hard loop's."""
+    Master's choice) and the estimate s per tick are the hard loop's. Both plan densely, as the
+    relaxed loop always does (the hard loop's gathered plan stage differs from it by float32
+    rounding, tests/test_batching.py), so the comparison is bit for bit."""
+    where = batching.where_needed
+    monkeypatch.setattr(batching, "where_needed", lambda *a, **k: where(*a, **{**k, "dense": True}))
     exp = servo.build("ball", config.Config(), seed=1, horizon_s=3.0, execution="kinematic")
     relaxed = dataclasses.replace(exp.task, relax=loop.Relaxation(TINY_M, TINY_M, TINY_M, TINY_M, dither_depth=False))
     p = loop.default_params(exp.task.wc.config)
