@@ -17,16 +17,22 @@ arguments, whichever other rollouts share the batch.
 
 It has no reverse-mode derivative (a `jax.custom_batching.custom_vmap`): the relaxed loop
 that `hvs tune` differentiates keeps `jnp.where` (`dense=True`). Under jit over a batch
-sharded across devices the gathering must be per device, or it gathers across them:
-`loop.batched_rollout` vmaps the batch as (devices, rollouts per device), so the gathering
-runs along the inner axis, and the outer one is the sharded one.
+sharded across devices the gathering must be per device, or it gathers across them: when
+the device count divides the batch, the batched rule splits it as (devices, rollouts per
+device), the way `parallel.shard_batch` lays it out, and gathers within each device's block.
+(Vmapping the whole loop twice, over devices and then rollouts, does the same but traces the
+loop's tick once per level: ~5 s more per compile of the loop on 2 cores.)
 """
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from jax.custom_batching import custom_vmap
+
+from hvs_jax import parallel
 
 CHUNK = 32  # rollouts per gathered chunk: ~1 in 10 of a device's 512 plan on a tick (assumed)
 
@@ -51,22 +57,36 @@ def where_needed(needed, fn, args: tuple, otherwise, chunk: int = CHUNK, dense: 
             return x if b else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x))
 
         needed, args, otherwise = jax.tree.map(batched, (needed, args, otherwise), tuple(in_batched))
-        k = min(chunk, axis_size)
-        n_chunks = -(-axis_size // k)
-        order = jnp.argsort(~needed, stable=True)  # the rollouts that need fn first, in batch order
-        order = jnp.concatenate([order, order[: n_chunks * k - axis_size]])
-        count = jnp.sum(needed, dtype=jnp.int32)
-
-        def body(carry):
-            c, out = carry
-            slot = c * k + jnp.arange(k)
-            idx = jax.lax.dynamic_slice(order, (c * k,), (k,))
-            res = jax.vmap(fn)(*jax.tree.map(lambda x: x[idx], args))
-            dest = jnp.where(slot < count, idx, axis_size)  # out of bounds: dropped
-            out = jax.tree.map(lambda o, r: o.at[dest].set(r, mode="drop"), out, res)
-            return c + 1, out
-
-        _, out = jax.lax.while_loop(lambda cs: cs[0] * k < count, body, (jnp.int32(0), otherwise))
+        groups = parallel.n_devices() if axis_size % parallel.n_devices() == 0 else 1
+        one = functools.partial(_gathered, fn, min(chunk, axis_size // groups))
+        if groups == 1:
+            out = one(needed, args, otherwise)
+        else:  # each device's block of the batch on its own
+            split = lambda x: x.reshape((groups, axis_size // groups) + x.shape[1:])  # noqa: E731
+            out = jax.vmap(one)(*jax.tree.map(split, (needed, args, otherwise)))
+            out = jax.tree.map(lambda x: x.reshape((axis_size,) + x.shape[2:]), out)
         return out, jax.tree.map(lambda _: True, out)
 
     return run(needed, args, otherwise)
+
+
+def _gathered(fn, k: int, needed, args, otherwise):
+    """where(needed, vmap(fn)(*args), otherwise) over a batch (leading axis), fn run on the needed
+    rollouts only: gathered needed-first in batch order, in chunks of k, and scattered back."""
+    n = needed.shape[0]
+    n_chunks = -(-n // k)
+    order = jnp.argsort(~needed, stable=True)  # the rollouts that need fn first, in batch order
+    order = jnp.concatenate([order, order[: n_chunks * k - n]])
+    count = jnp.sum(needed, dtype=jnp.int32)
+
+    def body(carry):
+        c, out = carry
+        slot = c * k + jnp.arange(k)
+        idx = jax.lax.dynamic_slice(order, (c * k,), (k,))
+        res = jax.vmap(fn)(*jax.tree.map(lambda x: x[idx], args))
+        dest = jnp.where(slot < count, idx, n)  # out of bounds: dropped
+        out = jax.tree.map(lambda o, r: o.at[dest].set(r, mode="drop"), out, res)
+        return c + 1, out
+
+    _, out = jax.lax.while_loop(lambda cs: cs[0] * k < count, body, (jnp.int32(0), otherwise))
+    return out

@@ -484,28 +484,28 @@ def rollout(task: Task, p: LoopParams, sc: Scenario, trace: bool = False):
     step = lambda c, x: tick(task, p, reg, he, c, x)  # noqa: E731
     if task.relax is not None:  # gradients: recompute each tick on the way back, keep only the carry
         step = jax.checkpoint(step)
-    final, tr = jax.lax.scan(step, init_state(task, p, sc), (ticks, sc.target_pos_m, quats, keys, goal_ticks))
+    state0 = _batched_like(init_state(task, p, sc), sc.goal_tick)
+    final, tr = jax.lax.scan(step, state0, (ticks, sc.target_pos_m, quats, keys, goal_ticks))
     return (final.metrics, tr) if trace else final.metrics
+
+
+def _batched_like(tree, per_rollout):
+    """`tree`, every leaf made to depend on `per_rollout` (a value of this rollout's own) without
+    changing it: under vmap every leaf is then batched. The scan's carry is then batched from its
+    first tick, and vmap's batching of the scan finds it in one pass over the tick, not one
+    pass per carry leaf that only a later tick makes batched (each pass re-batches the whole
+    tick: ~5 s of every compile of the loop on 2 cores). Unbatched it is a no-op select."""
+    same = per_rollout == per_rollout  # True
+    return jax.tree.map(lambda x: jnp.where(same, x, x), tree)
 
 
 @functools.lru_cache(maxsize=16)
 def batched_rollout(task: Task):
     """jit(vmap(rollout)) over (LoopParams, Scenario) batches; one compiled function per task.
 
-    The batch is vmapped as (devices, rollouts per device) when the device count divides it
-    (`parallel.padded_size`), so that the plan stage's gathering of the rollouts that plan on a
-    tick (`batching.where_needed`) runs on each device's own rollouts: the outer axis is the one
-    the batch is sharded along."""
-    one = jax.vmap(lambda p, sc: rollout(task, p, sc))
-
-    def batched(p, sc):
-        n = jax.tree.leaves(sc)[0].shape[0]
-        k = parallel.n_devices() if n % parallel.n_devices() == 0 else 1
-        split = functools.partial(jax.tree.map, lambda x: x.reshape((k, n // k) + x.shape[1:]))
-        out = jax.vmap(one)(split(p), split(sc))
-        return jax.tree.map(lambda x: x.reshape((n,) + x.shape[2:]), out)
-
-    return jax.jit(batched)
+    The plan stage gathers the rollouts that plan on a tick within each device's block of the
+    batch (`batching.where_needed`)."""
+    return jax.jit(jax.vmap(lambda p, sc: rollout(task, p, sc)))
 
 
 def cross(params: list[LoopParams], scenarios: Scenario) -> tuple[LoopParams, Scenario]:

@@ -9,7 +9,10 @@ from hvs_jax import batching, loop
 from hvs_jax import config as C
 from hvs_jax.experiments import servo
 
-LOOP_SPARSE_VS_DENSE_TOL = 1e-5  # m, rad: float32 rounding of the same solves in another fusion (4e-7 seen)
+# m, rad: float32 rounding of the same solves in another fusion (1e-7 on the first tick that
+# differs), grown by the closed loop over the 30 ticks (6e-5 rad seen); a rollout handed another's
+# plan is off by centimetres, and the plans, switches and counts must agree exactly.
+LOOP_SPARSE_VS_DENSE_TOL = 2e-4
 
 
 def _fn(x, w):
