@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import hvs_jax  # noqa: F401  (XLA flags before jax starts)
-from hvs_jax import batching, bench, kinematics, loop, metrics, parallel
+from hvs_jax import batching, bench, kinematics, loop, metrics, parallel, workcell
 from hvs_jax.planner import cartesian, ik, segments, trajectory
 
 HORIZON_S = 2.0  # the bench's loop horizon
@@ -70,18 +70,19 @@ def plan_fractions(batch: int, seed: int) -> dict:
     return {"plan_now": float(np.mean(tr.plan_now)), "boundary": float(np.mean(tr.boundary))}
 
 
-def per_rollout_s(fn, args, repeats: int = 5) -> float:
-    """Best wall seconds per rollout of jit(vmap(fn)) over args (leading axis: the batch, sharded)."""
+def per_rollout_s(fn, args, repeats: int = 5):
+    """(best wall seconds per rollout, the result) of jit(vmap(fn)) over args (leading axis: the
+    batch, sharded)."""
     args = parallel.shard_batch(args)
     f = jax.jit(jax.vmap(fn))
-    jax.block_until_ready(f(*args))
+    out = jax.block_until_ready(f(*args))
     n = jax.tree.leaves(args)[0].shape[0]
-    return bench.best_time(lambda: jax.block_until_ready(f(*args)), repeats) / n
+    return bench.best_time(lambda: jax.block_until_ready(f(*args)), repeats) / n, out
 
 
 def stage_costs(batch: int, seed: int) -> dict:
     """Per rollout and call [s]: sensing, one Eq. 2 solve, one segment plan, a sample, the success test."""
-    wc = bench.workcell_lib.load()
+    wc = workcell.load()
     rng = np.random.default_rng(seed)
     q0 = jnp.asarray(wc.home_q + rng.normal(0.0, 0.05, (batch, 6)), jnp.float32)
     q1 = jnp.asarray(wc.home_q + rng.normal(0.0, 0.05, (batch, 6)), jnp.float32)
@@ -92,22 +93,18 @@ def stage_costs(batch: int, seed: int) -> dict:
     v_max = jnp.broadcast_to(jnp.asarray(arm.max_velocity_rad_s, jnp.float32), (batch, 6))
     a_max = jnp.broadcast_to(jnp.asarray(arm.max_acceleration_rad_s2, jnp.float32), (batch, 6))
     plan = lambda q0, q1, v, am, w: cartesian.plan_segment(wc, q0, q1, v, am, w, wc.config.planner.path)  # noqa: E731
-    seg = jax.jit(jax.vmap(plan))(q0, q1, v_max, a_max, w)
+    plan_s, seg = per_rollout_s(plan, (q0, q1, v_max, a_max, w))  # the segments the sample times
     t = jnp.asarray(rng.uniform(0.0, 2.0, batch), jnp.float32)
     geo = metrics.Geometry.of(wc)
-    costs = {
+    solve = lambda q, y, a, w: ik.solve_one(wc, q, y, a, w, q_ref=q, iterations=segments.IK_ITERATIONS).q  # noqa: E731
+    touch = lambda tip, aim: metrics.criterion("touch", geo, 0.005, tip, aim, aim, jnp.eye(3))[0]  # noqa: E731
+    return {
         "sensing (five cameras, scene kinematics, fusion)": bench.sensing_per_rollout_s(wc, batch, seed),
-        f"Eq. 2 solve ({segments.IK_ITERATIONS} LM steps)": per_rollout_s(
-            lambda q, y, a, w: ik.solve_one(wc, q, y, a, w, q_ref=q, iterations=segments.IK_ITERATIONS).q,
-            (q0, y, a, w),
-        ),
-        f"segment plan ({wc.config.planner.path})": per_rollout_s(plan, (q0, q1, v_max, a_max, w)),
-        "trajectory sample": per_rollout_s(lambda s, t: trajectory.sample(s, t)[0], (seg, t)),
+        f"Eq. 2 solve ({segments.IK_ITERATIONS} LM steps)": per_rollout_s(solve, (q0, y, a, w))[0],
+        f"segment plan ({wc.config.planner.path})": plan_s,
+        "trajectory sample": per_rollout_s(lambda s, t: trajectory.sample(s, t)[0], (seg, t))[0],
+        "success test (metrics.criterion)": per_rollout_s(touch, (y, y + 0.01))[0],
     }
-    costs["success test (metrics.criterion)"] = per_rollout_s(
-        lambda tip, aim: metrics.criterion("touch", geo, 0.005, tip, aim, aim, jnp.eye(3))[0], (y, y + 0.01)
-    )
-    return costs
 
 
 def main(argv=None) -> None:
