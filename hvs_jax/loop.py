@@ -38,8 +38,8 @@ import jax.numpy as jnp
 from jax.tree_util import register_dataclass
 
 from hvs_jax import goal as goal_lib
-from hvs_jax import kinematics, parallel, physics
 from hvs_jax import metrics as metrics_lib
+from hvs_jax import parallel, physics
 from hvs_jax.metrics import INTERNAL_METRICS, SUCCESS_TOL_M, Metrics, soft_progress  # noqa: F401  (loop API)
 from hvs_jax.params import LoopParams, default_params, replace_values, with_mode  # noqa: F401  (loop API)
 from hvs_jax.planner import ik, rate, segments, trajectory
@@ -194,7 +194,7 @@ def _operator_mocap(task: Task, mocap, target_pos):
 def init_state(task: Task, p: LoopParams, sc: Scenario) -> LoopState:
     wc = task.wc
     q0 = jnp.asarray(sc.q0, jnp.float32)
-    y0, R0 = kinematics.tip_pose(wc, q0)
+    y0, a0 = ik.tip_and_axis(wc, q0)  # the planner's own tip kinematics (planner.chain)
     v = p.values
     return LoopState(
         qpos=q0,
@@ -202,14 +202,14 @@ def init_state(task: Task, p: LoopParams, sc: Scenario) -> LoopState:
         sense=sense.SenseState.init(task.schedule),
         master=master.MasterState.init(y0),
         predict=predict.PredictState.init(y0),
-        plan=segments.PlanState.init(q0, y0, R0[:, 2], v.arm.max_velocity_rad_s, v.arm.max_acceleration_rad_s2),
-        rate=rate.RateState.init(q0, R0[:, 2]),
+        plan=segments.PlanState.init(q0, y0, a0, v.arm.max_velocity_rad_s, v.arm.max_acceleration_rad_s2),
+        rate=rate.RateState.init(q0, a0),
         metrics=metrics_lib.init_metrics(task.n_ticks * wc.config.sim.tick_s),
     )
 
 
 def _scene(task: Task, st: LoopState, target_pos, target_quat):
-    """The true scene at the tick's start: mocap poses and mjx kinematics (cameras included)."""
+    """The true scene at the tick's start: mocap poses and the world poses they give (hvs_jax.scene)."""
     wc, s = task.wc, task.sensing
     mocap = jnp.asarray(wc.mocap_pos0)
     mocap = mocap.at[s.target.mocap].set(target_pos)

@@ -51,3 +51,26 @@ def sweep_one_shot(sweep_spec_path, tmp_path_factory):
     out = tmp_path_factory.mktemp("one_shot")
     summary = sweep.run(sweep.load_spec(sweep_spec_path), out)
     return out, summary
+
+
+# The files that take longest (warm, 2 cores, measured 2026-12-18: test_tune ~2.5 min, the
+# others 0.5-1.5 min each), collected first: pytest-xdist (`--dist loadfile`) hands files to
+# the workers in collection order, so a long file collected last keeps one worker busy while
+# the other has nothing left to do.
+SLOW_FILES_FIRST = (
+    "test_tune.py",
+    "test_sweep_store.py",
+    "test_parallel.py",
+    "test_tracking.py",
+    "test_enum_values.py",
+    "test_physics.py",
+    "test_sweep.py",
+    "test_cartesian.py",
+    "test_loop.py",
+    "test_estimators.py",
+)
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(SLOW_FILES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest keep their order

@@ -1,5 +1,7 @@
 """MoveIt's Cartesian path (paper Sec. 2.3): the tip moves on the straight line between poses."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -18,19 +20,31 @@ VEL_TOL = 1e-4  # relative: the trapezoid's limit speed is reached exactly
 @pytest.fixture(scope="module")
 def ends(wc):
     """Two arm poses 35 cm apart with the tool towards the operator, by IK from home."""
-    y0, _ = kinematics.tip_pose(wc, jnp.asarray(wc.home_q))
+    y0, _ = jax.jit(lambda q: kinematics.tip_pose(wc, q))(jnp.asarray(wc.home_q))
     a = jnp.asarray(TOWARD_OPERATOR, jnp.float32)
-    q0 = ik.solve_one(wc, wc.home_q, y0 + jnp.array([-0.15, -0.05, -0.1]), a, iterations=60)
-    q1 = ik.solve_one(wc, q0.q, y0 + jnp.array([0.15, -0.1, 0.1]), a, iterations=60)
+    solve = jax.jit(lambda q, y: ik.solve_one(wc, q, y, a, iterations=60))  # one compile, not eager ops
+    q0 = solve(jnp.asarray(wc.home_q, jnp.float32), y0 + jnp.array([-0.15, -0.05, -0.1]))
+    q1 = solve(q0.q, y0 + jnp.array([0.15, -0.1, 0.1]))
     assert bool(q0.converged) and bool(q1.converged)
     return q0.q, q1.q
 
 
 def _tip_path(wc, seg):
-    t = jnp.linspace(0.0, seg.duration_s, SAMPLES)
-    q, qd, _ = jax.vmap(lambda tt: trajectory.sample(seg, tt))(t)
-    tips = jax.vmap(lambda qq: kinematics.tip_pose(wc, qq)[0])(q)
+    tips, qd = _tip_path_fn(wc)(seg)
     return np.asarray(tips), np.asarray(qd)
+
+
+@functools.cache
+def _tip_path_fn(wc):
+    """The tip's path and the joint velocities at SAMPLES instants of a segment, jitted once per workcell."""
+
+    @jax.jit
+    def path(seg):
+        t = jnp.linspace(0.0, seg.duration_s, SAMPLES)
+        q, qd, _ = jax.vmap(lambda tt: trajectory.sample(seg, tt))(t)
+        return jax.vmap(lambda qq: kinematics.tip_pose(wc, qq)[0])(q), qd
+
+    return path
 
 
 def _off_line_m(tips):

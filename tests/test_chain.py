@@ -54,11 +54,14 @@ def test_matches_mjx_and_mujoco_c(wc, wc_high, which):
     w = wc if which == "default" else wc_high
     ch = chain_lib.chain_from_workcell(w)
     qs = _qs(1 if which == "default" else 2)
-    for name, site in _sites(w).items():
+    sites = _sites(w)
+    # every site's MJX reference in one jitted program (eager, its ops dispatch one by one: ~20 s)
+    mjx_refs = jax.jit(lambda q: {name: kin.pose_and_jacobian(w, q, site) for name, site in sites.items()})(qs)
+    for name, site in sites.items():
         pos, rot, jac = (np.asarray(x, np.float64) for x in _chain_fn(ch, site)(qs))
         assert pos.shape == (N_CONFIGS, 3) and rot.shape == (N_CONFIGS, 3, 3)
         assert jac.shape == (N_CONFIGS, 6, 6)
-        refs = (("mjx", kin.pose_and_jacobian(w, qs, site)), ("mujoco C", _mujoco_c(w.mj_model, qs, site)))
+        refs = (("mjx", mjx_refs[name]), ("mujoco C", _mujoco_c(w.mj_model, qs, site)))
         for ref_name, ref in refs:
             rp, rr, rj = (np.asarray(x, np.float64) for x in ref)
             err = f"{name} vs {ref_name} ({which})"

@@ -89,13 +89,14 @@ def test_execute_holds_the_reference_on_the_125_hz_grid(wc):
     seg = trajectory.plan_segment(q0, q0 + 0.2, jnp.full(6, 2.0), jnp.full(6, 1.4))
     k, dt, steps, step0, t0 = 4, wc.config.sim.timestep_s, 10, 50, 0.3
     got = jax.jit(lambda: physics.execute(wc, seg, t0, q0, jnp.zeros(6), steps, k, step0))()
+    step = jax.jit(lambda qpos, qvel, q_ref: physics.step(wc, qpos, qvel, q_ref))  # one compile, not 10 eager steps
     qpos, qvel, q_ref = q0, jnp.zeros(6), None
     for j in range(steps):
         n = step0 + j
         if q_ref is None or n % k == 0:  # a control instant: latch the reference of the period's end
             period_end = (n // k + 1) * k
             q_ref = trajectory.sample(seg, t0 + (period_end - step0) * dt)[0]
-        qpos, qvel = physics.step(wc, qpos, qvel, q_ref)
+        qpos, qvel = step(qpos, qvel, q_ref)
     np.testing.assert_allclose(np.asarray(got[0]), np.asarray(qpos), atol=1e-6)
     every_step = jax.jit(lambda: physics.execute(wc, seg, t0, q0, jnp.zeros(6), steps, 1, step0))()
     assert not np.allclose(np.asarray(got[0]), np.asarray(every_step[0]), atol=1e-7, rtol=0)

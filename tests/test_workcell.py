@@ -1,5 +1,6 @@
 """The workcell model: the interface contract's names, the config applied, the cameras' view."""
 
+import jax
 import mujoco
 import numpy as np
 import pytest
@@ -86,11 +87,11 @@ def test_no_cylinders_and_a_material(wc):
 
 def test_mjx_ray_sees_the_ball(wc):
     m = wc.mjx_model
-    d = mjx.camlight(m, mjx.kinematics(m, mjx.make_data(m)))
+    d = jax.jit(lambda: mjx.camlight(m, mjx.kinematics(m, mjx.make_data(m))))()  # jitted: one compile, not eager ops
     ball = np.asarray(d.xpos[wc.mj_model.body("target_ball").id])
     cam = np.asarray(d.cam_xpos[wc.ids.kinect_cams[0]])
     vec = (ball - cam) / np.linalg.norm(ball - cam)
-    dist, geom = mjx.ray(m, d, cam, vec, geomgroup=(1, 0, 0, 0, 1, 0))
+    dist, geom = jax.jit(lambda d, cam, vec: mjx.ray(m, d, cam, vec, geomgroup=(1, 0, 0, 0, 1, 0)))(d, cam, vec)
     assert int(geom) == wc.mj_model.geom("ball").id
     assert float(dist) == pytest.approx(np.linalg.norm(ball - cam) - 0.035, abs=1e-4)
 

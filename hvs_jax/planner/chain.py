@@ -269,6 +269,21 @@ def _forward(chain: Chain, q: jax.Array, site: int, with_jac: bool):
     return p_site, rot, jac
 
 
+def link_frames(chain: Chain, q: jax.Array) -> jax.Array:
+    """World frames T = [R | p] (n, 3, 4) of the chain's hinge bodies at arm joints q (6,), root
+    outwards: each body's xmat and xpos after its hinge has turned (mj_kinematics' recursion)."""
+    q = jnp.asarray(q, jnp.float32)
+    angles = q[np.asarray(chain.q_index)] - np.asarray(chain.qpos0, np.float32)
+    cos, sin = jnp.cos(angles), jnp.sin(angles)
+    T = jnp.asarray(_homogeneous(chain.root_rot, chain.root_pos)[:3], jnp.float32)
+    frames = []
+    for i in range(chain.n):
+        T = _apply_static(T, _homogeneous(chain.link_rot[i], chain.link_pos[i]))
+        T = _hinge(T, chain.jnt_axis[i], chain.jnt_pos[i], cos[i], sin[i])
+        frames.append(T)
+    return jnp.stack(frames)
+
+
 def fk(chain: Chain, q: jax.Array, site: int):
     """World pose of `site` (a site id of the chain) at arm joints q (6,): pos (3,), rot (3, 3)."""
     return _forward(chain, q, site, with_jac=False)

@@ -4,7 +4,8 @@
 
 `SensingSetup` holds what is static for an experiment (the target, the ray pattern, the
 geoms the rays can hit); `sense_kinects` and `sense_stereo` read the geom and camera poses
-of an `mjx.Data` on which `mjx.kinematics` and `mjx.camlight` have run.
+of a `scene.ScenePose` (`scene_kinematics`), or of an `mjx.Data` on which `mjx.kinematics`
+and `mjx.camlight` have run: the same fields.
 """
 
 from __future__ import annotations
@@ -15,8 +16,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.tree_util import register_dataclass
-from mujoco import mjx
 
+from hvs_jax import scene
 from hvs_jax.sensing import camera, fusion, kinect, raycast, stereo
 from hvs_jax.sensing.detection import Detection
 from hvs_jax.sensing.targets import TargetSpec, target_spec
@@ -59,22 +60,20 @@ def sensing_setup(wc: Workcell, target: str, rays_per_camera: int = 16, fusion: 
     )
 
 
-def scene_kinematics(wc: Workcell, qpos, mocap_pos, mocap_quat=None) -> mjx.Data:
-    """mjx kinematics + camera poses for arm joints qpos (6,) and mocap poses (nmocap, 3)."""
-    m = wc.mjx_model
-    d = mjx.make_data(m)
-    d = d.replace(qpos=d.qpos.at[:6].set(qpos), mocap_pos=mocap_pos)
-    if mocap_quat is not None:
-        d = d.replace(mocap_quat=mocap_quat)
-    return mjx.camlight(m, mjx.kinematics(m, d))
+def scene_kinematics(wc: Workcell, qpos, mocap_pos, mocap_quat=None) -> scene.ScenePose:
+    """World poses of bodies, geoms, sites and cameras for arm joints qpos (6,) and mocap poses
+    (nmocap, 3), (nmocap, 4): mjx.kinematics + mjx.camlight's numbers, in closed form (hvs_jax.scene)."""
+    return scene.pose(scene.rig(wc), qpos, mocap_pos, mocap_quat)
 
 
-def _aim(d: mjx.Data, body: int, centre_body_m) -> jax.Array:
+def _aim(d: scene.ScenePose, body: int, centre_body_m) -> jax.Array:
     """World centre of a target's bounding sphere."""
     return d.xpos[body] + d.xmat[body] @ jnp.asarray(centre_body_m)
 
 
-def sense_kinects(s: SensingSetup, p: kinect.KinectParams, reg: kinect.Registration, d: mjx.Data, key) -> Detection:
+def sense_kinects(
+    s: SensingSetup, p: kinect.KinectParams, reg: kinect.Registration, d: scene.ScenePose, key
+) -> Detection:
     """Detections of the four Kinects, each (4, ...)."""
     cams = jnp.asarray(s.kinect_cams)
     cam_pos, cam_rot = d.cam_xpos[cams], d.cam_xmat[cams].reshape(-1, 3, 3)
@@ -92,7 +91,7 @@ def sense_kinects(s: SensingSetup, p: kinect.KinectParams, reg: kinect.Registrat
 
 
 def sense_stereo(
-    s: SensingSetup, p: stereo.StereoParams, he: stereo.HandEye, d: mjx.Data, key, dither: bool = False
+    s: SensingSetup, p: stereo.StereoParams, he: stereo.HandEye, d: scene.ScenePose, key, dither: bool = False
 ) -> Detection:
     """The EinH stereo's detection (camera pose from the arm's joints through FK); `dither`
     (static): the relaxed loop's smooth depth planes (stereo.dither_depth)."""
@@ -119,13 +118,13 @@ def sense_stereo(
     )
 
 
-def einh_margin_m(p: stereo.StereoParams, d: mjx.Data, s: SensingSetup, point_world) -> jax.Array:
+def einh_margin_m(p: stereo.StereoParams, d: scene.ScenePose, s: SensingSetup, point_world) -> jax.Array:
     """How far inside the EinH frustum `point_world` lies, for the Master (Sec. 2.1)."""
     cam_pos, cam_rot = d.cam_xpos[s.einh_cam], d.cam_xmat[s.einh_cam].reshape(3, 3)
     return stereo.frustum_margin_m(p, cam_pos, cam_rot, point_world)
 
 
-def einh_entry_margins_m(p: stereo.StereoParams, d: mjx.Data, s: SensingSetup, point_world) -> jax.Array:
+def einh_entry_margins_m(p: stereo.StereoParams, d: scene.ScenePose, s: SensingSetup, point_world) -> jax.Array:
     """[inside, range] margins [m] of `point_world` in the EinH frustum under s.hysteresis_on,
     for the Master's EtoH -> EinH rule (Sec. 2.1; camera.entry_margins_m)."""
     cam_pos, cam_rot = d.cam_xpos[s.einh_cam], d.cam_xmat[s.einh_cam].reshape(3, 3)
@@ -206,7 +205,7 @@ def sense(
     reg: kinect.Registration,
     he: stereo.HandEye,
     st: SenseState,
-    d: mjx.Data,
+    d: scene.ScenePose,
     tick,
     key,
     dither: bool = False,
