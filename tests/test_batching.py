@@ -13,6 +13,9 @@ from hvs_jax.experiments import servo
 # differs), grown by the closed loop over the 30 ticks (6e-5 rad seen); a rollout handed another's
 # plan is off by centimetres, and the plans, switches and counts must agree exactly.
 LOOP_SPARSE_VS_DENSE_TOL = 2e-4
+# m: a sensor output that moves by more than this between the two paths has flipped a quantum (a
+# depth plane, a ray at the silhouette: millimetres); their own rounding moves it by ~1e-6.
+SENSOR_QUANTUM_TOL_M = 1e-4
 
 
 def _fn(x, w):
@@ -63,10 +66,38 @@ def test_where_needed_dense_is_plain_where():
     np.testing.assert_array_equal(got["root"], want["root"])
 
 
+def _sensor_flip_tick(a: loop.Trace, b: loop.Trace) -> np.ndarray:
+    """Per rollout, the first tick at which a sensor's output differs between two traces by more
+    than rounding (a detection flag, or a position by over SENSOR_QUANTUM_TOL_M); n_ticks if none."""
+    differs = []
+    for name in ("etoh_m", "einh_m", "kinect_m"):
+        x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
+        differs.append((np.abs(x - y) > SENSOR_QUANTUM_TOL_M).reshape(x.shape[:2] + (-1,)).any(-1))
+    for name in ("etoh_ok", "einh_ok", "kinect_ok"):
+        x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
+        differs.append((x != y).reshape(x.shape[:2] + (-1,)).any(-1))
+    differs = np.any(differs, axis=0)  # (rollouts, ticks)
+    return np.where(differs.any(axis=1), differs.argmax(axis=1), differs.shape[1])
+
+
+def _assert_same(a, b, name):
+    a, b = np.asarray(a), np.asarray(b)
+    if a.dtype.kind in "biu":
+        np.testing.assert_array_equal(a, b, err_msg=name)
+    else:
+        np.testing.assert_allclose(a, b, atol=LOOP_SPARSE_VS_DENSE_TOL, rtol=0, err_msg=name)
+
+
 def test_the_loop_plans_the_same_on_the_gathered_path(monkeypatch):
     """The loop with the plan stage's IK and Cartesian segment computed only for the rollouts that
     plan on a tick, against every rollout computing them (dense): the same plans, switches, paths
-    and metrics, to float32 rounding, on a batch whose rollouts plan on different ticks."""
+    and metrics, to float32 rounding, on a batch whose rollouts plan on different ticks.
+
+    The closed loop carries the two paths' rounding (~1e-6 rad) into the sensors, whose outputs
+    are quantised (30 depth planes, rays at the silhouette): a quantum may flip (a ~mm step)
+    late in a rollout, and from that tick on the two are different rollouts. Each rollout is
+    compared up to that tick, where its arm must still agree to rounding (the flip is the sensor's,
+    not a plan handed to the wrong rollout), and its final metrics if none flipped."""
     cfg = C.replace(C.Config(), {"planner.planning": "parallel"})  # stop-and-go plans on a common 1 s beat
     exp = servo.build("ball", cfg, horizon_s=3.0, repeats=1, seed=3)
     sc = jax.tree.map(lambda x: x[:8], exp.scenarios)
@@ -79,12 +110,22 @@ def test_the_loop_plans_the_same_on_the_gathered_path(monkeypatch):
     where = batching.where_needed
     monkeypatch.setattr(batching, "where_needed", lambda *a, **k: where(*a, **{**k, "dense": True}))
     dense = run()
-    boundary = np.asarray(gathered[1].boundary)
-    assert boundary.any(axis=0).sum() > boundary.all(axis=0).sum(), "the rollouts should plan on different ticks"
-    leaves = jax.tree_util.tree_leaves_with_path(gathered)
-    for (path, a), b in zip(leaves, jax.tree.leaves(dense), strict=True):
-        a, b = np.asarray(a), np.asarray(b)
-        if a.dtype.kind in "bi":
-            np.testing.assert_array_equal(a, b, err_msg=jax.tree_util.keystr(path))
-        else:
-            np.testing.assert_allclose(a, b, atol=LOOP_SPARSE_VS_DENSE_TOL, rtol=0, err_msg=jax.tree_util.keystr(path))
+    (m_g, tr_g), (m_d, tr_d) = gathered, dense
+    flip = _sensor_flip_tick(tr_g, tr_d)
+    n_ticks = exp.task.n_ticks
+    planned = np.asarray(tr_g.plan_now)
+    for i, t in enumerate(flip):  # the plan stage ran inside every compared window
+        assert planned[i, 1:t].sum() >= 2, (i, t, "compare at least two plans after the first tick")
+    boundary = np.asarray(tr_g.boundary)
+    window = np.arange(n_ticks)[None] < flip[:, None]
+    assert (boundary & window).any(axis=0).sum() > (boundary | ~window).all(axis=0).sum(), "plans on different ticks"
+    trace_leaves = jax.tree_util.tree_leaves_with_path(tr_g)
+    for (path, a), b in zip(trace_leaves, jax.tree.leaves(tr_d), strict=True):
+        for i, t in enumerate(flip):
+            _assert_same(np.asarray(a)[i, :t], np.asarray(b)[i, :t], f"rollout {i}{jax.tree_util.keystr(path)}")
+            if t < n_ticks and path[0].name in ("qpos", "tip_m"):  # the arm the sensors saw, at the flip
+                _assert_same(np.asarray(a)[i, t], np.asarray(b)[i, t], f"rollout {i}{jax.tree_util.keystr(path)}")
+    unflipped = flip == n_ticks
+    assert unflipped.sum() >= len(flip) // 2, flip
+    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(m_g), jax.tree.leaves(m_d), strict=True):
+        _assert_same(np.asarray(a)[unflipped], np.asarray(b)[unflipped], jax.tree_util.keystr(path))
