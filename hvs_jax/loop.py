@@ -67,9 +67,12 @@ class Relaxation:
 SOFT_METRICS = Relaxation()  # the soft metrics' temperatures when the loop is hard
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True)
 class Task:
-    """Static description of one experiment's loop; hashed by identity (a jit static arg).
+    """Static description of one experiment's loop; compared and hashed by value (a jit static arg),
+    its Workcell and SensingSetup by identity: Tasks built alike on the same workcell
+    (`workcell.load` and `sense.sensing_setup` return one object per set of arguments) are equal
+    and share `batched_rollout`'s compiled function.
 
     Rates, latencies, timing, planning and execution come from the workcell's config
     (static keys); the rest is the experiment's protocol.

@@ -8,6 +8,7 @@ spec, then puts it on the device for MJX. Jitted code only ever sees the integer
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -238,17 +239,26 @@ def _check_arm_model(arm: mujoco.MjModel, full: mujoco.MjModel) -> None:
 
 
 def load(config: config_lib.Config | str | Path | None = None) -> Workcell:
-    """Compile the workcell for `config` (a Config, a TOML path, or None for the defaults)."""
+    """Compile the workcell for `config` (a Config, a TOML path, or None for the defaults).
+
+    One Workcell per distinct Config in a process: equal configs give the same object (cached),
+    so the loop Tasks built on it are equal and share their compiled functions (`loop.Task`).
+    Treat it as read-only: copy `mj_model` before changing it."""
     cfg = config if isinstance(config, config_lib.Config) else config_lib.load(config)
+    problem = _lock.check_mjx_pair()
+    if problem:  # mjx.put_model would fail with an AttributeError from inside MJX
+        raise RuntimeError(problem)
+    return _compile(cfg)
+
+
+@functools.lru_cache(maxsize=16)
+def _compile(cfg: config_lib.Config) -> Workcell:
     spec = mujoco.MjSpec.from_file(str(xml_path()))
     _apply_config(spec, cfg)
     mj_model = spec.compile()
     _check_gravity(mj_model)
     ids = _resolve_ids(mj_model, cfg)
     assert ids.arm_qpos == tuple(range(6)), "the arm joints must be qpos[0:6] (interface contract)"
-    problem = _lock.check_mjx_pair()
-    if problem:  # mjx.put_model would fail with an AttributeError from inside MJX
-        raise RuntimeError(problem)
     # This process's first device: mjx's default, jax.devices()[0], belongs to process 0 only
     # under jax.distributed (a constant no other host could read).
     device = jax.local_devices()[0]

@@ -190,3 +190,36 @@ def test_default_step_tip_path_within_1_mm_of_the_reference(wc):
     assert np.linalg.norm(fine[-1] - fine[0]) > 0.2  # the tip moved far
     err = np.linalg.norm(coarse - fine, axis=-1)
     assert err.max() < TIP_PATH_TOL_M, f"tip path {err.max() * 1e3:.3f} mm off the 0.5 ms reference"
+
+
+PHYSICS_GRAD_TOL = 2e-4  # reverse mode against central differences of h = 1e-2 rad, float32 (3.4e-5 seen)
+FD_STEP_RAD = 1e-2
+LAG_MIN = 0.03  # the servos lag: at least 3 % of a weight moves from the reference to the start state
+
+
+def test_reverse_mode_through_the_servos_matches_finite_differences(wc):
+    """`hvs tune` with tune.execution = "physics" differentiates the loop through this stage: the
+    gradient of w . qpos at a tick's end (the loop's `execute_held`, 25 MJX steps, the reference
+    held per 125 Hz period) in the reference and in qpos at the tick's start, by reverse mode
+    through the MJX steps, against central differences. And it sees the tracking lag: a kinematic
+    execution would pass w to the reference exactly and nothing to the start state."""
+    _, _, ctrl, span = physics.grid(wc.config.sim)
+    n_refs = -(-span // ctrl) + 1
+    q0 = jnp.asarray(wc.home_q, jnp.float32)
+    ref = q0 + jnp.array([0.05, -0.04, 0.03, -0.05, 0.04, 0.05])
+    w = jnp.asarray(np.random.default_rng(0).normal(size=6), jnp.float32)
+
+    def end(q_ref, qpos0):
+        refs = jnp.broadcast_to(q_ref, (n_refs, 6))
+        return w @ physics.execute_held(wc, refs, 0, qpos0, jnp.zeros(6), 0)[0]
+
+    g_ref, g_q0 = (np.asarray(g) for g in jax.jit(jax.grad(end, argnums=(0, 1)))(ref, q0))
+    h = FD_STEP_RAD * np.eye(6, dtype=np.float32)
+    refs = jnp.concatenate([ref + h, ref - h, jnp.broadcast_to(ref, (12, 6))])
+    starts = jnp.concatenate([jnp.broadcast_to(q0, (12, 6)), q0 + h, q0 - h])
+    v = np.asarray(jax.jit(jax.vmap(end))(refs, starts)).reshape(4, 6)  # (a vmapped value_and_grad compiles slower)
+    fd_ref, fd_q0 = (v[0] - v[1]) / (2 * FD_STEP_RAD), (v[2] - v[3]) / (2 * FD_STEP_RAD)
+    np.testing.assert_allclose(g_ref, fd_ref, atol=PHYSICS_GRAD_TOL)
+    np.testing.assert_allclose(g_q0, fd_q0, atol=PHYSICS_GRAD_TOL)
+    assert np.abs(g_q0).max() > LAG_MIN * np.abs(w).max()
+    assert np.abs(g_ref - w).max() > LAG_MIN * np.abs(w).max()

@@ -212,8 +212,9 @@ def test_the_law_is_differentiable_in_its_gain_and_damping(wc, arm):
         (q, _), _ = jax.lax.scan(f, (arm["q0"], jnp.zeros(6)), None, length=50)
         return jnp.linalg.norm(ik.tip_and_axis(wc, q)[0] - aim)
 
-    g = jax.jit(jax.grad(distance, argnums=(0, 1)))(4.0, 0.05)
-    d = jax.jit(distance)
+    vg = jax.jit(jax.value_and_grad(distance, argnums=(0, 1)))  # one compile for both
+    g = vg(4.0, 0.05)[1]
+    d = lambda gain, damping: vg(gain, damping)[0]  # noqa: E731
     for got, (x, h) in zip(g, [((4.0, 0.05), (0.05, 0.0)), ((4.0, 0.05), (0.0, 0.002))]):
         fd = (d(x[0] + h[0], x[1] + h[1]) - d(x[0] - h[0], x[1] - h[1])) / (2 * max(h))
         assert np.isfinite(float(got)) and abs(float(fd)) > 1e-5

@@ -36,13 +36,14 @@ def test_grid_equals_single_runs(sweep_spec_path, sweep_one_shot):
     rows = _rows(sweep_one_shot[0] / "results.csv")
     exp = servo.build("bullseye", spec.base, seed=0)
     for si, setting in enumerate(spec.settings):
-        p = loop.default_params(C.replace(spec.base, setting))
-        m = servo.run(exp, p, modes=("hybrid",))
+        p = loop.with_mode(loop.default_params(C.replace(spec.base, setting)), "hybrid")
+        # the sweep's chunk size: the sweep's compiled function (the same task), run on one setting
+        m = loop.run_batch(exp.task, *loop.cross([p], exp.scenarios), pad_to=spec.chunk)
         mine = [r for r in rows if r[0] == str(si)]
         mine.sort(key=lambda r: int(r[1]))
-        ok = m["success"][0]
+        ok = m["success"]
         np.testing.assert_array_equal([int(r[2]) for r in mine], ok.astype(int))
-        np.testing.assert_allclose([float(r[3]) for r, o in zip(mine, ok) if o], m["time_to_goal_s"][0][ok], atol=1e-3)
+        np.testing.assert_allclose([float(r[3]) for r, o in zip(mine, ok) if o], m["time_to_goal_s"][ok], atol=1e-3)
         # time to goal and accuracy exist only for a successful action: blank otherwise, never a placeholder
         assert all((r[3] == "") == (not o) and (r[4] == "") == (not o) for r, o in zip(mine, ok))
 

@@ -101,10 +101,10 @@ def test_calibration_gradient_matches_finite_differences(wc, ts):
         err, ok = tracking.etoh_errors_m(wc, ts, kp, key, N_ROLLOUTS)
         return tracking.median_of_detected(err, ok)
 
-    f = jax.jit(median)
-    g = float(jax.jit(jax.grad(median))(0.0))
+    f = jax.jit(jax.value_and_grad(median))  # one compile for the gradient and the differences
+    g = float(f(0.0)[1])
     h = 1e-3
-    fd = (float(f(h)) - float(f(-h))) / (2 * h)
+    fd = (float(f(h)[0]) - float(f(-h)[0])) / (2 * h)
     assert g > 0  # larger registration errors, larger tracking error
     assert g == pytest.approx(fd, rel=FD_REL_TOL)
 

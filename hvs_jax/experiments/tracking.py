@@ -22,6 +22,7 @@ hand-eye errors.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 
 import jax
@@ -280,22 +281,34 @@ def require_detections(what: str, ok, sensor: str) -> None:
         )
 
 
+@functools.lru_cache(maxsize=4)
+def _programs(wc: Workcell, n_rollouts: int):
+    """(setup(wc), and the experiment's three jitted functions, each of (params, key)): the Kinects'
+    errors, the stereo's differences (moving and static share it: the params are arguments, not
+    constants), the registration statistics. One compile each per workcell and batch size."""
+    ts = setup(wc)
+    etoh = jax.jit(lambda kp, k: etoh_errors_m(wc, ts, kp, k, n_rollouts, wc.config.master.fusion))
+    einh = jax.jit(lambda sp, k: einh_diffs_m(wc, ts, sp, k, n_rollouts))
+    reg = jax.jit(lambda kp, k: registration_stats(wc, kp, k))
+    return ts, etoh, einh, reg
+
+
 def run(wc: Workcell, key, n_rollouts: int = 32) -> dict:
     """The Sec. 3.1 experiment and the Sec. 2.1 calibration measures (host-side numpy):
     error samples and medians of both sensors, the static EinH error, and the registration
     residual statistics. The batch's memory is checked first (`sizes.check`); a median of no
     detection is None."""
-    ts = setup(wc)
+    ts, etoh, einh, registration = _programs(wc, n_rollouts)
     sizes.check(n_rollouts, rollout_bytes(ts), "tracking")
     kp = kinect.KinectParams.from_config(wc.config)
     sp = stereo.StereoParams.from_config(wc.config)
     k_etoh, k_einh, k_reg = jax.random.split(key, 3)
-    e_etoh, ok_etoh = jax.jit(lambda k: etoh_errors_m(wc, ts, kp, k, n_rollouts, wc.config.master.fusion))(k_etoh)
-    diff, ok = jax.jit(lambda k: einh_diffs_m(wc, ts, sp, k, n_rollouts))(k_einh)
+    e_etoh, ok_etoh = etoh(kp, k_etoh)
+    diff, ok = einh(sp, k_einh)
     e_einh, ok_einh = einh_errors_m(diff, ok)
-    diff, ok = jax.jit(lambda k: einh_diffs_m(wc, ts, static_params(sp), k, n_rollouts))(k_einh)
+    diff, ok = einh(static_params(sp), k_einh)
     e_static, ok_static = einh_static_errors_m(diff, ok)
-    reg = jax.jit(lambda k: registration_stats(wc, kp, k))(k_reg)
+    reg = registration(kp, k_reg)
     out = {
         name: np.asarray(x)
         for name, x in dict(

@@ -237,6 +237,21 @@ def _check_site(chain: Chain, site: int) -> int:
     return site
 
 
+def _walk(chain: Chain, q: jax.Array, links: int):
+    """mj_kinematics' recursion over the chain's first `links` hinge bodies, root outwards, at arm
+    joints q (6,): each body's world frame [R | p] (3, 4) before its hinge turns, and after."""
+    angles = jnp.asarray(q, jnp.float32)[np.asarray(chain.q_index)] - np.asarray(chain.qpos0, np.float32)
+    cos, sin = jnp.cos(angles), jnp.sin(angles)
+    T = jnp.asarray(_homogeneous(chain.root_rot, chain.root_pos)[:3], jnp.float32)
+    before, after = [], []
+    for i in range(links):
+        T = _apply_static(T, _homogeneous(chain.link_rot[i], chain.link_pos[i]))
+        before.append(T)
+        T = _hinge(T, chain.jnt_axis[i], chain.jnt_pos[i], cos[i], sin[i])
+        after.append(T)
+    return before, after
+
+
 def _forward(chain: Chain, q: jax.Array, site: int, with_jac: bool):
     q = jnp.asarray(q, jnp.float32)
     n = len(chain.q_index)
@@ -244,21 +259,16 @@ def _forward(chain: Chain, q: jax.Array, site: int, with_jac: bool):
         raise ValueError(f"q must have shape ({n},), got {q.shape}")
     site = _check_site(chain, site)
     last = chain.site_link[site]
-    angles = q[np.asarray(chain.q_index)] - np.asarray(chain.qpos0, np.float32)
-    cos, sin = jnp.cos(angles), jnp.sin(angles)
-    T = jnp.asarray(_homogeneous(chain.root_rot, chain.root_pos)[:3], jnp.float32)
-    axes, anchors = [], []
-    for i in range(last + 1):
-        T = _apply_static(T, _homogeneous(chain.link_rot[i], chain.link_pos[i]))
-        jp = chain.jnt_pos[i]
-        axes.append(_axis_world(T, chain.jnt_axis[i]))
-        anchors.append(T[:, 3] if not np.any(jp != 0.0) else T @ jnp.asarray(np.append(jp, 1.0), jnp.float32))
-        T = _hinge(T, chain.jnt_axis[i], jp, cos[i], sin[i])
-    T = _apply_static(T, _homogeneous(chain.site_rot[site], chain.site_pos[site]))
+    before, after = _walk(chain, q, last + 1)
+    T = _apply_static(after[-1], _homogeneous(chain.site_rot[site], chain.site_pos[site]))
     p_site, rot = T[:, 3], T[:, :3]
     if not with_jac:
         return p_site, rot
-    axis = jnp.stack(axes)  # (last + 1, 3)
+    axis = jnp.stack([_axis_world(B, chain.jnt_axis[i]) for i, B in enumerate(before)])  # (last + 1, 3)
+    anchors = [
+        B[:, 3] if not np.any(jp != 0.0) else B @ jnp.asarray(np.append(jp, 1.0), jnp.float32)
+        for B, jp in zip(before, chain.jnt_pos)
+    ]
     lin = jnp.cross(axis, p_site - jnp.stack(anchors))
     jac = jnp.concatenate([lin.T, axis.T])  # (6, last + 1), columns in chain order
     cols = [int(c) for c in chain.q_index[: last + 1]]
@@ -272,16 +282,7 @@ def _forward(chain: Chain, q: jax.Array, site: int, with_jac: bool):
 def link_frames(chain: Chain, q: jax.Array) -> jax.Array:
     """World frames T = [R | p] (n, 3, 4) of the chain's hinge bodies at arm joints q (6,), root
     outwards: each body's xmat and xpos after its hinge has turned (mj_kinematics' recursion)."""
-    q = jnp.asarray(q, jnp.float32)
-    angles = q[np.asarray(chain.q_index)] - np.asarray(chain.qpos0, np.float32)
-    cos, sin = jnp.cos(angles), jnp.sin(angles)
-    T = jnp.asarray(_homogeneous(chain.root_rot, chain.root_pos)[:3], jnp.float32)
-    frames = []
-    for i in range(chain.n):
-        T = _apply_static(T, _homogeneous(chain.link_rot[i], chain.link_pos[i]))
-        T = _hinge(T, chain.jnt_axis[i], chain.jnt_pos[i], cos[i], sin[i])
-        frames.append(T)
-    return jnp.stack(frames)
+    return jnp.stack(_walk(chain, q, chain.n)[1])
 
 
 def fk(chain: Chain, q: jax.Array, site: int):

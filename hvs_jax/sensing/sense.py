@@ -10,6 +10,7 @@ and `mjx.camlight` have run: the same fields.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import jax
@@ -40,8 +41,10 @@ class SensingSetup:
     hysteresis_on: str  # master.hysteresis_on: the boundary the EtoH -> EinH hysteresis is on
 
 
+@functools.lru_cache(maxsize=64)
 def sensing_setup(wc: Workcell, target: str, rays_per_camera: int = 16, fusion: str | None = None) -> SensingSetup:
-    """The sensing of `target` in workcell `wc` (its configured tool occludes too)."""
+    """The sensing of `target` in workcell `wc` (its configured tool occludes too); one object per
+    set of arguments (cached), so that equal loop Tasks can be built on it."""
     groups = (0, wc.ids.tool_geom_group, TARGET_GEOM_GROUP, OPERATOR_GEOM_GROUP)
     # The Kinect housings sit behind the camera centres: leave them out of the rays.
     housings = [f"kinect_{i}_body" for i in range(4)]
