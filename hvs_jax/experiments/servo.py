@@ -154,7 +154,7 @@ def _ik_starts(wc, tips_m, axes, q_seed):
     return q
 
 
-@dataclass
+@dataclass(frozen=True)
 class Experiment:
     """A built experiment: its static task and a batch of scenarios (leading axis = rollout)."""
 
@@ -186,6 +186,7 @@ def _scenarios(q0, paths, quat, key, count_from_arrival: bool) -> loop.Scenario:
     )
 
 
+@functools.lru_cache(maxsize=32)
 def build(
     name: str,
     cfg: config_lib.Config | None = None,
@@ -202,6 +203,9 @@ def build(
     `seed`). Each action ends when servoing has converged (experiment.action_end,
     metrics.measure); the bulls-eye's accuracy is where the tip rests then and the hand's
     delivery one release at the end of the final approach (metrics.release_step).
+
+    Cached: the same arguments give the same (frozen) Experiment, so a build is paid once per
+    process (its start poses are an op-by-op IK, 2-4 s on 2 cores).
     """
     if name not in EXPERIMENTS:
         raise ValueError(f"unknown experiment {name!r} (known: {', '.join(EXPERIMENTS)})")
