@@ -203,15 +203,16 @@ def test_reverse_mode_through_the_servos_matches_finite_differences(wc):
     held per 125 Hz period) in the reference and in qpos at the tick's start, by reverse mode
     through the MJX steps, against central differences. And it sees the tracking lag: a kinematic
     execution would pass w to the reference exactly and nothing to the start state."""
-    _, _, ctrl, span = physics.grid(wc.config.sim)
-    n_refs = -(-span // ctrl) + 1
+    from hvs_jax.planner import rate
+
+    c0, _, n_max = rate.control_instants(wc.config.sim, 0)  # as the loop gives execute_held its references
     q0 = jnp.asarray(wc.home_q, jnp.float32)
     ref = q0 + jnp.array([0.05, -0.04, 0.03, -0.05, 0.04, 0.05])
     w = jnp.asarray(np.random.default_rng(0).normal(size=6), jnp.float32)
 
     def end(q_ref, qpos0):
-        refs = jnp.broadcast_to(q_ref, (n_refs, 6))
-        return w @ physics.execute_held(wc, refs, 0, qpos0, jnp.zeros(6), 0)[0]
+        refs = jnp.broadcast_to(q_ref, (n_max + 1, 6))
+        return w @ physics.execute_held(wc, refs, c0, qpos0, jnp.zeros(6), 0)[0]
 
     g_ref, g_q0 = (np.asarray(g) for g in jax.jit(jax.grad(end, argnums=(0, 1)))(ref, q0))
     h = FD_STEP_RAD * np.eye(6, dtype=np.float32)
