@@ -53,24 +53,39 @@ def sweep_one_shot(sweep_spec_path, tmp_path_factory):
     return out, summary
 
 
-# The files that take longest (warm, 2 cores, measured 2026-12-18: test_tune ~2.5 min, the
-# others 0.5-1.5 min each), collected first: pytest-xdist (`--dist loadfile`) hands files to
-# the workers in collection order, so a long file collected last keeps one worker busy while
-# the other has nothing left to do.
+# The files that take longest, longest first (cold compilation cache, 2 cores, measured
+# 2026-12-18 with a per-test compile log: test_enum_values ~3 min, test_physics, test_tune and
+# test_parallel ~2 min each, down to ~20 s), collected first: pytest-xdist (`--dist loadfile`
+# with `--no-loadscope-reorder`, pyproject.toml) hands files to the workers in collection order,
+# so a long file collected last would keep one worker busy while the other has nothing left to
+# do. (Without --no-loadscope-reorder xdist orders the files by their number of tests instead.)
 SLOW_FILES_FIRST = (
-    "test_tune.py",
-    "test_sweep_store.py",
-    "test_parallel.py",
-    "test_tracking.py",
     "test_enum_values.py",
     "test_physics.py",
-    "test_sweep.py",
-    "test_cartesian.py",
+    "test_tune.py",
+    "test_parallel.py",
+    "test_tracking.py",
+    "test_sweep_store.py",
     "test_loop.py",
+    "test_batching.py",
+    "test_rate.py",
+    "test_readme.py",
+    "test_experiments.py",
+    "test_relax.py",
+    "test_kinematics.py",
+    "test_chain.py",
+    "test_sweep.py",
+    "test_paper_figs.py",
+    "test_cartesian.py",
+    "test_trajectory.py",
     "test_estimators.py",
+    "test_raycast.py",
 )
 
 
 def pytest_collection_modifyitems(session, config, items):
+    missing = [name for name in SLOW_FILES_FIRST if not (Path(__file__).parent / name).is_file()]
+    if missing:  # a renamed file would silently fall to the end of the order
+        raise pytest.UsageError(f"tests/conftest.py SLOW_FILES_FIRST names files that do not exist: {missing}")
     rank = {name: i for i, name in enumerate(SLOW_FILES_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest keep their order

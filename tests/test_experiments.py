@@ -55,6 +55,28 @@ def test_moving_starts_away_from_the_tip():
     assert exp.task.action_end == "contact" and (np.asarray(exp.scenarios.goal_tick) == 0).all()
 
 
+def test_start_poses_are_solved_once_per_kinematics():
+    """servo._ik_starts reuses a solve when the arm's kinematics and the inputs are the same
+    (configs differing elsewhere), solves again when the kinematics differ (another mount
+    height), returns what the uncached solve returns bit for bit, and hands out copies."""
+    base = C.Config()
+    wc = servo.workcell_lib.load(base)
+    other = servo.workcell_lib.load(C.replace(base, {"experiment.horizon_s": 3.0, "master.hysteresis_m": 0.05}))
+    mounted = servo.workcell_lib.load(C.replace(base, {"workcell.mount_height_m": 1.5}))
+    assert other is not wc
+    tips = servo.ball_waypoints()[:3]
+    axes = np.tile(servo.TOWARD_OPERATOR, (3, 1))
+    key = servo._ik_key(wc, tips, axes, wc.home_q)
+    assert servo._ik_key(other, tips, axes, other.home_q) == key
+    assert servo._ik_key(mounted, tips, axes, mounted.home_q) != key
+    assert servo._ik_key(wc, tips + np.float32(1e-3), axes, wc.home_q) != key
+    q = servo._ik_starts(wc, tips, axes, wc.home_q)
+    np.testing.assert_array_equal(q, servo._solve_starts(wc, tips, axes, wc.home_q))
+    q[:] = 0.0  # a copy: the cached poses are untouched
+    again = servo._ik_starts(other, tips, axes, other.home_q)
+    assert servo._STARTS[key] is not again and np.array_equal(again, servo._STARTS[key]) and np.any(again != 0.0)
+
+
 @pytest.mark.parametrize("name", servo.EXPERIMENTS)
 def test_every_experiment_config_builds(name):
     cfg = C.load(ROOT / "configs" / f"{name}.toml")

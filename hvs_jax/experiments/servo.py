@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 from dataclasses import dataclass
 
 import jax
@@ -123,13 +124,60 @@ def smooth_path(rng: np.random.Generator, start_m, n_ticks: int, tick_s: float, 
     return np.stack([np.interp(s, arc, line[:, k]) for k in range(3)], axis=1).astype(np.float32)
 
 
+# Start poses solved in this process, by a digest of all that the IK reads (`_ik_key`): builds
+# whose configs differ only outside the arm's kinematics (horizon, seed, rates, execution, ...)
+# share them; the op-by-op IK costs 2-4 s on 2 cores per build.
+_STARTS: dict[str, np.ndarray] = {}
+_STARTS_MAX = 64
+
+
+def _ik_key(wc, tips_m, axes, q_seed) -> str:
+    """sha256 of what `_ik_starts` reads: the arm's hinge chain up to the tool tip it solves for
+    (ik.arm_chain, wc.ids.tip_site), the joint limits, and its inputs."""
+    ch, site = ik.arm_chain(wc), wc.ids.tip_site
+    parts = (
+        ch.q_index,
+        ch.qpos0,
+        ch.root_rot,
+        ch.root_pos,
+        ch.link_rot,
+        ch.link_pos,
+        ch.jnt_axis,
+        ch.jnt_pos,
+        ch.site_link[site],
+        ch.site_rot[site],
+        ch.site_pos[site],
+        *wc.joint_limits,
+        tips_m,
+        axes,
+        q_seed,
+    )
+    h = hashlib.sha256()
+    for x in parts:
+        x = np.ascontiguousarray(x)
+        h.update(f"{x.dtype.str}{x.shape}".encode())
+        h.update(x.tobytes())
+    return h.hexdigest()
+
+
 def _ik_starts(wc, tips_m, axes, q_seed):
     """Joint vectors putting the tool tip at tips_m with the tool along axes (host side).
 
     Where the axis cannot be met (the arm's reach), a horizontal axis is yawed by up to the
-    workspace's pi/4 towards the point's side, as the goal rule of Sec. 2.3 allows.
+    workspace's pi/4 towards the point's side, as the goal rule of Sec. 2.3 allows. Solved once
+    per process for the same kinematics and inputs (`_STARTS`); a copy is returned.
     """
     tips_m, axes = np.asarray(tips_m, np.float32), np.asarray(axes, np.float32)
+    key = _ik_key(wc, tips_m, axes, np.asarray(q_seed, np.float32))
+    if key not in _STARTS:
+        if len(_STARTS) >= _STARTS_MAX:
+            _STARTS.pop(next(iter(_STARTS)))  # the oldest
+        _STARTS[key] = _solve_starts(wc, tips_m, axes, q_seed)
+    return _STARTS[key].copy()
+
+
+def _solve_starts(wc, tips_m, axes, q_seed):
+    """`_ik_starts` without the cache."""
     n = len(tips_m)
 
     def solve(ax):
@@ -205,7 +253,8 @@ def build(
     delivery one release at the end of the final approach (metrics.release_step).
 
     Cached: the same arguments give the same (frozen) Experiment, so a build is paid once per
-    process (its start poses are an op-by-op IK, 2-4 s on 2 cores).
+    process; its start poses (an op-by-op IK, 2-4 s on 2 cores) are shared further, by every
+    build on the same arm kinematics (`_ik_starts`).
     """
     if name not in EXPERIMENTS:
         raise ValueError(f"unknown experiment {name!r} (known: {', '.join(EXPERIMENTS)})")
