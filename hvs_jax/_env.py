@@ -32,6 +32,13 @@ LOG_LEVEL_VAR = "TF_CPP_MIN_LOG_LEVEL"
 # still loads: measured compile 7.3 s cold, 3.0 s warm with 0.10.1 here).
 NOISY_AOT_LOADER_BEFORE = (0, 10, 2)
 
+# Compiles the persistent cache keeps: every one. Op-by-op code (the experiments' start-pose IK,
+# host-side kinematics) compiles thousands of ~25 ms programs, which a 0.5 s floor left out of
+# the cache: measured on 2 cores, five such test files took 60-64 s with the cache warm above
+# 0.5 s and 35-40 s with every compile cached (a hit loads in ~9 ms); writing an entry costs
+# ~10 ms once.
+CACHE_MIN_COMPILE_S = 0.0
+
 # What setup() did, for `hvs info`: flag -> "set by hvs_jax" | "set by the user" | "not in this jaxlib",
 # and other environment variables it set -> why.
 FLAG_STATUS: dict[str, str] = {}
@@ -233,8 +240,7 @@ def enable_compilation_cache() -> None:
     except OSError:
         return  # read-only home: run without a persistent cache
     jax.config.update("jax_compilation_cache_dir", str(path))
-    # Cache even quick compiles: the loop's pieces add up to minutes on 2 cores.
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_S)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 

@@ -46,8 +46,15 @@ def test_late_import_warns():
 
 
 def test_compilation_cache_is_on(tmp_path):
-    out = _run("import hvs_jax, jax; print(jax.config.jax_compilation_cache_dir)", XDG_CACHE_HOME=str(tmp_path)).stdout
-    assert out.strip() == str(tmp_path / "hvs_jax" / "jax")
+    """The cache is in the user cache folder and keeps even an op-by-op compile of a few ms
+    (_env.CACHE_MIN_COMPILE_S), so the next process loads it instead of compiling."""
+    code = (
+        "import hvs_jax, jax, jax.numpy as jnp; print(jax.config.jax_compilation_cache_dir); "
+        "print(jax.config.jax_persistent_cache_min_compile_time_secs); jnp.sin(jnp.arange(7.0)).block_until_ready()"
+    )
+    folder, floor = _run(code, XDG_CACHE_HOME=str(tmp_path)).stdout.split()
+    assert folder == str(tmp_path / "hvs_jax" / "jax") and float(floor) == _env.CACHE_MIN_COMPILE_S
+    assert any(p.name.startswith("jit_sin-") for p in (tmp_path / "hvs_jax" / "jax").iterdir())
 
 
 def test_script_entry_points_import_hvs_jax_first():
