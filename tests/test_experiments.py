@@ -70,6 +70,7 @@ def test_start_poses_are_solved_once_per_kinematics():
     assert servo._ik_key(other, tips, axes, other.home_q) == key
     assert servo._ik_key(mounted, tips, axes, mounted.home_q) != key
     assert servo._ik_key(wc, tips + np.float32(1e-3), axes, wc.home_q) != key
+    assert servo._ik_key(wc, tips.astype(np.float64), axes, list(wc.home_q)) == key  # as solved: float32
     q = servo._ik_starts(wc, tips, axes, wc.home_q)
     np.testing.assert_array_equal(q, servo._solve_starts(wc, tips, axes, wc.home_q))
     q[:] = 0.0  # a copy: the cached poses are untouched

@@ -133,8 +133,9 @@ _STARTS_MAX = 64
 
 def _ik_key(wc, tips_m, axes, q_seed) -> str:
     """sha256 of what `_ik_starts` reads: the arm's hinge chain up to the tool tip it solves for
-    (ik.arm_chain, wc.ids.tip_site), the joint limits, and its inputs."""
+    (ik.arm_chain, wc.ids.tip_site), the joint limits, and its inputs (as float32, as it solves)."""
     ch, site = ik.arm_chain(wc), wc.ids.tip_site
+    tips_m, axes, q_seed = (np.asarray(x, np.float32) for x in (tips_m, axes, q_seed))
     parts = (
         ch.q_index,
         ch.qpos0,
@@ -168,7 +169,7 @@ def _ik_starts(wc, tips_m, axes, q_seed):
     per process for the same kinematics and inputs (`_STARTS`); a copy is returned.
     """
     tips_m, axes = np.asarray(tips_m, np.float32), np.asarray(axes, np.float32)
-    key = _ik_key(wc, tips_m, axes, np.asarray(q_seed, np.float32))
+    key = _ik_key(wc, tips_m, axes, q_seed)
     if key not in _STARTS:
         if len(_STARTS) >= _STARTS_MAX:
             _STARTS.pop(next(iter(_STARTS)))  # the oldest
