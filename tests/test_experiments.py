@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hvs_jax import cli, stats
+from hvs_jax import cli, stats, workcell
 from hvs_jax import config as C
 from hvs_jax.experiments import servo, table1
 
@@ -60,9 +60,9 @@ def test_start_poses_are_solved_once_per_kinematics():
     (configs differing elsewhere), solves again when the kinematics differ (another mount
     height), returns what the uncached solve returns bit for bit, and hands out copies."""
     base = C.Config()
-    wc = servo.workcell_lib.load(base)
-    other = servo.workcell_lib.load(C.replace(base, {"experiment.horizon_s": 3.0, "master.hysteresis_m": 0.05}))
-    mounted = servo.workcell_lib.load(C.replace(base, {"workcell.mount_height_m": 1.5}))
+    wc = workcell.load(base)
+    other = workcell.load(C.replace(base, {"experiment.horizon_s": 3.0, "master.hysteresis_m": 0.05}))
+    mounted = workcell.load(C.replace(base, {"workcell.mount_height_m": 1.5}))
     assert other is not wc
     tips = servo.ball_waypoints()[:3]
     axes = np.tile(servo.TOWARD_OPERATOR, (3, 1))
