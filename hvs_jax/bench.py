@@ -1,12 +1,15 @@
 """`hvs bench`: throughput and compile-time ratios, measured side by side in one run.
 
-Each figure is the best of a few repeats, and each ratio compares two measurements taken
+Each throughput is the best of a few repeats, and each ratio compares two measurements taken
 in the same process on the same model and batch, since these machines are shared and
-noisy. Later stages of the project add their own entries to the same summary.
+noisy: where two things are timed in turn round after round, the ratio is the median over
+rounds of the two timings of one round (`paired_ratio`). Later stages of the project add
+their own entries to the same summary.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import platform
@@ -108,19 +111,22 @@ def sharded_rollout_fn(wc):
     return jax.jit(lambda q0, q_ref: physics.rollout(wc, q0, q_ref))
 
 
-def mjx_physics_steps_per_s(wc, batch: int, steps: int, seed: int, repeats: int = 3):
+def mjx_physics_run(wc, batch: int, steps: int, seed: int):
+    """The batched MJX physics rollout, compiled and warm: (run, final) where run() blocks until
+    the batch is done and final() is its (qpos, qvel)."""
     q0, q_ref = _physics_inputs(wc, batch, steps, seed)
     q0 = parallel.shard_batch(jnp.asarray(q0))
     q_ref = parallel.shard_batch(jnp.asarray(q_ref), axis=1)
     f = sharded_rollout_fn(wc)
     jax.block_until_ready(f(q0, q_ref))
-    dt = best_time(lambda: jax.block_until_ready(f(q0, q_ref)), repeats)
-    return batch * steps / dt, f(q0, q_ref)
+    return (lambda: jax.block_until_ready(f(q0, q_ref))), (lambda: f(q0, q_ref))
 
 
-def native_physics_steps_per_s(wc, batch: int, steps: int, seed: int, repeats: int = 3):
+@contextlib.contextmanager
+def native_physics_run(wc, batch: int, steps: int, seed: int):
     """mujoco.rollout on all cores, the model MJX steps (Workcell.physics_mj_model), same initial
-    states and references."""
+    states and references, warm: yields (run, final), final() the final qpos (batch, 6). Its
+    thread pool lives as long as the `with` block."""
     from mujoco import rollout
 
     m = wc.physics_mj_model
@@ -136,10 +142,27 @@ def native_physics_steps_per_s(wc, batch: int, steps: int, seed: int, repeats: i
     nthread = machine()["cores"]
     with rollout.Rollout(nthread=nthread) as r:
         datas = [mujoco.MjData(m) for _ in range(nthread)]
-        r.rollout(m, datas, state0, control)
-        dt = best_time(lambda: r.rollout(m, datas, state0, control), repeats)
-        state, _ = r.rollout(m, datas, state0, control)
-    return batch * steps / dt, state[:, -1, 1:7]
+        run = lambda: r.rollout(m, datas, state0, control)  # noqa: E731
+        run()
+        yield run, lambda: run()[0][:, -1, 1:7]
+
+
+def physics_side_by_side(wc, batch: int, steps: int, seed: int, rounds: int = 11) -> dict:
+    """MJX against native mujoco.rollout on the same model, batch and references, timed in turn
+    round after round (`interleaved_rounds`), so a change in the machine's load falls on both:
+    steps/s from the best round of each, their ratio `paired_ratio` (MJX's speed over native's)."""
+    run_mjx, final_mjx = mjx_physics_run(wc, batch, steps, seed)
+    with native_physics_run(wc, batch, steps, seed) as (run_native, final_native):
+        times = interleaved_rounds({"mjx": run_mjx, "native": run_native}, rounds)
+        native_q = final_native()
+    return {
+        "mjx_steps_per_s": batch * steps / min(t["mjx"] for t in times),
+        "native_steps_per_s": batch * steps / min(t["native"] for t in times),
+        "mjx_vs_native": paired_ratio(times, "native", "mjx"),
+        "ratio_per_round": [t["native"] / t["mjx"] for t in times],
+        "mjx_qpos": np.asarray(final_mjx()[0]),
+        "native_qpos": native_q,
+    }
 
 
 def mjx_kinematics_per_s(wc, batch: int, seed: int, repeats: int = 5) -> float:
@@ -213,14 +236,27 @@ def loop_callable(batch: int, horizon_s: float, seed: int, cfg=None, execution: 
     return (lambda: jax.block_until_ready(f(*args))), batch * task.n_ticks * task.wc.config.sim.tick_s, task, sc
 
 
+def interleaved_rounds(fns: dict, rounds: int) -> list[dict]:
+    """Wall time of each callable per round, the callables timed in turn round after round (a
+    shared machine's load then falls on all of them alike), in the dict's order on even rounds
+    and the reverse on odd ones (what runs first in a round gains or loses alike)."""
+    times = []
+    for i in range(rounds):
+        order = list(fns) if i % 2 == 0 else list(fns)[::-1]
+        times.append({k: best_time(fns[k], 1) for k in order})
+    return times
+
+
 def interleaved_best(fns: dict, rounds: int) -> dict:
-    """Best wall time of each callable, timed in turn round after round (a shared machine's load
-    then falls on all of them alike)."""
-    best = dict.fromkeys(fns, float("inf"))
-    for _ in range(rounds):
-        for k, fn in fns.items():
-            best[k] = min(best[k], best_time(fn, 1))
-    return best
+    """Best wall time of each callable over `interleaved_rounds`."""
+    times = interleaved_rounds(fns, rounds)
+    return {k: min(t[k] for t in times) for k in fns}
+
+
+def paired_ratio(times: list[dict], num: str, den: str) -> float:
+    """Median over rounds of times[num] / times[den]: each ratio's two timings are taken in the
+    same round, side by side (the best of each can come from different rounds and loads)."""
+    return float(np.median([t[num] / t[den] for t in times]))
 
 
 def loop_throughput(batch: int, horizon_s: float, seed: int, repeats: int = 2, cfg=None) -> dict:
@@ -232,10 +268,11 @@ def loop_throughput(batch: int, horizon_s: float, seed: int, repeats: int = 2, c
     q_ref = parallel.shard_batch(jnp.broadcast_to(sc.q0, (steps,) + sc.q0.shape), axis=1)
     g = sharded_rollout_fn(task.wc)
     jax.block_until_ready(g(q0, q_ref))
-    t = interleaved_best({"loop": run_loop, "physics": lambda: jax.block_until_ready(g(q0, q_ref))}, repeats)
+    times = interleaved_rounds({"loop": run_loop, "physics": lambda: jax.block_until_ready(g(q0, q_ref))}, repeats)
+    t = {k: min(r[k] for r in times) for k in ("loop", "physics")}
     return {
         "loop_robot_s_per_wall_s": robot_s / t["loop"],
-        "loop_vs_physics_only": t["loop"] / t["physics"],
+        "loop_vs_physics_only": paired_ratio(times, "loop", "physics"),
         "loop_wall_s": t["loop"],
         "loop_physics_only_wall_s": t["physics"],
         "loop_batch": batch,
@@ -304,15 +341,17 @@ def run(
     sim = wc.config.sim
     batch = parallel.padded_size(batch)
     progress(f"physics: MJX vs mujoco.rollout, {batch} rollouts x {steps} steps of {_sim_label(sim)}")
-    mjx_sps, (mjx_q, _) = mjx_physics_steps_per_s(wc, batch, steps, seed)
-    native_sps, native_q = native_physics_steps_per_s(wc, batch, steps, seed)
-    progress(f"  MJX {mjx_sps:,.0f} steps/s, native {native_sps:,.0f} steps/s")
+    phys = physics_side_by_side(wc, batch, steps, seed)
+    mjx_sps, native_sps = phys["mjx_steps_per_s"], phys["native_steps_per_s"]
+    rounds = ", ".join(f"{r:.2f}" for r in phys["ratio_per_round"])
+    progress(f"  MJX {mjx_sps:,.0f} steps/s, native {native_sps:,.0f} steps/s; MJX / native per round: {rounds}")
 
     loop_batch = parallel.padded_size(loop_batch)
     wc_ref = workcell_lib.load(config_with(REFERENCE_SIM))
     ref_steps = max(1, round(steps * sim.timestep_s / wc_ref.config.sim.timestep_s))
     progress(f"native mujoco.rollout at the reference step ({_sim_label(wc_ref.config.sim)}), {loop_batch} rollouts")
-    native_ref_sps, _ = native_physics_steps_per_s(wc_ref, loop_batch, ref_steps, seed)
+    with native_physics_run(wc_ref, loop_batch, ref_steps, seed) as (run_ref, _):
+        native_ref_sps = loop_batch * ref_steps / best_time(run_ref, 3)
     native_ref_robot_s = native_ref_sps * wc_ref.config.sim.timestep_s
     progress(f"  {native_ref_sps:,.0f} steps/s = {native_ref_robot_s:.1f} robot-s per wall-s")
 
@@ -358,9 +397,9 @@ def run(
     runs["kinematic"], robot["kinematic"], *_ = loop_callable(loop_batch, 2.0, seed, execution="kinematic")
     if compare_old:
         runs["old"], robot["old"], *_ = loop_callable(loop_batch, 2.0, seed, cfg=cfg_old)
-    t = interleaved_best(runs, 3)
-    side = {k: robot[k] / t[k] for k in runs}
-    rest_share = t["kinematic"] / t["new"]
+    times = interleaved_rounds(runs, 5)
+    side = {k: robot[k] / min(r[k] for r in times) for k in runs}
+    rest_share = paired_ratio(times, "kinematic", "new")
     progress(
         "  "
         + ", ".join(f"{k} {v:.1f}" for k, v in side.items())
@@ -373,21 +412,22 @@ def run(
     progress(f"  cold {cold:.2f} s, warm {warm:.2f} s")
 
     summary = {
-        "mjx_vs_native_physics": mjx_sps / native_sps,
+        "mjx_vs_native_physics": phys["mjx_vs_native"],
         "kinematics_vs_pytorch_kinematics": (mjx_kps / pk_kps) if pk_kps else None,
         "sensing_vs_physics_tick": sense_s / physics_tick_s,
         "ik_vs_pytorch_kinematics": ik_stats.get("ratio"),
         "loop_robot_s_per_wall_s": loop_stats["loop_robot_s_per_wall_s"],
         "loop_vs_physics_only": loop_stats["loop_vs_physics_only"],
         "loop_vs_native_rollout": loop_stats["loop_robot_s_per_wall_s"] / native_ref_robot_s,
-        "loop_vs_old_step": (side["new"] / side["old"]) if old else None,
+        "loop_vs_old_step": (robot["new"] / robot["old"] * paired_ratio(times, "old", "new")) if old else None,
         "loop_vs_native_rollout_same_step": loop_stats["loop_robot_s_per_wall_s"] / (native_sps * sim.timestep_s),
         "loop_rest_of_tick_share": rest_share,
         "compile_cold_s": cold,
         "compile_warm_s": warm,
         "mjx_physics_steps_per_s": mjx_sps,
         "native_physics_steps_per_s": native_sps,
-        "physics_final_qpos_max_diff_rad": float(np.max(np.abs(np.asarray(mjx_q) - native_q))),
+        "mjx_vs_native_physics_per_round": phys["ratio_per_round"],
+        "physics_final_qpos_max_diff_rad": float(np.max(np.abs(phys["mjx_qpos"] - phys["native_qpos"]))),
         **{k: v for k, v in loop_stats.items() if k not in ("loop_robot_s_per_wall_s", "loop_vs_physics_only")},
         "ik": ik_stats,
         "sensing_per_rollout_us": sense_s * 1e6,
