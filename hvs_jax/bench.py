@@ -112,21 +112,21 @@ def sharded_rollout_fn(wc):
 
 
 def mjx_physics_run(wc, batch: int, steps: int, seed: int):
-    """The batched MJX physics rollout, compiled and warm: (run, final) where run() blocks until
-    the batch is done and final() is its (qpos, qvel)."""
+    """The batched MJX physics rollout, compiled and warm: (run, final_qpos) where run() blocks
+    until the batch is done and final_qpos (batch, 6) is what it computes (from the warm-up run)."""
     q0, q_ref = _physics_inputs(wc, batch, steps, seed)
     q0 = parallel.shard_batch(jnp.asarray(q0))
     q_ref = parallel.shard_batch(jnp.asarray(q_ref), axis=1)
     f = sharded_rollout_fn(wc)
-    jax.block_until_ready(f(q0, q_ref))
-    return (lambda: jax.block_until_ready(f(q0, q_ref))), (lambda: f(q0, q_ref))
+    qpos, _ = jax.block_until_ready(f(q0, q_ref))
+    return (lambda: jax.block_until_ready(f(q0, q_ref))), np.asarray(qpos)
 
 
 @contextlib.contextmanager
 def native_physics_run(wc, batch: int, steps: int, seed: int):
     """mujoco.rollout on all cores, the model MJX steps (Workcell.physics_mj_model), same initial
-    states and references, warm: yields (run, final), final() the final qpos (batch, 6). Its
-    thread pool lives as long as the `with` block."""
+    states and references, warm: yields (run, final_qpos), final_qpos (batch, 6) from the warm-up
+    run. Its thread pool lives as long as the `with` block."""
     from mujoco import rollout
 
     m = wc.physics_mj_model
@@ -143,25 +143,25 @@ def native_physics_run(wc, batch: int, steps: int, seed: int):
     with rollout.Rollout(nthread=nthread) as r:
         datas = [mujoco.MjData(m) for _ in range(nthread)]
         run = lambda: r.rollout(m, datas, state0, control)  # noqa: E731
-        run()
-        yield run, lambda: run()[0][:, -1, 1:7]
+        state, _ = run()
+        yield run, state[:, -1, 1:7]
 
 
 def physics_side_by_side(wc, batch: int, steps: int, seed: int, rounds: int = 11) -> dict:
     """MJX against native mujoco.rollout on the same model, batch and references, timed in turn
     round after round (`interleaved_rounds`), so a change in the machine's load falls on both:
     steps/s from the best round of each, their ratio `paired_ratio` (MJX's speed over native's)."""
-    run_mjx, final_mjx = mjx_physics_run(wc, batch, steps, seed)
-    with native_physics_run(wc, batch, steps, seed) as (run_native, final_native):
+    run_mjx, mjx_qpos = mjx_physics_run(wc, batch, steps, seed)
+    with native_physics_run(wc, batch, steps, seed) as (run_native, native_qpos):
         times = interleaved_rounds({"mjx": run_mjx, "native": run_native}, rounds)
-        native_q = final_native()
+    best = best_of(times)
     return {
-        "mjx_steps_per_s": batch * steps / min(t["mjx"] for t in times),
-        "native_steps_per_s": batch * steps / min(t["native"] for t in times),
+        "mjx_steps_per_s": batch * steps / best["mjx"],
+        "native_steps_per_s": batch * steps / best["native"],
         "mjx_vs_native": paired_ratio(times, "native", "mjx"),
         "ratio_per_round": [t["native"] / t["mjx"] for t in times],
-        "mjx_qpos": np.asarray(final_mjx()[0]),
-        "native_qpos": native_q,
+        "mjx_qpos": mjx_qpos,
+        "native_qpos": native_qpos,
     }
 
 
@@ -247,10 +247,14 @@ def interleaved_rounds(fns: dict, rounds: int) -> list[dict]:
     return times
 
 
+def best_of(times: list[dict]) -> dict:
+    """Best (least) time of each key over the rounds of `interleaved_rounds`."""
+    return {k: min(t[k] for t in times) for k in times[0]}
+
+
 def interleaved_best(fns: dict, rounds: int) -> dict:
     """Best wall time of each callable over `interleaved_rounds`."""
-    times = interleaved_rounds(fns, rounds)
-    return {k: min(t[k] for t in times) for k in fns}
+    return best_of(interleaved_rounds(fns, rounds))
 
 
 def paired_ratio(times: list[dict], num: str, den: str) -> float:
@@ -269,7 +273,7 @@ def loop_throughput(batch: int, horizon_s: float, seed: int, repeats: int = 2, c
     g = sharded_rollout_fn(task.wc)
     jax.block_until_ready(g(q0, q_ref))
     times = interleaved_rounds({"loop": run_loop, "physics": lambda: jax.block_until_ready(g(q0, q_ref))}, repeats)
-    t = {k: min(r[k] for r in times) for k in ("loop", "physics")}
+    t = best_of(times)
     return {
         "loop_robot_s_per_wall_s": robot_s / t["loop"],
         "loop_vs_physics_only": paired_ratio(times, "loop", "physics"),
@@ -398,7 +402,8 @@ def run(
     if compare_old:
         runs["old"], robot["old"], *_ = loop_callable(loop_batch, 2.0, seed, cfg=cfg_old)
     times = interleaved_rounds(runs, 5)
-    side = {k: robot[k] / min(r[k] for r in times) for k in runs}
+    best = best_of(times)
+    side = {k: robot[k] / best[k] for k in runs}
     rest_share = paired_ratio(times, "kinematic", "new")
     progress(
         "  "
