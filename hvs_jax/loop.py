@@ -485,8 +485,6 @@ def rollout(task: Task, p: LoopParams, sc: Scenario, trace: bool = False):
     quats = jnp.broadcast_to(sc.target_quat, (task.n_ticks, 4))
     goal_ticks = jnp.broadcast_to(sc.goal_tick, (task.n_ticks,))
     step = lambda c, x: tick(task, p, reg, he, c, x)  # noqa: E731
-    if task.relax is not None:  # gradients: recompute each tick on the way back, keep only the carry
-        step = jax.checkpoint(step)
     state0 = _batched_like(init_state(task, p, sc), sc.goal_tick)
     final, tr = jax.lax.scan(step, state0, (ticks, sc.target_pos_m, quats, keys, goal_ticks))
     return (final.metrics, tr) if trace else final.metrics

@@ -23,7 +23,7 @@ point of a small grid scored on the training seeds.
 
 Three gradient estimators (`--estimator`, hvs_jax/estimators.py, docs/estimators.md):
 
-  pathwise  reverse mode through the relaxed loop above, with kinematic execution or
+  pathwise  forward mode through the relaxed loop above, with kinematic execution or
             (tune.execution = "physics") through MJX physics, so the gradient sees tracking lag
   smoothed  the gradient of the Gaussian-smoothed *hard* objective (the paper's rules, the
             configured execution), F(u) = E f(u + sigma eps), from antithetic pairs of rollouts
@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import io
 import json
 import time
@@ -68,6 +69,12 @@ SEED_MAX = spec_lib.SEED_MAX
 GRAD_CHECK_RTOL = 0.1  # |autodiff - central FD| / max(|FD|, |autodiff|, floor), per parameter (gradient_check)
 GRAD_CHECK_FLOOR = 1e-3  # dJ/du below this (J over a parameter's whole range) counts as zero
 FD_STEP = 3e-5  # central-difference step in units of the range: most rollouts keep their discrete path
+# A rollout's |J(u + h) - 2 J(u) + J(u - h)| above this (J's units) is a jump within the step that
+# its discrete path does not show (gradient_check). Measured at FD_STEP on
+# sweeps/tune_alpha_hysteresis.toml at the defaults, 66 rollouts: on rollouts that keep their
+# path, 95% under 2.1e-6 (alpha) and 0.9e-6 (hysteresis), the largest 3.5e-6 (float32 rounding
+# of the loop); two one-sided jumps of 7.8e-6 and 1.4e-5.
+GRAD_CHECK_JUMP = 6e-6
 ESTIMATORS = ("pathwise", "smoothed", "blend")  # hvs_jax/estimators.py
 EXECUTIONS = ("kinematic", "physics")  # the pathwise estimator's relaxed loop
 SIGMA = 0.05  # smoothing radius, in units of each parameter's range (alpha: 0.05; hysteresis: 2.5 cm)
@@ -294,7 +301,7 @@ class Scale:
 class Objective:
     """J(u) on the training rollouts through the relaxed loop, u the parameters in units of their
     range (`Scale`); jitted. Each rollout's term and its own gradient come out of one pass (a
-    vmap of value_and_grad), so the pathwise estimate's variance is measured, not assumed."""
+    vmap of `value_and_grad_fwd`), so the pathwise estimate's variance is measured, not assumed."""
 
     def __init__(self, spec: TuneSpec):
         task, sc = _scenarios(spec, spec.train_seeds, relaxed=True)
@@ -312,7 +319,7 @@ class Objective:
         self.n = n
         # One compiled function for everything (values for finite differences included): a
         # second, forward-only compile of the loop would cost more than it saves.
-        self._per_rollout = jax.jit(jax.vmap(jax.value_and_grad(term, has_aux=True), in_axes=(None, 0)))
+        self._per_rollout = jax.jit(jax.vmap(functools.partial(value_and_grad_fwd, term), in_axes=(None, 0)))
 
     def per_rollout(self, u):
         """(each training rollout's term (n,), its gradient dterm/du (n, k), its checksum (n,)), numpy."""
@@ -328,8 +335,24 @@ class Objective:
         return float(self.per_rollout(u)[0].mean())
 
 
+def value_and_grad_fwd(f, u, *args):
+    """(f(u, *args), aux) and df/du (k,) by forward mode: one tangent per parameter, pushed through
+    f beside its value (`jax.jvp`, vmapped over the basis e_1..e_k; the value itself is computed
+    once, outside that vmap). For f = one rollout of the relaxed loop and the few parameters a
+    tune file names, forward mode compiles and runs faster than reverse mode: it neither
+    transposes the loop nor keeps each tick's values for the way back (docs/estimators.md,
+    "Forward mode"). f returns (a scalar, aux), as for `jax.value_and_grad(..., has_aux=True)`.
+    """
+
+    def along(e):
+        return jax.jvp(lambda v: f(v, *args), (u,), (e,), has_aux=True)
+
+    value, dvalue, aux = jax.vmap(along, out_axes=(None, 0, None))(jnp.eye(u.shape[0], dtype=u.dtype))
+    return (value, aux), dvalue
+
+
 def gradient_check(obj: Objective, u, step: float) -> dict:
-    """Reverse-mode dJ/du against central differences, per parameter.
+    """Forward-mode dJ/du against central differences, per parameter.
 
     The relaxed loop is piecewise smooth: segment boundaries fall on ticks, detections are
     ray counts, so J jumps where a discrete outcome flips. Autodiff is the derivative within
@@ -338,15 +361,22 @@ def gradient_check(obj: Objective, u, step: float) -> dict:
     rays each sensor kept) is the same at u - h e_i, u and u + h e_i and compares, on them,
     (J(u + h e_i) - J(u - h e_i)) / 2h with the autodiff gradient of their mean; it passes
     when every relative error is within GRAD_CHECK_RTOL and at least half the rollouts were
-    compared. The finite difference of the whole batch, jumps included, is reported beside it.
+    compared. A jump can also hide from the discrete path (a soft term's piece changes inside
+    a tick); a rollout's two one-sided differences then disagree, so a rollout whose
+    |J(u + h e_i) - 2 J(u) + J(u - h e_i)| exceeds GRAD_CHECK_JUMP is not compared either
+    (where neither side is cut at the range's ends). The finite difference of the whole batch,
+    jumps included, is reported beside it.
 
     The step is small (FD_STEP of the range) because the pieces are: at 1e-3 only 5 and 1 of
     22 ball rollouts kept their path for alpha and the hysteresis (an earlier model). Measured
     on sweeps/tune_alpha_hysteresis.toml at the defaults (66 rollouts, 4 ms physics step):
     step 3e-5, 63 and 65 of 66 rollouts compared, alpha within 1.1%, the hysteresis within 3.2%.
+    With forward mode (2026-12-20): 61 and 64 rollouts keep their path; one of the hysteresis's
+    64 jumps on one side only (its one-sided differences -0.26 and 0.00, its derivative -0.0004),
+    which alone put the mean's finite difference 28% off (docs/estimators.md, "Forward mode").
     """
     u = np.asarray(u, np.float32)
-    _, g0, ev0 = obj.per_rollout(u)  # each rollout's own gradient: any subset's mean is a mean of these
+    v0, g0, ev0 = obj.per_rollout(u)  # each rollout's own gradient: any subset's mean is a mean of these
     rows = []
     for i, k in enumerate(obj.spec.params):
         e = np.zeros_like(u)
@@ -355,6 +385,9 @@ def gradient_check(obj: Objective, u, step: float) -> dict:
         (v_up, ev_up), (v_dn, ev_dn) = obj.terms(up), obj.terms(dn)
         du = float(up[i] - dn[i])
         same = (ev_up == ev0) & (ev_dn == ev0)
+        if 0.0 <= u[i] - step and u[i] + step <= 1.0:  # neither side cut at the range's ends
+            second = np.asarray(v_up, np.float64) - 2.0 * np.asarray(v0, np.float64) + np.asarray(v_dn, np.float64)
+            same &= np.abs(second) <= GRAD_CHECK_JUMP
         fd_all = float(np.mean(v_up - v_dn)) / du
         fd, ad, rel = None, None, None
         if same.any():

@@ -192,17 +192,18 @@ def test_default_step_tip_path_within_1_mm_of_the_reference(wc):
     assert err.max() < TIP_PATH_TOL_M, f"tip path {err.max() * 1e3:.3f} mm off the 0.5 ms reference"
 
 
-PHYSICS_GRAD_TOL = 2e-4  # reverse mode against central differences of h = 1e-2 rad, float32 (3.4e-5 seen)
+PHYSICS_GRAD_TOL = 2e-4  # forward mode against central differences of h = 1e-2 rad, float32 (3.4e-5 seen)
 FD_STEP_RAD = 1e-2
 LAG_MIN = 0.03  # the servos lag: at least 3 % of a weight moves from the reference to the start state
 
 
-def test_reverse_mode_through_the_servos_matches_finite_differences(wc):
+def test_forward_mode_through_the_servos_matches_finite_differences(wc):
     """`hvs tune` with tune.execution = "physics" differentiates the loop through this stage: the
     gradient of w . qpos at a tick's end (the loop's `execute_held`, 25 MJX steps, the reference
-    held per 125 Hz period) in the reference and in qpos at the tick's start, by reverse mode
-    through the MJX steps, against central differences. And it sees the tracking lag: a kinematic
-    execution would pass w to the reference exactly and nothing to the start state."""
+    held per 125 Hz period) in the reference and in qpos at the tick's start, by forward mode
+    through the MJX steps (as `tune.value_and_grad_fwd` takes it), against central differences.
+    And it sees the tracking lag: a kinematic execution would pass w to the reference exactly
+    and nothing to the start state."""
     from hvs_jax.planner import rate
 
     c0, _, n_max = rate.control_instants(wc.config.sim, 0)  # as the loop gives execute_held its references
@@ -214,7 +215,7 @@ def test_reverse_mode_through_the_servos_matches_finite_differences(wc):
         refs = jnp.broadcast_to(q_ref, (n_max + 1, 6))
         return w @ physics.execute_held(wc, refs, c0, qpos0, jnp.zeros(6), 0)[0]
 
-    g_ref, g_q0 = (np.asarray(g) for g in jax.jit(jax.grad(end, argnums=(0, 1)))(ref, q0))
+    g_ref, g_q0 = (np.asarray(g) for g in jax.jit(jax.jacfwd(end, argnums=(0, 1)))(ref, q0))
     h = FD_STEP_RAD * np.eye(6, dtype=np.float32)
     refs = jnp.concatenate([ref + h, ref - h, jnp.broadcast_to(ref, (12, 6))])
     starts = jnp.concatenate([jnp.broadcast_to(q0, (12, 6)), q0 + h, q0 - h])

@@ -29,6 +29,60 @@ TUNED_VALUES = {
 WEIGHT_RTOL = 1e-6  # 1 / v^2 in float32 on the device against float64 on the host, then cast
 
 
+FWD_RTOL = 1e-6  # float32: forward mode against the closed-form derivative
+
+
+def test_value_and_grad_fwd_is_the_gradient():
+    """Forward mode's value, aux and gradient of f(u, s) = sum(s sin(u) u^2), aux s.sum(),
+    against the closed form df/du_i = s_i (cos(u_i) u_i^2 + 2 u_i sin(u_i)), vmapped over s
+    as the Objective takes it."""
+    u = jnp.array([0.3, -1.2, 2.0], jnp.float32)
+    s = jnp.array([[1.0, 2.0, -0.5], [0.1, 0.0, 3.0]], jnp.float32)
+
+    def f(u, s):
+        return jnp.sum(s * jnp.sin(u) * u**2), s.sum()
+
+    (value, aux), grad = jax.jit(jax.vmap(lambda x: tune.value_and_grad_fwd(f, u, x)))(s)
+    un, sn = np.asarray(u, np.float64), np.asarray(s, np.float64)
+    np.testing.assert_allclose(value, (sn * np.sin(un) * un**2).sum(1), rtol=FWD_RTOL)
+    np.testing.assert_allclose(aux, sn.sum(1), rtol=FWD_RTOL)
+    np.testing.assert_allclose(grad, sn * (np.cos(un) * un**2 + 2 * un * np.sin(un)), rtol=FWD_RTOL, atol=1e-7)
+
+
+class _LinearObjective:
+    """Stand-in for tune.Objective: rollout r's term J_r(u) = slope_r u, exact gradients, the
+    same discrete path everywhere; rollout 0 jumps by `jump` just above u0 (a jump the
+    discrete path does not show)."""
+
+    def __init__(self, u0, jump):
+        self.spec = type("Spec", (), {"params": ("goal.alpha",)})()
+        self.slope = np.array([0.5, -0.2, 0.3, 0.1], np.float32)
+        self.u0, self.jump = float(u0), jump
+
+    def terms(self, u):
+        v = (self.slope * np.float32(u[0])).astype(np.float32)
+        v[0] += self.jump * (float(u[0]) > self.u0)
+        return v, np.zeros(4, np.int64)
+
+    def per_rollout(self, u):
+        v, ev = self.terms(u)
+        return v, self.slope[:, None].copy(), ev
+
+
+@pytest.mark.parametrize("jump", [0.0, 1e-3])
+def test_gradient_check_leaves_out_a_one_sided_jump(jump):
+    """A rollout that jumps on one side of u0 without changing its discrete path is not compared
+    (its second difference is above GRAD_CHECK_JUMP); the others' finite difference is exact."""
+    u0 = np.array([0.4], np.float32)
+    check = tune.gradient_check(_LinearObjective(u0[0], jump), u0, tune.FD_STEP)
+    (row,) = check["params"]
+    assert check["passed"], check
+    assert row["rollouts_compared"] == (4 if jump == 0 else 3)
+    assert row["autodiff"] == pytest.approx(row["finite_difference"], rel=1e-2)
+    if jump:  # with the jump, the whole batch's difference is far off
+        assert abs(row["finite_difference_all"] - row["autodiff_all"]) > 1.0
+
+
 def test_every_tunable_key_is_covered_here():
     assert set(TUNED_VALUES) == set(tune.TUNABLE)
 
@@ -138,13 +192,14 @@ def test_tuning_beats_the_start_on_held_out_seeds(small_run):
 
 def test_physics_execution_reaches_the_relaxed_loop():
     """tune.execution = "physics": the pathwise estimator's relaxed loop executes in MJX (so its
-    gradient goes through the servos: tests/test_physics.py checks reverse mode through that stage
+    gradient goes through the servos: tests/test_physics.py checks forward mode through that stage
     against central differences), while the hard objective keeps the configured execution.
 
     The loop-level gradient check through physics (`hvs tune` runs it on every tune file with the
-    pathwise estimator, tune.execution = "physics" included) is not run here: its reverse-mode
-    loop through mjx.step compiled for 2.4 min of a cold test run on 2 cores. `small_run` runs
-    the same check on the same loop with kinematic execution."""
+    pathwise estimator, tune.execution = "physics" included) is not run here: a gradient of the
+    whole loop through mjx.step is one more large compile (the reverse-mode one took 2.4 min of a
+    cold test run on 2 cores). `small_run` runs the same check on the same loop with kinematic
+    execution."""
     import dataclasses
 
     spec = dataclasses.replace(tune.load_spec(DATA / "tune_small.toml"), execution="physics")
