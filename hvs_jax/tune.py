@@ -361,8 +361,8 @@ def gradient_check(obj: Objective, u, step: float) -> dict:
     rays each sensor kept) is the same at u - h e_i, u and u + h e_i and compares, on them,
     (J(u + h e_i) - J(u - h e_i)) / 2h with the autodiff gradient of their mean; it passes
     when every relative error is within GRAD_CHECK_RTOL and at least half the rollouts were
-    compared. A jump can also hide from the discrete path (a soft term's piece changes inside
-    a tick); a rollout's two one-sided differences then disagree, so a rollout whose
+    compared. A jump can also hide from the discrete path (seen once, below); a rollout's
+    two one-sided differences then disagree, so a rollout whose
     |J(u + h e_i) - 2 J(u) + J(u - h e_i)| exceeds GRAD_CHECK_JUMP is not compared either
     (where neither side is cut at the range's ends). The finite difference of the whole batch,
     jumps included, is reported beside it.
@@ -373,7 +373,8 @@ def gradient_check(obj: Objective, u, step: float) -> dict:
     step 3e-5, 63 and 65 of 66 rollouts compared, alpha within 1.1%, the hysteresis within 3.2%.
     With forward mode (2026-12-20): 61 and 64 rollouts keep their path; one of the hysteresis's
     64 jumps on one side only (its one-sided differences -0.26 and 0.00, its derivative -0.0004),
-    which alone put the mean's finite difference 28% off (docs/estimators.md, "Forward mode").
+    which alone put the mean's finite difference 28% off; with GRAD_CHECK_JUMP 60 and 63 are
+    compared, alpha within 0.4%, the hysteresis within 4.4% (docs/estimators.md, "Forward mode").
     """
     u = np.asarray(u, np.float32)
     v0, g0, ev0 = obj.per_rollout(u)  # each rollout's own gradient: any subset's mean is a mean of these
