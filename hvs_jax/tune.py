@@ -337,11 +337,12 @@ class Objective:
 
 def value_and_grad_fwd(f, u, *args):
     """(f(u, *args), aux) and df/du (k,) by forward mode: one tangent per parameter, pushed through
-    f beside its value (`jax.jvp`, vmapped over the basis e_1..e_k; the value itself is computed
-    once, outside that vmap). For f = one rollout of the relaxed loop and the few parameters a
-    tune file names, forward mode compiles and runs faster than reverse mode: it neither
-    transposes the loop nor keeps each tick's values for the way back (docs/estimators.md,
-    "Forward mode"). f returns (a scalar, aux), as for `jax.value_and_grad(..., has_aux=True)`.
+    f beside its value (`jax.jvp`, vmapped over the basis e_1..e_k; the value does not depend on
+    the tangent, so it stays unbatched, `out_axes=None`, and is computed once). For f = one
+    rollout of the relaxed loop and the few parameters a tune file names, forward mode compiles
+    and runs faster than reverse mode: it neither transposes the loop nor keeps each tick's values
+    for the way back (docs/estimators.md, "Forward mode"). f returns (a scalar, aux), as for
+    `jax.value_and_grad(..., has_aux=True)`.
     """
 
     def along(e):
