@@ -10,9 +10,9 @@ geom poses) from the physics path. Mocap poses (targets, operator) do not act on
 
 sim.physics = "arm" (the default) steps the arm's own model (`Workcell.physics_mjx_model`,
 workcell.arm_only) through `arm_step`: the MJX stages an arm without constraints, tendons or
-applied forces uses, then MJX's implicitfast update. It is `mjx.step` on the whole workcell
-less the work that changes nothing (docs/physics_step.md, "The arm's own model": 1.7x the
-steps per second, joints within 2.4e-7 rad); "workcell" is `mjx.step` on it all.
+applied forces uses, then MJX's implicitfast update with its 6x6 solve unrolled. It is
+`mjx.step` on the whole workcell less the work that changes nothing (docs/physics_step.md, "The
+arm's own model"); "workcell" is `mjx.step` on it all.
 """
 
 from __future__ import annotations
@@ -25,15 +25,14 @@ import mujoco
 from mujoco import mjx
 
 from hvs_jax.planner import trajectory
+from hvs_jax.vec import solve_spd
 from hvs_jax.workcell import Workcell
 
 
 def arm_step(m: mjx.Model, d: mjx.Data) -> mjx.Data:
-    """`mjx.step` with implicitfast for a model without constraint rows, tendons or applied forces:
-    MJX's position, velocity and actuation stages, then its implicit update
-
-        (M - h dqfrc/dqvel) qacc = qfrc_passive - qfrc_bias + qfrc_actuator,
-        qvel' = qvel + h qacc,   qpos' = qpos + h qvel'
+    """`mjx.step` with implicitfast for a model without constraint rows, tendons, applied forces or
+    activations: MJX's position, velocity and actuation stages, then the implicitfast update
+    (`implicitfast_update`).
 
     What `mjx.step` does besides (the constraint solver, sensors, and `fwd_acceleration`'s
     Jacobians of xfrc_applied, which is zero here) changes nothing for such a model; XLA
@@ -42,21 +41,42 @@ def arm_step(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     d = mjx.fwd_velocity(m, d)
     d = mjx.fwd_actuation(m, d)
     d = d.replace(qfrc_smooth=d.qfrc_passive - d.qfrc_bias + d.qfrc_actuator)
-    return mjx.implicit(m, d)
+    return implicitfast_update(m, d)
+
+
+def implicitfast_update(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+    """MJX's implicitfast update (`mjx.implicit`) for hinge and slide joints without activations
+    or constraint forces, h = m.opt.timestep:
+
+        (M - h dqfrc/dqvel) qacc = qfrc_smooth,   qvel' = qvel + h qacc,   qpos' = qpos + h qvel'
+
+    dqfrc/dqvel is MJX's own (`mjx.deriv_smooth_vel`: the servos' kv and the joints' damping).
+    `mjx.implicit` solves with `jax.scipy.linalg.cho_factor`/`cho_solve`, a LAPACK call per
+    rollout under vmap on XLA:CPU; `vec.solve_spd` is the same Cholesky unrolled to scalars: the
+    whole physics step then takes 0.83-0.87x the time (docs/physics_step.md, "The implicit
+    update"), its joints within float32 rounding (tests/test_physics.py)."""
+    h = m.opt.timestep
+    qacc = solve_spd(mjx.full_m(m, d) - h * mjx.deriv_smooth_vel(m, d), d.qfrc_smooth)
+    qvel = d.qvel + h * qacc
+    return d.replace(qvel=qvel, qpos=d.qpos + h * qvel, time=d.time + h)  # qacc left as mjx.implicit leaves it
 
 
 def uses_arm_step(wc: Workcell) -> bool:
     """Whether the execute stage steps by `arm_step` (sim.physics = "arm" with implicitfast; any
     other integrator, or "workcell", goes through `mjx.step`). workcell.load has checked that the
     arm's model has no tendons or equality constraints; contacts and limits are off in the
-    workcell (no constraint rows)."""
+    workcell (no constraint rows); `implicitfast_update` needs hinge or slide joints only (qpos
+    integrates as qvel) and no activation states."""
     m = wc.physics_mj_model
     rows = m.opt.disableflags & (mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_LIMIT)
+    linear = {mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE}
     return (
         wc.config.sim.physics == "arm"
         and wc.config.sim.integrator == "implicitfast"
         and rows == (mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_LIMIT)
         and not m.ntendon
+        and not m.na
+        and all(int(t) in linear for t in m.jnt_type)
     )
 
 

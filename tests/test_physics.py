@@ -12,6 +12,8 @@ STEPS = 150  # 0.6 s at the default 4 ms
 MJX_VS_C_TOL_RAD = 1e-3  # float32 MJX against float64 C over 150 implicit steps
 TRACK_TOL_RAD = 0.01  # servo steady-state error after 0.3 s for a 0.1 rad step
 ARM_VS_WORKCELL_TOL_RAD = 1e-5  # float32 rounding of two orderings of the same sums (2.4e-7 seen)
+SOLVE_SPD_RTOL = 1e-4  # float32 unrolled Cholesky against float64 LAPACK, condition numbers < 1e3
+UPDATE_VS_MJX_RTOL = 1e-5  # one implicitfast update, unrolled solve against MJX's cho_solve, float32
 
 
 @pytest.fixture(scope="module")
@@ -61,6 +63,48 @@ def test_arm_step_is_mjx_step_on_the_whole_workcell(wc):
         return np.asarray(jax.jit(jax.vmap(one))(q0, q_ref))
 
     np.testing.assert_allclose(run(wc), run(whole), atol=ARM_VS_WORKCELL_TOL_RAD, rtol=0)
+
+
+def test_solve_spd_matches_numpy():
+    """vec.solve_spd (the unrolled Cholesky of the IK and the implicit update) against float64 LAPACK
+    on random SPD systems, vmapped; a matrix that is not positive definite gives a non-finite x."""
+    from hvs_jax.vec import solve_spd
+
+    rng = np.random.default_rng(5)
+    G = rng.standard_normal((16, 6, 6))
+    A = G @ np.swapaxes(G, 1, 2) + 0.5 * np.eye(6)
+    b = rng.standard_normal((16, 6))
+    assert np.linalg.cond(A).max() < 1e3
+    got = np.asarray(jax.jit(jax.vmap(solve_spd))(jnp.asarray(A, jnp.float32), jnp.asarray(b, jnp.float32)))
+    np.testing.assert_allclose(got, np.linalg.solve(A, b[..., None])[..., 0], rtol=SOLVE_SPD_RTOL, atol=SOLVE_SPD_RTOL)
+    indefinite = jnp.diag(jnp.asarray([1.0, 1.0, -1.0, 1.0, 1.0, 1.0]))
+    assert not np.all(np.isfinite(np.asarray(solve_spd(indefinite, jnp.ones(6)))))
+
+
+def test_implicitfast_update_is_mjx_implicit(wc):
+    """physics.implicitfast_update (the unrolled solve) against mjx.implicit on the same stages: one
+    step from random joints, velocities and references of the arm's model."""
+    from mujoco import mjx
+
+    m = wc.physics_mjx_model
+    rng = np.random.default_rng(6)
+    q = (wc.home_q + rng.uniform(-1.0, 1.0, (8, 6))).astype(np.float32)
+    qd = rng.uniform(-1.0, 1.0, (8, 6)).astype(np.float32)
+    ref = (q + rng.uniform(-0.3, 0.3, (8, 6))).astype(np.float32)
+
+    def both(qpos, qvel, ctrl):
+        d = mjx.make_data(m).replace(qpos=qpos, qvel=qvel, ctrl=ctrl)
+        d = mjx.fwd_actuation(m, mjx.fwd_velocity(m, mjx.fwd_position(m, d)))
+        d = d.replace(qfrc_smooth=d.qfrc_passive - d.qfrc_bias + d.qfrc_actuator)
+        a, b = physics.implicitfast_update(m, d), mjx.implicit(m, d)
+        return (a.qvel, a.qpos, a.time), (b.qvel, b.qpos, b.time)
+
+    ours, theirs = jax.jit(jax.vmap(both))(q, qd, ref)
+    qacc = (np.asarray(ours[0]) - qd) / float(m.opt.timestep)
+    assert np.abs(qacc).max() > 1.0  # the servos accelerate the arm: not a trivial solve
+    for name, a, b in zip(("qvel", "qpos", "time"), ours, theirs, strict=True):
+        scale = np.abs(np.asarray(b)).max()
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=UPDATE_VS_MJX_RTOL * scale, rtol=0, err_msg=name)
 
 
 def test_servos_track_the_reference(rolled):

@@ -30,7 +30,7 @@ import numpy as np
 
 from hvs_jax import config as config_lib
 from hvs_jax.planner import chain as chain_lib
-from hvs_jax.vec import safe_norm
+from hvs_jax.vec import safe_norm, solve_spd
 from hvs_jax.workcell import Workcell
 
 STATUS_CONVERGED = 0  # within pos_tol_m and ang_tol_rad of the goal
@@ -102,41 +102,6 @@ class IKResult:
     ang_err_rad: jax.Array  # angle between a* and a(q); 0 when a* is degenerate (zero)
     converged: jax.Array  # bool: pos_err_m <= pos_tol_m and ang_err_rad <= ang_tol_rad
     status: jax.Array  # int32: STATUS_CONVERGED, STATUS_NOT_CONVERGED or STATUS_STALLED
-
-
-def solve_spd(A: jax.Array, b: jax.Array) -> jax.Array:
-    """A^-1 b for a symmetric positive definite A (n, n): Cholesky, unrolled to scalars.
-
-    For the 6x6 damped normal equations this is ~7x faster under vmap on XLA:CPU than
-    jnp.linalg.solve (a batched LAPACK LU call); an A that is not positive definite in
-    float32 gives a non-finite result, as a singular A does through LU.
-    """
-    n = A.shape[0]
-    L = [[None] * n for _ in range(n)]
-    inv = [None] * n  # 1 / L[j][j]
-    for j in range(n):
-        d = A[j, j]
-        for k in range(j):
-            d = d - L[j][k] * L[j][k]
-        inv[j] = jax.lax.rsqrt(d)
-        for i in range(j + 1, n):
-            v = A[i, j]
-            for k in range(j):
-                v = v - L[i][k] * L[j][k]
-            L[i][j] = v * inv[j]
-    y = [None] * n  # L y = b
-    for i in range(n):
-        v = b[i]
-        for k in range(i):
-            v = v - L[i][k] * y[k]
-        y[i] = v * inv[i]
-    x = [None] * n  # L^T x = y
-    for i in reversed(range(n)):
-        v = y[i]
-        for k in range(i + 1, n):
-            v = v - L[k][i] * x[k]
-        x[i] = v * inv[i]
-    return jnp.stack(x)
 
 
 def _tip_site(wc: Workcell, tool: str | None) -> int:

@@ -51,7 +51,7 @@ from jax.tree_util import register_dataclass
 
 from hvs_jax import physics
 from hvs_jax.planner import ik, trajectory
-from hvs_jax.vec import safe_norm
+from hvs_jax.vec import safe_norm, solve_spd
 from hvs_jax.workcell import Workcell
 
 _TINY = 1e-12
@@ -107,7 +107,7 @@ def tip_error(wc: Workcell, q, aim_m, a_star):
 def dls_step(jac, e, damping_m):
     """dq = J^T (J J^T + lambda^2 I)^-1 e (6,): the damped least-squares joint step for task error e."""
     A = jac @ jac.T + jnp.square(damping_m) * jnp.eye(6)
-    return jac.T @ ik.solve_spd(A, e)
+    return jac.T @ solve_spd(A, e)
 
 
 def limit_velocity(qd_prev, dq, gain_1_s, v_max, a_max, dt_s):
