@@ -37,11 +37,16 @@ def arm_step(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     What `mjx.step` does besides (the constraint solver, sensors, and `fwd_acceleration`'s
     Jacobians of xfrc_applied, which is zero here) changes nothing for such a model; XLA
     cannot drop the last by itself. `uses_arm_step` says when it applies."""
+    return implicitfast_update(m, smooth_forces(m, d))
+
+
+def smooth_forces(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+    """`arm_step`'s stages before its update: MJX's position, velocity and actuation stages, and
+    qfrc_smooth = qfrc_passive - qfrc_bias + qfrc_actuator (no applied forces)."""
     d = mjx.fwd_position(m, d)
     d = mjx.fwd_velocity(m, d)
     d = mjx.fwd_actuation(m, d)
-    d = d.replace(qfrc_smooth=d.qfrc_passive - d.qfrc_bias + d.qfrc_actuator)
-    return implicitfast_update(m, d)
+    return d.replace(qfrc_smooth=d.qfrc_passive - d.qfrc_bias + d.qfrc_actuator)
 
 
 def implicitfast_update(m: mjx.Model, d: mjx.Data) -> mjx.Data:

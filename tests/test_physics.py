@@ -93,9 +93,7 @@ def test_implicitfast_update_is_mjx_implicit(wc):
     ref = (q + rng.uniform(-0.3, 0.3, (8, 6))).astype(np.float32)
 
     def both(qpos, qvel, ctrl):
-        d = mjx.make_data(m).replace(qpos=qpos, qvel=qvel, ctrl=ctrl)
-        d = mjx.fwd_actuation(m, mjx.fwd_velocity(m, mjx.fwd_position(m, d)))
-        d = d.replace(qfrc_smooth=d.qfrc_passive - d.qfrc_bias + d.qfrc_actuator)
+        d = physics.smooth_forces(m, mjx.make_data(m).replace(qpos=qpos, qvel=qvel, ctrl=ctrl))
         a, b = physics.implicitfast_update(m, d), mjx.implicit(m, d)
         return (a.qvel, a.qpos, a.time), (b.qvel, b.qpos, b.time)
 
