@@ -15,6 +15,12 @@ results back (a `lax.while_loop` over as many chunks as the batch needs this tic
 no rollout does). Unbatched it is a `lax.cond`. Each rollout's result is `fn` of its own
 arguments, whichever other rollouts share the batch.
 
+`fn` is traced once, by `jax.closure_convert`: the unbatched `lax.cond` and the batched rule's
+`vmap` both replay that jaxpr, and values `fn` closes over are passed on as arguments (so `fn`
+may close over batched values). The batched rule used to run `fn`'s Python again: the same
+HLO either way, the loop's tracing 0.94x the time (docs/physics_step.md, "Tracing the plan
+stage once").
+
 It has no reverse-mode derivative (a `jax.custom_batching.custom_vmap`): the relaxed loop
 that `hvs tune` differentiates keeps `jnp.where` (`dense=True`). Under jit over a batch
 sharded across devices the gathering must be per device, or it gathers across them: when
@@ -46,6 +52,10 @@ def where_needed(needed, fn, args: tuple, otherwise, chunk: int = CHUNK, dense: 
     run only where `needed` holds (module docstring). dense: plain `jnp.where`, fn run everywhere."""
     if dense:
         return _select(needed, fn(*args), otherwise)
+    # fn traced once (module docstring); its closed-over tracers become arguments.
+    replay, hoisted = jax.closure_convert(fn, *args)
+    args = (*args, *hoisted)
+    fn = replay
 
     @custom_vmap
     def run(needed, args, otherwise):

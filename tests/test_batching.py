@@ -57,6 +57,24 @@ def test_where_needed_unbatched_and_with_unbatched_arguments():
     np.testing.assert_allclose(got["root"], [np.sqrt(2.0), 1.5, np.sqrt(2.0)], rtol=1e-6)
 
 
+def test_fn_may_close_over_traced_values():
+    """fn closing over a traced value (w: batched under vmap, a jit argument unbatched) is
+    where(needed, fn, otherwise) too: the closure is passed to the batched rule as an argument.
+    (Before fn was traced once by jax.closure_convert, a batched closure failed in custom_vmap.)"""
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.uniform(0.5, 2.0, 5), jnp.float32)
+    w = jnp.asarray(rng.uniform(1.0, 4.0, 5), jnp.float32)
+    needed = np.array([True, False, True, True, False])
+    other = {"root": -x, "ok": jnp.zeros(5, bool)}
+    f = jax.jit(jax.vmap(lambda n, xi, wi, o: batching.where_needed(n, lambda a: _fn(a, wi), (xi,), o, chunk=2)))
+    got, want = f(jnp.asarray(needed), x, w, other), _reference(jnp.asarray(needed), x, w, other)
+    np.testing.assert_array_equal(got["ok"], want["ok"])
+    np.testing.assert_allclose(got["root"], want["root"], rtol=1e-6, atol=0)
+    one = jax.jit(lambda n, xi, wi: batching.where_needed(n, lambda a: _fn(a, wi), (xi,), {"root": xi, "ok": False}))
+    np.testing.assert_allclose(one(True, x[0], w[0])["root"], np.sqrt(w[0]), rtol=1e-6)
+    assert float(one(False, x[0], w[0])["root"]) == float(x[0])
+
+
 def test_where_needed_dense_is_plain_where():
     x = jnp.asarray([1.0, 3.0], jnp.float32)
     other = {"root": jnp.zeros(2), "ok": jnp.zeros(2, bool)}
