@@ -1,4 +1,5 @@
-"""Work that only some rollouts of a vmapped batch need: `where_needed`.
+"""Batching under `jax.vmap`: work that only some rollouts of a batch need (`where_needed`), and
+loop carries batched from the loop's start (`batched_like`).
 
 Under `jax.vmap` a `lax.cond` whose predicate differs across the batch becomes a `select`:
 both branches run for every rollout. The plan stage's Eq. 2 IK and its Cartesian segment
@@ -41,6 +42,24 @@ from jax.custom_batching import custom_vmap
 from hvs_jax import parallel
 
 CHUNK = 32  # rollouts per gathered chunk: ~1 in 10 of a device's 512 plan on a tick (assumed)
+
+
+def batched_like(tree, ref):
+    """`tree` unchanged, every leaf made to depend on the scalar `ref`: under `vmap`, every leaf is
+    then batched wherever `ref` is.
+
+    For the initial carry of a vmapped `lax.scan`, `while_loop` or `fori_loop`: vmap batches the
+    loop's body in passes of a fixpoint, one more for each carry leaf that starts unbatched (a
+    constant) and that the body makes batched, and every pass re-batches the whole body with the
+    loops nested in it. A carry batched from its start takes one pass (docs/physics_step.md,
+    "Compile time: one vmap, and the carry batched from the first tick"). Unbatched it is a
+    select of each leaf against itself, which XLA folds: the same values and bits, a NaN `ref`
+    included.
+    """
+    if jnp.ndim(ref) != 0:
+        raise ValueError(f"batched_like: ref must be a scalar, got shape {jnp.shape(ref)}")
+    same = ref == ref  # True, or False for a NaN: either way each leaf is itself
+    return jax.tree.map(lambda x: jnp.where(same, x, x), tree)
 
 
 def _select(needed, new, otherwise):
@@ -98,5 +117,6 @@ def _gathered(fn, k: int, needed, args, otherwise):
         out = jax.tree.map(lambda o, r: o.at[dest].set(r, mode="drop"), out, res)
         return c + 1, out
 
-    _, out = jax.lax.while_loop(lambda cs: cs[0] * k < count, body, (jnp.int32(0), otherwise))
+    start = batched_like(jnp.int32(0), count)  # batched where count is (per device): one vmap pass
+    _, out = jax.lax.while_loop(lambda cs: cs[0] * k < count, body, (start, otherwise))
     return out

@@ -37,9 +37,9 @@ import jax
 import jax.numpy as jnp
 from jax.tree_util import register_dataclass
 
+from hvs_jax import batching, parallel, physics
 from hvs_jax import goal as goal_lib
 from hvs_jax import metrics as metrics_lib
-from hvs_jax import parallel, physics
 from hvs_jax.metrics import INTERNAL_METRICS, SUCCESS_TOL_M, Metrics, soft_progress  # noqa: F401  (loop API)
 from hvs_jax.params import LoopParams, default_params, replace_values, with_mode  # noqa: F401  (loop API)
 from hvs_jax.planner import ik, rate, segments, trajectory
@@ -485,19 +485,12 @@ def rollout(task: Task, p: LoopParams, sc: Scenario, trace: bool = False):
     quats = jnp.broadcast_to(sc.target_quat, (task.n_ticks, 4))
     goal_ticks = jnp.broadcast_to(sc.goal_tick, (task.n_ticks,))
     step = lambda c, x: tick(task, p, reg, he, c, x)  # noqa: E731
-    state0 = _batched_like(init_state(task, p, sc), sc.goal_tick)
+    # The carry batched from the first tick (batching.batched_like): vmap batches the tick in one
+    # pass, not one more per carry leaf that only a later tick makes batched (~5 s of every
+    # compile of the loop on 2 cores).
+    state0 = batching.batched_like(init_state(task, p, sc), sc.goal_tick)
     final, tr = jax.lax.scan(step, state0, (ticks, sc.target_pos_m, quats, keys, goal_ticks))
     return (final.metrics, tr) if trace else final.metrics
-
-
-def _batched_like(tree, per_rollout):
-    """`tree`, every leaf made to depend on `per_rollout` (a value of this rollout's own) without
-    changing it: under vmap every leaf is then batched. The scan's carry is then batched from its
-    first tick, and vmap's batching of the scan finds it in one pass over the tick, not one
-    pass per carry leaf that only a later tick makes batched (each pass re-batches the whole
-    tick: ~5 s of every compile of the loop on 2 cores). Unbatched it is a no-op select."""
-    same = per_rollout == per_rollout  # True
-    return jax.tree.map(lambda x: jnp.where(same, x, x), tree)
 
 
 @functools.lru_cache(maxsize=16)

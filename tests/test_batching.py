@@ -1,13 +1,17 @@
 """batching.where_needed against the plain `jnp.where` it stands for, and the loop on both paths."""
 
+import collections
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax._src.interpreters import batching as jax_batching  # vmap's batching of a jaxpr (jax 0.10)
 
 from hvs_jax import batching, loop
 from hvs_jax import config as C
 from hvs_jax.experiments import servo
+from hvs_jax.planner import ik
 
 # m, rad: float32 rounding of the same solves in another fusion (1e-7 on the first tick that
 # differs), grown by the closed loop over the 30 ticks (6e-5 rad seen); a rollout handed another's
@@ -82,6 +86,63 @@ def test_where_needed_dense_is_plain_where():
     got = f(jnp.asarray([True, False]), x, other)
     want = _reference(jnp.asarray([True, False]), x, x, other)
     np.testing.assert_array_equal(got["root"], want["root"])
+
+
+def test_batched_like_changes_no_value():
+    """Every leaf is itself, bit for bit and dtype for dtype, unbatched and under vmap, whatever
+    the scalar ref (a NaN too); a ref that is not a scalar is refused."""
+    tree = {
+        "f": jnp.float32(-0.0),
+        "i": jnp.int32(7),
+        "b": jnp.bool_(True),
+        "v": jnp.array([1.5, jnp.nan, -jnp.inf], jnp.float32),
+    }
+    bits = lambda x: (np.asarray(x).dtype, np.asarray(x).shape, np.asarray(x).tobytes())  # noqa: E731
+    for ref in (jnp.float32(2.0), jnp.float32(jnp.nan), jnp.int32(0)):
+        got = jax.jit(batching.batched_like)(tree, ref)
+        assert {k: bits(v) for k, v in got.items()} == {k: bits(v) for k, v in tree.items()}
+    refs = jnp.array([1.0, jnp.nan, 3.0], jnp.float32)
+    got = jax.vmap(lambda r: batching.batched_like(tree, r))(refs)
+    want = jax.tree.map(lambda x: jnp.stack([x] * 3), tree)
+    assert {k: bits(v) for k, v in got.items()} == {k: bits(v) for k, v in want.items()}
+    with pytest.raises(ValueError, match="scalar"):
+        batching.batched_like(tree, jnp.zeros(2))
+
+
+def _batching_passes(monkeypatch, fn, *args) -> int:
+    """The most passes vmap's fixpoint took over one loop body while tracing jax.vmap(fn)(*args):
+    the number of distinct batched-input patterns a jaxpr was batched with (1: one pass)."""
+    patterns, keep = collections.defaultdict(set), []
+    orig = jax_batching._batch_jaxpr_axes
+
+    def counting(closed_jaxpr, axis_data, in_axes, out_axes_dest):
+        keep.append(closed_jaxpr)  # held, so that no id is reused
+        patterns[id(closed_jaxpr.jaxpr)].add(tuple(a is not jax_batching.not_mapped for a in in_axes))
+        return orig(closed_jaxpr, axis_data, in_axes, out_axes_dest)
+
+    monkeypatch.setattr(jax_batching, "_batch_jaxpr_axes", counting)
+    jax.clear_caches()  # batch_jaxpr's own cache would hide a pass
+    jax.make_jaxpr(jax.vmap(fn))(*args)
+    monkeypatch.undo()
+    assert patterns, "no loop body was batched: the count looks at the wrong function"
+    return max(len(p) for p in patterns.values())
+
+
+def test_loops_with_a_batched_start_are_batched_in_one_pass(monkeypatch, wc):
+    """vmap batches the IK's Levenberg-Marquardt step, and where_needed's loop over gathered
+    chunks, in one pass: their carries (the damping and the stall window, the chunk counter:
+    constants) start batched (batching.batched_like). The control, a loop whose carry starts as
+    a constant and turns batched, takes two passes: the count can fail."""
+    control = lambda x: jax.lax.fori_loop(0, 3, lambda i, c: (c[0] + x, c[1] * x), (x, jnp.float32(1.0)))  # noqa: E731
+    assert _batching_passes(monkeypatch, control, jnp.ones(4)) == 2
+    q = jnp.tile(jnp.asarray(wc.home_q, jnp.float32), (4, 1))
+    y = jnp.tile(jnp.array([0.5, 0.2, 0.8], jnp.float32), (4, 1))
+    a = jnp.tile(jnp.array([0.0, 0.0, -1.0], jnp.float32), (4, 1))
+    assert _batching_passes(monkeypatch, lambda q, y, a: ik.solve_one(wc, q, y, a).q, q, y, a) == 1
+    x = jnp.linspace(0.5, 2.0, 4, dtype=jnp.float32)
+    other = {"root": -x, "ok": jnp.zeros(4, bool)}
+    gathered = lambda n, x, o: batching.where_needed(n, _fn, (x, x + 1.0), o, chunk=1)  # noqa: E731
+    assert _batching_passes(monkeypatch, gathered, jnp.array([True, False, True, True]), x, other) == 1
 
 
 def _sensor_flip_tick(a: loop.Trace, b: loop.Trace) -> np.ndarray:

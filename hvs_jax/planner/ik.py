@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hvs_jax import batching
 from hvs_jax import config as config_lib
 from hvs_jax.planner import chain as chain_lib
 from hvs_jax.vec import safe_norm, solve_spd
@@ -215,6 +216,7 @@ def solve_one(
     window_start = max(iterations - _STALL_WINDOW - 1, -1)  # task_window = task after this one
     f, H, g, task, ya = evaluate(q_init)
     carry = (q_init, f, H, g, task, ya, jnp.float32(_LAM_INIT), jnp.where(window_start < 0, task, jnp.inf))
+    carry = batching.batched_like(carry, f)  # lam and task_window start as constants: one vmap pass
     q, f, H, g, task, (y, a), lam, task_window = jax.lax.fori_loop(0, iterations, step, carry)
 
     pos_err = safe_norm(y - y_goal)
