@@ -120,10 +120,9 @@ def _batching_passes(monkeypatch, fn, *args) -> int:
         patterns[id(closed_jaxpr.jaxpr)].add(tuple(a is not jax_batching.not_mapped for a in in_axes))
         return orig(closed_jaxpr, axis_data, in_axes, out_axes_dest)
 
-    monkeypatch.setattr(jax_batching, "_batch_jaxpr_axes", counting)
-    jax.clear_caches()  # batch_jaxpr's own cache would hide a pass
-    jax.make_jaxpr(jax.vmap(fn))(*args)
-    monkeypatch.undo()
+    with monkeypatch.context() as m:
+        m.setattr(jax_batching, "_batch_jaxpr_axes", counting)
+        jax.make_jaxpr(jax.vmap(fn))(*args)
     assert patterns, "no loop body was batched: the count looks at the wrong function"
     return max(len(p) for p in patterns.values())
 
@@ -132,7 +131,9 @@ def test_loops_with_a_batched_start_are_batched_in_one_pass(monkeypatch, wc):
     """vmap batches the IK's Levenberg-Marquardt step, and where_needed's loop over gathered
     chunks, in one pass: their carries (the damping and the stall window, the chunk counter:
     constants) start batched (batching.batched_like). The control, a loop whose carry starts as
-    a constant and turns batched, takes two passes: the count can fail."""
+    a constant and turns batched, takes two passes: the count can fail. (The chunk loop is
+    vmapped, over the devices' blocks, only when the device count divides the batch: on one
+    device its check holds either way.)"""
     control = lambda x: jax.lax.fori_loop(0, 3, lambda i, c: (c[0] + x, c[1] * x), (x, jnp.float32(1.0)))  # noqa: E731
     assert _batching_passes(monkeypatch, control, jnp.ones(4)) == 2
     q = jnp.tile(jnp.asarray(wc.home_q, jnp.float32), (4, 1))
