@@ -1,10 +1,13 @@
-"""The README's "Use it from Python" example runs as written."""
+"""The README's "Use it from Python" example runs as written, and its Layout table names every
+module, doc and benchmark of the repository, and only files that exist."""
 
 import re
 import runpy
 from pathlib import Path
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+FILE_RE = re.compile(r"^[\w./-]+\.(?:py|md|sh|xml|lock|toml)$")  # a backticked file name
 
 
 def test_readme_python_example_runs(tmp_path, capsys):
@@ -19,3 +22,44 @@ def test_readme_python_example_runs(tmp_path, capsys):
     assert out[0].startswith("UR10 at 1.6 m")
     rates = [float(re.search(r"success ([0-9.]+) over 22 rollouts", line).group(1)) for line in out[1:]]
     assert len(rates) == 2 and all(0.0 <= r <= 1.0 for r in rates)
+
+
+def _layout_rows() -> list[tuple[list[str], list[str]]]:
+    """The Layout table's rows: (the backticked names of its "where" cell, of its "what" cell)."""
+    section = README.read_text().split("## Layout", 1)[1].split("\n## ", 1)[0]
+    rows = []
+    for line in section.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) != 2 or cells[0] in ("where", "---"):
+            continue
+        rows.append(tuple(re.findall(r"`([^`]+)`", c) for c in cells))
+    return rows
+
+
+def _layout_files() -> set[Path]:
+    """Every file the Layout table names: a "where" path from the root, a bare file name in the
+    "what" cell from the row's one folder."""
+    named = set()
+    for where, what in _layout_rows():
+        folders = [w for w in where if w.endswith("/")]
+        named |= {ROOT / w for w in where if FILE_RE.match(w)}
+        for name in filter(FILE_RE.match, what):
+            if "/" in name:
+                named.add(ROOT / name)
+            else:
+                assert len(folders) == 1, f"README Layout: {name!r} in a row without exactly one folder ({where})"
+                named.add(ROOT / folders[0] / name)
+    return named
+
+
+def test_layout_names_only_files_that_exist():
+    missing = sorted(str(p.relative_to(ROOT)) for p in _layout_files() if not p.is_file())
+    assert not missing, f"README Layout names files that do not exist: {missing}"
+
+
+def test_layout_names_every_module_doc_and_benchmark():
+    """A module, doc or benchmark added without its line in README's Layout fails here."""
+    files = [*ROOT.glob("hvs_jax/**/*.py"), *ROOT.glob("docs/*.md"), *ROOT.glob("benchmarks/*")]
+    expected = {p for p in files if p.is_file() and p.name != "__init__.py" and p.suffix in (".py", ".md", ".sh")}
+    unnamed = sorted(str(p.relative_to(ROOT)) for p in expected - _layout_files())
+    assert not unnamed, f"README Layout does not name: {unnamed}"
