@@ -1,5 +1,5 @@
 """The README's "Use it from Python" example runs as written, and its Layout table names every
-module, doc and benchmark of the repository, and only files that exist."""
+module, doc and benchmark of the repository, and only files and folders that exist."""
 
 import re
 import runpy
@@ -27,11 +27,12 @@ def test_readme_python_example_runs(tmp_path, capsys):
 def _layout_rows() -> list[tuple[list[str], list[str]]]:
     """The Layout table's rows: (the backticked names of its "where" cell, of its "what" cell)."""
     section = README.read_text().split("## Layout", 1)[1].split("\n## ", 1)[0]
+    table = [line.strip() for line in section.splitlines() if line.strip().startswith("|")]
+    assert table[:2] == ["| where | what |", "| --- | --- |"], table[:2]
     rows = []
-    for line in section.splitlines():
-        cells = [c.strip() for c in line.strip().strip("|").split("|")]
-        if len(cells) != 2 or cells[0] in ("where", "---"):
-            continue
+    for line in table[2:]:
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        assert len(cells) == 2, f"README Layout: a row of {len(cells)} cells: {line[:80]}"
         rows.append(tuple(re.findall(r"`([^`]+)`", c) for c in cells))
     return rows
 
@@ -53,7 +54,9 @@ def _layout_files() -> set[Path]:
 
 
 def test_layout_names_only_files_that_exist():
+    folders = {ROOT / w for where, _ in _layout_rows() for w in where if w.endswith("/")}
     missing = sorted(str(p.relative_to(ROOT)) for p in _layout_files() if not p.is_file())
+    missing += sorted(f"{p.relative_to(ROOT)}/" for p in folders if not p.is_dir())
     assert not missing, f"README Layout names files that do not exist: {missing}"
 
 
