@@ -10,10 +10,13 @@ README = ROOT / "README.md"
 FILE_RE = re.compile(r"^[\w./-]+\.(?:py|md|sh|xml|lock|toml)$")  # a backticked file name
 
 
+def _section(title: str) -> str:
+    """The README's text under `## title`, up to the next `## ` heading."""
+    return README.read_text().split(f"## {title}", 1)[1].split("\n## ", 1)[0]
+
+
 def test_readme_python_example_runs(tmp_path, capsys):
-    text = README.read_text()
-    section = text.split("## Use it from Python", 1)[1].split("\n## ", 1)[0]
-    blocks = re.findall(r"```python\n(.*?)```", section, re.S)
+    blocks = re.findall(r"```python\n(.*?)```", _section("Use it from Python"), re.S)
     assert len(blocks) == 1
     script = tmp_path / "example.py"
     script.write_text(blocks[0])
@@ -26,8 +29,7 @@ def test_readme_python_example_runs(tmp_path, capsys):
 
 def _layout_rows() -> list[tuple[list[str], list[str]]]:
     """The Layout table's rows: (the backticked names of its "where" cell, of its "what" cell)."""
-    section = README.read_text().split("## Layout", 1)[1].split("\n## ", 1)[0]
-    table = [line.strip() for line in section.splitlines() if line.strip().startswith("|")]
+    table = [line.strip() for line in _section("Layout").splitlines() if line.strip().startswith("|")]
     assert table[:2] == ["| where | what |", "| --- | --- |"], table[:2]
     rows = []
     for line in table[2:]:
@@ -37,12 +39,13 @@ def _layout_rows() -> list[tuple[list[str], list[str]]]:
     return rows
 
 
-def _layout_files() -> set[Path]:
-    """Every file the Layout table names: a "where" path from the root, a bare file name in the
-    "what" cell from the row's one folder."""
-    named = set()
+def _layout_names() -> tuple[set[Path], set[Path]]:
+    """The files and the folders the Layout table names: a "where" path from the root, a bare file
+    name in the "what" cell from the row's one folder."""
+    named, all_folders = set(), set()
     for where, what in _layout_rows():
         folders = [w for w in where if w.endswith("/")]
+        all_folders |= {ROOT / w for w in folders}
         named |= {ROOT / w for w in where if FILE_RE.match(w)}
         for name in filter(FILE_RE.match, what):
             if "/" in name:
@@ -50,12 +53,12 @@ def _layout_files() -> set[Path]:
             else:
                 assert len(folders) == 1, f"README Layout: {name!r} in a row without exactly one folder ({where})"
                 named.add(ROOT / folders[0] / name)
-    return named
+    return named, all_folders
 
 
 def test_layout_names_only_files_that_exist():
-    folders = {ROOT / w for where, _ in _layout_rows() for w in where if w.endswith("/")}
-    missing = sorted(str(p.relative_to(ROOT)) for p in _layout_files() if not p.is_file())
+    files, folders = _layout_names()
+    missing = sorted(str(p.relative_to(ROOT)) for p in files if not p.is_file())
     missing += sorted(f"{p.relative_to(ROOT)}/" for p in folders if not p.is_dir())
     assert not missing, f"README Layout names files that do not exist: {missing}"
 
@@ -64,5 +67,5 @@ def test_layout_names_every_module_doc_and_benchmark():
     """A module, doc or benchmark added without its line in README's Layout fails here."""
     files = [*ROOT.glob("hvs_jax/**/*.py"), *ROOT.glob("docs/*.md"), *ROOT.glob("benchmarks/*")]
     expected = {p for p in files if p.is_file() and p.name != "__init__.py" and p.suffix in (".py", ".md", ".sh")}
-    unnamed = sorted(str(p.relative_to(ROOT)) for p in expected - _layout_files())
+    unnamed = sorted(str(p.relative_to(ROOT)) for p in expected - _layout_names()[0])
     assert not unnamed, f"README Layout does not name: {unnamed}"
