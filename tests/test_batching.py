@@ -168,6 +168,7 @@ def _assert_same(a, b, name):
         np.testing.assert_allclose(a, b, atol=LOOP_SPARSE_VS_DENSE_TOL, rtol=0, err_msg=name)
 
 
+@pytest.mark.e2e
 def test_the_loop_plans_the_same_on_the_gathered_path(monkeypatch):
     """The loop with the plan stage's IK and Cartesian segment computed only for the rollouts that
     plan on a tick, against every rollout computing them (dense): the same plans, switches, paths

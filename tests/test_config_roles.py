@@ -155,6 +155,7 @@ def _changed_leaves(key) -> set:
     }
 
 
+@pytest.mark.e2e
 @pytest.mark.parametrize("key", C.traced_keys())
 def test_traced_key_is_read_by_the_rollout(key, used_leaves):
     used, _ = used_leaves

@@ -85,6 +85,7 @@ def test_every_value_runs_in_a_program():
     assert not missing, missing
 
 
+@pytest.mark.e2e
 @pytest.mark.parametrize("name", list(PROGRAMS))
 def test_each_program_runs_a_rollout_in_each_mode(name):
     """A four-tick rollout of the experiment with its values, in every Master mode (one batch, one compile)."""

@@ -175,6 +175,7 @@ def hard_small():
     return tune.HardObjective(tune.load_spec(DATA / "tune_small.toml"))
 
 
+@pytest.mark.e2e
 def test_smoothed_is_unbiased_for_the_smoothed_hard_objective_on_the_loop(hard_small):
     """On the hard loop (MJX physics, the paper's rules): the antithetic estimate from 128 pairs
     agrees with the central difference of F_sigma from 2 x 128 rollouts (benchmarks.estimators'

@@ -119,6 +119,7 @@ def test_mean_abs_relative_difference_by_hand():
     assert n == 6 and mard == pytest.approx(hand)
 
 
+@pytest.mark.e2e
 def test_hvs_run_end_to_end(tmp_path, capsys):
     cfg = tmp_path / "tiny.toml"
     cfg.write_text('[experiment]\nname = "bullseye"\nhorizon_s = 1.0\n[planner]\nexecution = "kinematic"\n')

@@ -17,6 +17,8 @@ import pytest
 from hvs_jax import kinematics, loop
 from hvs_jax.sensing import sense
 
+pytestmark = pytest.mark.e2e  # every test here runs the loop (its module fixtures)
+
 N_TICKS = 70  # 7 s: the ball is reached in ~2 s, the rest is the converged regime
 BALL_OFFSET_M = np.array([0.3, -0.1, -0.1], np.float32)  # target = home tip + this (~33 cm away)
 PARKED_M = np.array([0.0, 0.0, -3.0], np.float32)  # below the floor: out of every frustum

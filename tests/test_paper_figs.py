@@ -336,6 +336,7 @@ def test_timeline_alpha_from_a_synthetic_trace(tmp_path):
     assert_png(out)
 
 
+@pytest.mark.e2e
 def test_timeline_real_rollout_follows_eq1(tmp_path):
     """A real 1.5 s traced rollout: the plot, and each plan's y* = y + alpha (s - y) with alpha rebuilt."""
     args = ["--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "--horizon-s", "1.5"]

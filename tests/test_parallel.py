@@ -73,6 +73,7 @@ def test_padded_size_is_a_multiple_of_the_devices(n):
 SHARDING_RTOL = 1e-5
 
 
+@pytest.mark.e2e
 def test_sharded_equals_unsharded(unsharded):
     """5 rollouts on 1 device and on 3 forced host devices (padded to 6): the same metrics."""
     one, three = dict(unsharded), _run(3)
@@ -80,6 +81,7 @@ def test_sharded_equals_unsharded(unsharded):
     _assert_same(one, three)
 
 
+@pytest.mark.e2e
 def test_two_processes_equal_one(unsharded):
     """jax.distributed: two processes of one CPU device each (gloo), the batch sharded across
     them; both get the whole batch's metrics back, the same as one device's."""

@@ -148,6 +148,7 @@ def predicted_run(wc):
     return jax.tree.map(np.asarray, f(p, sc)), jax.tree.map(np.asarray, f(p, sc))
 
 
+@pytest.mark.e2e
 def test_the_filter_leads_where_the_master_lags(predicted_run):
     """The Master's estimate shows the target a latency (and a frame) ago; Eq. 1's, predicted for the end of
     the segment it plans, is ahead of the target now. Same seed, same numbers."""

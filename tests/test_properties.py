@@ -87,6 +87,7 @@ def bullseye():
     return servo.build("bullseye", cfg, seed=0)
 
 
+@pytest.mark.e2e
 @RUNS
 @given(values=valid_values)
 def test_valid_config_runs(bullseye, values):

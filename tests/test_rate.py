@@ -171,6 +171,7 @@ def velocity_run(wc):
     return dict(task=task, p=p, first=first, again=again)
 
 
+@pytest.mark.e2e
 def test_velocity_mode_takes_over_on_einh_and_touches(wc, velocity_run):
     m, tr = velocity_run["first"]
     for k in range(2):
@@ -188,6 +189,7 @@ def test_velocity_mode_takes_over_on_einh_and_touches(wc, velocity_run):
         assert (speed[law[1:]] <= 1.05 * np.asarray(wc.config.arm.max_velocity_rad_s)).all()
 
 
+@pytest.mark.e2e
 def test_velocity_mode_is_deterministic(velocity_run):
     for a, b in zip(jax.tree.leaves(velocity_run["first"]), jax.tree.leaves(velocity_run["again"])):
         np.testing.assert_array_equal(a, b)

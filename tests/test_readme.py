@@ -5,6 +5,8 @@ import re
 import runpy
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 FILE_RE = re.compile(r"^[\w./-]+\.(?:py|md|sh|xml|lock|toml)$")  # a backticked file name
@@ -15,6 +17,7 @@ def _section(title: str) -> str:
     return README.read_text().split(f"## {title}", 1)[1].split("\n## ", 1)[0]
 
 
+@pytest.mark.e2e
 def test_readme_python_example_runs(tmp_path, capsys):
     blocks = re.findall(r"```python\n(.*?)```", _section("Use it from Python"), re.S)
     assert len(blocks) == 1

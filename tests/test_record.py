@@ -83,6 +83,7 @@ def _series(batches, component) -> dict:
     return rows
 
 
+@pytest.mark.e2e
 def test_recording_reads_back_with_its_entities(recorded):
     rc, err, out = recorded
     assert rc == 0
@@ -97,6 +98,7 @@ def test_recording_reads_back_with_its_entities(recorded):
     assert set(np.ravel(list(mode.values()))) <= {0.0, 1.0}
 
 
+@pytest.mark.e2e
 def test_planned_path_starts_at_the_traced_tip(recorded):
     """At each boundary the arm rests at the segment's start: the plan (host MuJoCo C forward
     kinematics of trajectory.sample) begins where the jitted loop's tip is."""

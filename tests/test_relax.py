@@ -51,6 +51,7 @@ def test_event_code_sets_one_bit_per_flag():
     assert int(metrics.event_code(False, False, False, True)) == 0b1000
 
 
+@pytest.mark.e2e
 def test_relaxed_at_vanishing_temperatures_is_the_hard_loop(monkeypatch):
     """Relaxation(1e-6 m everywhere, the depth planes kept): the Master's probability is 0 or 1,
     the discount steps at 2 cm, so every metric (bar the checksum, which leaves out the relaxed

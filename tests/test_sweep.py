@@ -18,6 +18,7 @@ def _rows(path):
         )
 
 
+@pytest.mark.e2e
 def test_killed_sweep_resumes(sweep_spec_path, sweep_one_shot, tmp_path):
     spec = sweep.load_spec(sweep_spec_path)
     sweep.run(spec, tmp_path, max_chunks=1)  # "killed" after its first chunk
@@ -31,6 +32,7 @@ def test_killed_sweep_resumes(sweep_spec_path, sweep_one_shot, tmp_path):
     assert summary["complete"] and summary == sweep_one_shot[1]
 
 
+@pytest.mark.e2e
 def test_grid_equals_single_runs(sweep_spec_path, sweep_one_shot):
     spec = sweep.load_spec(sweep_spec_path)
     rows = _rows(sweep_one_shot[0] / "results.csv")
@@ -48,6 +50,7 @@ def test_grid_equals_single_runs(sweep_spec_path, sweep_one_shot):
         assert all((r[3] == "") == (not o) and (r[4] == "") == (not o) for r, o in zip(mine, ok))
 
 
+@pytest.mark.e2e
 def test_summary_names_the_best(sweep_one_shot):
     _, s = sweep_one_shot
     e = s["experiments"]["bullseye"]

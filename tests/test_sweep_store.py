@@ -52,6 +52,7 @@ def _csv_rows(path):
         return [tuple(r.values()) for r in csv.DictReader(f)]
 
 
+@pytest.mark.e2e
 def test_sigkill_anywhere_then_resume(spec_dir, uninterrupted, tmp_path, capsys):
     out = tmp_path / "out"
     _killed_at(spec_dir, out, "compute:0")  # chunk 0 computed, not written
@@ -91,6 +92,7 @@ def test_sigkill_anywhere_then_resume(spec_dir, uninterrupted, tmp_path, capsys)
         (("horizon_s = 6.0", "horizon_s = 5.0"), "config.experiment.horizon_s: stored 6.0, now 5.0"),
     ],
 )
+@pytest.mark.e2e
 def test_changed_spec_is_refused(spec_dir, uninterrupted, tmp_path, change, names, capsys):
     for name in ("s.toml", "base.toml"):
         (tmp_path / name).write_text((spec_dir / name).read_text().replace(*change))
@@ -101,6 +103,7 @@ def test_changed_spec_is_refused(spec_dir, uninterrupted, tmp_path, change, name
     assert (uninterrupted[0] / "results.csv").read_bytes() == before  # untouched
 
 
+@pytest.mark.e2e
 def test_fresh_starts_over_and_old_folders_are_refused(spec_dir, uninterrupted, tmp_path, capsys):
     out = tmp_path / "out"
     out.mkdir()
@@ -122,6 +125,7 @@ def test_a_chunk_beyond_memory_is_refused_before_compiling(spec_dir, tmp_path, c
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.e2e
 def test_export_is_whole_or_not_at_all(uninterrupted, monkeypatch, tmp_path):
     """A crash halfway through writing results.csv leaves the previous file, and no temporary one."""
     path = tmp_path / "results.csv"

@@ -34,6 +34,7 @@ def test_path_moves_at_the_papers_speed(wc, ts):
     np.testing.assert_allclose(np.median(speed), tracking.BALL_SPEED_M_S, rtol=0.05)
 
 
+@pytest.mark.e2e
 def test_errors_are_finite_and_mostly_detected(result):
     for s in ("etoh", "einh"):
         assert np.all(np.isfinite(result[f"{s}_err_m"]))
@@ -43,6 +44,7 @@ def test_errors_are_finite_and_mostly_detected(result):
     assert result["einh_median_mm"] < result["etoh_median_mm"]
 
 
+@pytest.mark.e2e
 def test_same_seed_same_numbers(wc, result):
     again = tracking.run(wc, jax.random.PRNGKey(0), n_rollouts=N_ROLLOUTS)
     for k in ("etoh_err_m", "einh_err_m", "etoh_ok", "einh_ok"):
@@ -88,6 +90,7 @@ def test_median_of_detected_matches_numpy():
     assert float(tracking.median_of_detected(jnp.ones(3), jnp.zeros(3, bool))) == 0.0
 
 
+@pytest.mark.e2e
 def test_calibration_gradient_matches_finite_differences(wc, ts):
     kp0 = kinect.KinectParams.from_config(wc.config)
     key = jax.random.PRNGKey(3)
@@ -109,6 +112,7 @@ def test_calibration_gradient_matches_finite_differences(wc, ts):
     assert g == pytest.approx(fd, rel=FD_REL_TOL)
 
 
+@pytest.mark.e2e
 def test_hvs_tracking_writes_summary(tmp_path, capsys):
     assert cli.main(["tracking", "--out", str(tmp_path), "--rollouts", str(N_ROLLOUTS)]) == 0
     s = json.loads((tmp_path / "summary.json").read_text())

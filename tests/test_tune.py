@@ -167,6 +167,7 @@ def small_run(tmp_path_factory):
     return out, json.loads((out / "summary.json").read_text())
 
 
+@pytest.mark.e2e
 def test_gradient_check_passes(small_run):
     _, s = small_run
     check = s["gradient_check"]
@@ -175,6 +176,7 @@ def test_gradient_check_passes(small_run):
     assert row["rollouts_compared"] >= 2 and row["rollouts"] == 4
 
 
+@pytest.mark.e2e
 def test_tuning_beats_the_start_on_held_out_seeds(small_run):
     """From alpha = 0.3 the blended gradient raises alpha, and the hard success rate on unseen seeds rises."""
     out, s = small_run
