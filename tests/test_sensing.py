@@ -75,3 +75,33 @@ def test_nothing_seen_is_a_value_not_nan(sensed):
     assert not bool(jnp.any(dets.detected)) and not bool(ok) and not bool(st.detected)
     for leaf in jax.tree.leaves((dets, fused, st)):
         assert bool(jnp.all(jnp.isfinite(leaf)))
+
+
+def test_kinects_cast_only_when_they_fire(wc):
+    """Between firings the sense stage skips the Kinects' rays: the tick's own detection is blank
+    (nothing detected, no rays, the failed range), the delay line holds the last fused estimate,
+    and a firing tick's detection is sense_kinects' own for the same key."""
+    s = sense.sensing_setup(wc, "ball")
+    kp = kinect.KinectParams.from_config(wc.config)
+    sp = stereo.StereoParams.from_config(wc.config)
+    zeros = jnp.zeros((4, 3))
+    reg, he = kinect.registration(kp, zeros, zeros), stereo.hand_eye(sp, jnp.zeros(3), jnp.zeros(3))
+    q = jnp.asarray(wc.home_q)
+    tip, rot = kinematics.tip_pose(wc, q)
+    mocap = jnp.asarray(wc.mocap_pos0).at[:, 2].set(PARK_Z_M).at[s.target.mocap].set(tip + GAP_M * rot[:, 2])
+    schedule = sense.Schedule(kinect_every=2, stereo_every=1, kinect_delay=1, stereo_delay=1)
+    d = sense.scene_kinematics(wc, q, mocap)
+    key = jax.random.PRNGKey(3)
+    run = jax.jit(lambda st, tick: sense.sense(s, schedule, kp, sp, reg, he, st, d, tick, key))
+    st0 = sense.SenseState.init(schedule)
+    st1, fired = run(st0, 0)
+    st2, held = run(st1, 1)
+    direct = jax.jit(lambda: sense.sense_kinects(s, kp, reg, d, jax.random.split(key)[0]))()
+    assert bool(fired.kinect_fresh) and not bool(held.kinect_fresh)
+    assert bool(np.all(fired.kinects.detected))
+    np.testing.assert_array_equal(fired.kinects.position_m, direct.position_m)
+    assert not bool(np.any(held.kinects.detected)) and not bool(np.any(held.kinects.rays))
+    np.testing.assert_array_equal(held.kinects.range_m, np.full(4, sense.detection.NOT_SEEN_RANGE_M, np.float32))
+    # The held tick pushes the last entry again: the line's newest two rows are the fired estimate.
+    np.testing.assert_array_equal(st2.kinect_buf[-1], st1.kinect_buf[-1])
+    assert float(st1.kinect_buf[-1, 3]) == 1.0

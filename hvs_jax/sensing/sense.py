@@ -10,6 +10,7 @@ and `mjx.camlight` have run: the same fields.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 
@@ -19,7 +20,7 @@ import numpy as np
 from jax.tree_util import register_dataclass
 
 from hvs_jax import scene
-from hvs_jax.sensing import camera, fusion, kinect, raycast, stereo
+from hvs_jax.sensing import camera, detection, fusion, kinect, raycast, stereo
 from hvs_jax.sensing.detection import Detection
 from hvs_jax.sensing.targets import TargetSpec, target_spec
 from hvs_jax.workcell import OPERATOR_GEOM_GROUP, TARGET_GEOM_GROUP, Workcell
@@ -203,6 +204,14 @@ class Sensed:
     stereo_rays: jax.Array  # int: the stereo's kept rays this tick (0 when it did not fire)
 
 
+def not_fired(shape: Detection) -> Detection:
+    """The Detection of a camera that did not fire this tick, of the shapes of `shape`: nothing
+    detected, nothing in view, the failed detection's range."""
+    blank = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shape)
+    far = jnp.full(shape.range_m.shape, detection.NOT_SEEN_RANGE_M, shape.range_m.dtype)
+    return dataclasses.replace(blank, range_m=far)
+
+
 def push(buf, value):
     """Delay line: append value, return (oldest, new buffer)."""
     buf = jnp.concatenate([buf[1:], value[None]], axis=0)
@@ -228,11 +237,20 @@ def sense(
     every stereo_every; between firings the last estimate is held. Pure: (state, inputs) -> (state, Sensed).
     """
     k_kin, k_st = jax.random.split(key)
-    kin_det = sense_kinects(s, pk, reg, d, k_kin)
-    etoh_now, etoh_ok_now, etoh_sigma = fusion.fuse_with_sigma(kin_det, s.fusion)
+
+    def fire():
+        det = sense_kinects(s, pk, reg, d, k_kin)
+        etoh_now, etoh_ok_now, etoh_sigma = fusion.fuse_with_sigma(det, s.fusion)
+        return det, jnp.concatenate([etoh_now, etoh_ok_now.astype(jnp.float32)[None], etoh_sigma[None]])
+
     fresh = (tick % schedule.kinect_every) == 0
-    kin_now = jnp.concatenate([etoh_now, etoh_ok_now.astype(jnp.float32)[None], etoh_sigma[None]])
-    kin_entry = jnp.where(fresh, kin_now, st.kinect_buf[-1])
+    if schedule.kinect_every > 1:
+        # Between firings the Kinects cast no rays: a cond on the tick, which vmap keeps a branch
+        # (the tick is the same for every rollout), so the batch pays for the firing ticks only.
+        hold = lambda: (not_fired(jax.eval_shape(fire)[0]), st.kinect_buf[-1])  # noqa: E731
+        kin_det, kin_entry = jax.lax.cond(fresh, fire, hold)
+    else:
+        kin_det, kin_entry = fire()
     etoh, kinect_buf = push(st.kinect_buf, kin_entry)
     st_det = sense_stereo(s, ps, he, d, k_st, dither=dither)
     st_entry = jnp.concatenate(
