@@ -4,12 +4,13 @@
 
 Paper Sec. 2.2: "Color segmentation finds the target's image region which gives an
 associated set of 3D points, whose center of mass estimates the target 3D position." The
-model samples that region with a ray bundle (`sense.sensing_setup`, `sim.rays_per_camera`)
-turned at random each frame, so the centroid moves from frame to frame even with every
-noise off. This script measures that sampling scatter alone: a still target (ball, disc,
-mouth, glove / palm circle) at 0.30 m from the stereo and seen by the four Kinects, every
-sensor noise off (Kinect ToF noise, smear, temporal noise, registration; stereo frame and
-point noise, hand-eye, per-pose error, glossy bias, depth planes), `--frames` detections
+model samples that region with a ray bundle (`sense.sensing_setup`, `sim.kinect_rays`,
+`sim.stereo_rays`; a centrally symmetric sunflower) turned at random each frame, so the
+centroid can move from frame to frame even with every noise off. This script measures that
+sampling scatter alone: a still target (ball, disc, mouth, glove / palm circle) at 0.30 m
+from the stereo and seen by the four Kinects, every sensor noise off (Kinect ToF noise,
+smear, temporal noise, registration; stereo frame and point noise, hand-eye, per-pose error,
+glossy bias, depth planes), `--frames` detections
 with independent bundle angles. Printed per target and ray count: the RMS distance [mm] of
 each frame's centroid from their mean, for the stereo and for each Kinect that detects it
 (the largest of them in `kinect_max_mm`). One JSON line per (target, rays).

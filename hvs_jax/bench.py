@@ -206,9 +206,9 @@ def sensing_per_rollout_s(wc, batch: int, seed: int, repeats: int = 5) -> float:
 # The physics before issue 14: 2 ms steps of mjx.step on the whole workcell.
 OLD_SIM = {"sim.timestep_s": 0.002, "sim.integrator": "implicitfast", "sim.physics": "workcell"}
 REFERENCE_SIM = {"sim.timestep_s": 0.0005, "sim.integrator": "implicitfast"}
-# 16 rays per camera, timed beside the default's counts in the same rounds (`loop_vs_16_rays`:
-# the cost of the stereo's 128; benchmarks/centroid_scatter.py for why it has more).
-RAYS_16 = {"sim.kinect_rays": 16, "sim.stereo_rays": 16}
+# The ball loop at the glove's Kinect ray count, timed beside the ball's own in the same rounds
+# (`loop_384_kinect_rays_vs_default`: what the hand's 384 rays cost; sensing.targets.KINECT_RAYS).
+RAYS_384 = {"sim.kinect_rays": 384}
 
 
 def config_with(overrides: dict | None = None):
@@ -380,20 +380,19 @@ def run(
     )
     cfg_old = config_with(OLD_SIM)
     compare_old = compare_old and any(config_lib.get(cfg_old, k) != config_lib.get(wc.config, k) for k in OLD_SIM)
-    cfg_16 = config_with(RAYS_16)
-    compare_16 = any(config_lib.get(cfg_16, k) != config_lib.get(wc.config, k) for k in RAYS_16)
-    rays = f"{wc.config.sim.kinect_rays} / {wc.config.sim.stereo_rays}"
+    cfg_384 = config_with(RAYS_384)
+    compare_384 = any(config_lib.get(cfg_384, k) != config_lib.get(wc.config, k) for k in RAYS_384)
     progress(
         "loop beside itself without physics (planner.execution = kinematic: the rest of the tick)"
         + (f" and at the old setting ({_sim_label(cfg_old.sim)})" if compare_old else "")
-        + (f", and at 16 rays per camera (default {rays} per Kinect / stereo)" if compare_16 else "")
+        + (", and at 384 rays per Kinect (the glove's count)" if compare_384 else "")
         + ", timed in turn"
     )
     runs, robot = {}, {}
     runs["new"], robot["new"], *_ = loop_callable(loop_batch, 2.0, seed)
     runs["kinematic"], robot["kinematic"], *_ = loop_callable(loop_batch, 2.0, seed, execution="kinematic")
-    if compare_16:
-        runs["rays16"], robot["rays16"], *_ = loop_callable(loop_batch, 2.0, seed, cfg=cfg_16)
+    if compare_384:
+        runs["rays384"], robot["rays384"], *_ = loop_callable(loop_batch, 2.0, seed, cfg=cfg_384)
     if compare_old:
         runs["old"], robot["old"], *_ = loop_callable(loop_batch, 2.0, seed, cfg=cfg_old)
     times = interleaved_rounds(runs, 5)
@@ -422,9 +421,9 @@ def run(
         "loop_vs_old_step": (robot["new"] / robot["old"] * paired_ratio(times, "old", "new")) if old else None,
         "loop_vs_native_rollout_same_step": loop_stats["loop_robot_s_per_wall_s"] / (native_sps * sim.timestep_s),
         "loop_rest_of_tick_share": rest_share,
-        # Wall time of the loop at the default rays over the same loop at 16 rays per camera, paired rounds.
-        "loop_vs_16_rays": paired_ratio(times, "new", "rays16") if compare_16 else None,
-        "loop_16_rays_robot_s_per_wall_s": side.get("rays16"),
+        # Wall time of the loop at 384 rays per Kinect over the same loop at its default count, paired rounds.
+        "loop_384_kinect_rays_vs_default": paired_ratio(times, "rays384", "new") if compare_384 else None,
+        "loop_384_kinect_rays_robot_s_per_wall_s": side.get("rays384"),
         "kinect_rays": wc.config.sim.kinect_rays,
         "stereo_rays": wc.config.sim.stereo_rays,
         "compile_cold_s": cold,

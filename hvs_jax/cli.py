@@ -167,7 +167,7 @@ def cmd_bench(args) -> int:
         "loop_vs_physics_only",
         "loop_vs_native_rollout",
         "loop_vs_old_step",
-        "loop_vs_16_rays",
+        "loop_384_kinect_rays_vs_default",
         "loop_rest_of_tick_share",
         "ik_vs_pytorch_kinematics",
         "compile_cold_s",

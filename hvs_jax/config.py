@@ -199,19 +199,21 @@ class SimConfig:
         role=STATIC,
     )
     kinect_rays: int = param(
-        16,
+        0,
         "-",
-        "assumed: rays per Kinect per frame over the target's bounding disc; 384 keep every target's "
-        "noise-free centroid scatter near 2 mm (benchmarks/centroid_scatter.py) at ~5x the loop's cost, "
-        "16 leave the glove at ~20 mm (docs/fidelity.md F-2.2-point-cloud)",
-        4,
+        "assumed: rays per Kinect per frame over the target's bounding disc, centrally symmetric "
+        "pairs; 0: the target's own count, the fewest that keep its noise-free centroid scatter near "
+        "2 mm (hvs_jax/sensing/targets.py KINECT_RAYS: ball 16, disc 64, mouth 32, glove 384; "
+        "docs/fidelity.md F-2.2-point-cloud)",
+        0,
         4096,
         role=STATIC,
     )
     stereo_rays: int = param(
-        128,
+        16,
         "-",
-        "assumed: rays of the EinH stereo per frame over the target's bounding disc, as kinect_rays "
+        "assumed: rays of the EinH stereo per frame over the target's bounding disc, centrally "
+        "symmetric pairs; 16 keep every target's noise-free centroid scatter under 0.3 mm "
         "(docs/fidelity.md F-2.2-point-cloud)",
         4,
         4096,

@@ -20,6 +20,19 @@ def sunflower(n: int) -> np.ndarray:
     return np.stack([r * np.cos(theta), r * np.sin(theta)], axis=1).astype(np.float32)
 
 
+def symmetric_sunflower(n: int) -> np.ndarray:
+    """n points over the unit disk in centrally symmetric pairs, (n, 2); static: the sunflower of
+    n // 2 points and their reflections through the centre (odd n: the centre too).
+
+    A bundle through a region symmetric about its aim (a ball, a disc seen at any angle) then
+    samples the region's centroid exactly, whatever the bundle's turn (antithetic sampling);
+    a plain sunflower of 16 scatters ~1 mm on the ball and ~8 mm on the disc
+    (benchmarks/centroid_scatter.py, docs/fidelity.md F-2.2-point-cloud)."""
+    half = sunflower(n // 2)
+    centre = np.zeros((n % 2, 2), np.float32)
+    return np.concatenate([centre, half, -half]).astype(np.float32)
+
+
 def bundle_dirs(cam_pos, aim_m, radius_m, pattern, angle_rad):
     """Ray directions from cam_pos through a disk of radius_m at aim_m, facing the camera.
 

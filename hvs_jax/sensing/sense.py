@@ -22,7 +22,7 @@ from jax.tree_util import register_dataclass
 from hvs_jax import scene
 from hvs_jax.sensing import camera, detection, fusion, kinect, raycast, stereo
 from hvs_jax.sensing.detection import Detection
-from hvs_jax.sensing.targets import TargetSpec, target_spec
+from hvs_jax.sensing.targets import KINECT_RAYS, TargetSpec, target_spec
 from hvs_jax.workcell import OPERATOR_GEOM_GROUP, TARGET_GEOM_GROUP, Workcell
 
 EDGE_RING = 0.8  # pattern radius beyond which a sample counts as a silhouette pixel
@@ -36,7 +36,7 @@ class SensingSetup:
     scene: raycast.RayScene
     kinect_cams: tuple
     einh_cam: int
-    pattern: np.ndarray  # (R, 2) unit-disk ray pattern of each Kinect (sim.kinect_rays)
+    pattern: np.ndarray  # (R, 2) unit-disk ray pattern of each Kinect (sim.kinect_rays, targets.KINECT_RAYS)
     edge_mask: np.ndarray  # (R,) 1.0 on the silhouette ring
     fusion: str
     hysteresis_on: str  # master.hysteresis_on: the boundary the EtoH -> EinH hysteresis is on
@@ -50,17 +50,19 @@ def sensing_setup(
     """The sensing of `target` in workcell `wc` (its configured tool occludes too); one object per
     set of arguments (cached), so that equal loop Tasks can be built on it.
 
-    Ray counts: `sim.kinect_rays` per Kinect and `sim.stereo_rays` for the stereo, or
-    `rays_per_camera` for every camera when given (benchmarks/centroid_scatter.py)."""
+    Ray counts: `sim.kinect_rays` per Kinect (0: the target's own, targets.KINECT_RAYS) and
+    `sim.stereo_rays` for the stereo, or `rays_per_camera` for every camera when given
+    (benchmarks/centroid_scatter.py); each bundle a centrally symmetric sunflower."""
+    spec = target_spec(wc, target)
     groups = (0, wc.ids.tool_geom_group, TARGET_GEOM_GROUP, OPERATOR_GEOM_GROUP)
     # The Kinect housings sit behind the camera centres: leave them out of the rays.
     housings = [f"kinect_{i}_body" for i in range(4)]
     scene = raycast.ray_scene(wc, groups=groups, exclude_geoms=housings)
     sim = wc.config.sim
-    pattern = camera.sunflower(rays_per_camera or sim.kinect_rays)
+    pattern = camera.symmetric_sunflower(rays_per_camera or sim.kinect_rays or KINECT_RAYS[target])
     edge = (np.linalg.norm(pattern, axis=1) > EDGE_RING).astype(np.float32)
     return SensingSetup(
-        target=target_spec(wc, target),
+        target=spec,
         scene=scene,
         kinect_cams=wc.ids.kinect_cams,
         einh_cam=wc.ids.einh_cam,
@@ -68,7 +70,7 @@ def sensing_setup(
         edge_mask=edge,
         fusion=fusion or wc.config.master.fusion,
         hysteresis_on=wc.config.master.hysteresis_on,
-        stereo_pattern=camera.sunflower(rays_per_camera or sim.stereo_rays),
+        stereo_pattern=camera.symmetric_sunflower(rays_per_camera or sim.stereo_rays),
     )
 
 

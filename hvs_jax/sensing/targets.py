@@ -18,6 +18,13 @@ SEGMENTED = {
     # Pink glove for the Kinects, the blue palm circle for the stereo (paper Sec. 3.5).
     "hand": ("target_hand", ("palm", "fingers", "thumb", "palm_circle"), ("palm_circle",)),
 }
+# Rays per Kinect frame for each target (`sim.kinect_rays` = 0): of 16, 32, 48, 64, 96, 128, 256
+# and 384 in the symmetric pattern (camera.symmetric_sunflower), the fewest that keep the
+# target's noise-free centroid scatter near 2 mm from every Kinect (benchmarks/centroid_scatter.py,
+# 256 frames, every noise off): ball 0.03 mm at 16, disc 1.95 mm at 64, mouth 1.77 mm at 32, glove
+# 1.85 mm at 384 (4.7 mm at 128, 2.6 mm at 256). The glove is not symmetric about its aim: its
+# fingers and thumb are what the rays must find (docs/fidelity.md F-2.2-point-cloud).
+KINECT_RAYS = {"ball": 16, "bullseye": 64, "face": 32, "hand": 384}
 GLOSSY = {"ball": True, "bullseye": False, "face": False, "hand": False}  # paper Sec. 3.2
 
 
