@@ -557,3 +557,41 @@ def test_carried_item_occludes_the_palm_circle(gripper):
     (clear, _), (geom_clear, _) = sense_palm(np.array([aim_tan[0], 0.0]))
     assert not (geom_clear == g["item"]).any() and bool(clear.detected)
     assert float(clear.pixels) > float(occl.pixels)
+
+
+# The stereo's noise-free in-plane error on the bulls-eye with the tip 5 cm short of its centre,
+# the final approach (F-3.3-einh-view): ~1 mm on the red centre; the whole print overflows the
+# vertical field and read 9.5 mm.
+BULLSEYE_CENTRE_INPLANE_TOL_M = 0.002
+
+
+def test_stereo_locates_the_bullseye_centre_in_the_final_approach(wc):
+    import mujoco
+
+    from benchmarks.centroid_scatter import quiet_stereo
+    from hvs_jax import kinematics
+    from hvs_jax.sensing import sense, stereo, targets
+    from hvs_jax.workcell import PARK_Z_M
+
+    assert targets.SEGMENTED["bullseye"][2] == ("bullseye_centre_mark",)
+    s = sense.sensing_setup(wc, "bullseye")
+    sp = quiet_stereo(stereo.StereoParams.from_config(wc.config))
+    he = stereo.hand_eye(sp, jnp.zeros(3), jnp.zeros(3))
+    q = jnp.asarray(wc.home_q)
+    tip, rot = (np.asarray(a, np.float64) for a in kinematics.tip_pose(wc, q))
+    # The print (body -y) faces the tool: body y along the tool axis, body z along tool x.
+    R_world_body = np.stack([np.cross(rot[:, 2], rot[:, 0]), rot[:, 2], rot[:, 0]], axis=1)
+    centre = tip + 0.05 * rot[:, 2]
+    site = wc.mj_model.site("bullseye_centre").pos
+    mocap = np.asarray(wc.mocap_pos0, np.float64).copy()
+    mocap[:, 2] = PARK_Z_M
+    mocap[s.target.mocap] = centre - R_world_body @ site
+    quat = np.tile([1.0, 0.0, 0.0, 0.0], (mocap.shape[0], 1))
+    mujoco.mju_mat2Quat(quat[s.target.mocap], R_world_body.reshape(9))
+    d = sense.scene_kinematics(wc, q, jnp.asarray(mocap, jnp.float32), jnp.asarray(quat, jnp.float32))
+    keys = jax.random.split(jax.random.PRNGKey(0), 16)
+    det = jax.jit(jax.vmap(lambda k: sense.sense_stereo(s, sp, he, d, k)))(keys)
+    assert bool(np.all(det.detected))
+    err = np.asarray(det.position_m, np.float64) - centre
+    inplane = err - np.outer(err @ rot[:, 2], rot[:, 2])
+    assert np.max(np.linalg.norm(inplane, axis=1)) <= BULLSEYE_CENTRE_INPLANE_TOL_M

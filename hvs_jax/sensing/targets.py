@@ -12,8 +12,11 @@ from hvs_jax.workcell import Workcell
 SEGMENTED = {
     "ball": ("target_ball", ("ball",), ("ball",)),
     # The print on the board's front; the board ('bullseye_back') is not segmented, so a camera
-    # behind the target sees no target pixels (a printed target is one-sided).
-    "bullseye": ("target_bullseye", ("bullseye", "bullseye_centre_mark"), ("bullseye", "bullseye_centre_mark")),
+    # behind the target sees no target pixels (a printed target is one-sided). The stereo
+    # segments the red centre, as it does the hand's palm circle (Sec. 3.5, "for better
+    # localization in EinH"): the whole 15 cm print overflows its vertical field in the final
+    # approach, the centre stays inside it (docs/fidelity.md F-3.3-einh-view).
+    "bullseye": ("target_bullseye", ("bullseye", "bullseye_centre_mark"), ("bullseye_centre_mark",)),
     "face": ("target_face", ("mouth",), ("mouth",)),
     # Pink glove for the Kinects, the blue palm circle for the stereo (paper Sec. 3.5).
     "hand": ("target_hand", ("palm", "fingers", "thumb", "palm_circle"), ("palm_circle",)),
