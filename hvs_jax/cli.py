@@ -285,7 +285,10 @@ def cmd_calibrate(args) -> int:
 
     def progress(name, h):
         if h["step"] % 10 == 0 or h["step"] == args.steps - 1:
-            _status(f"{name} step {h['step']:3d}  scale {h['scale']:.3f}  statistic {h['stat_mm']:.1f} mm")
+            fmt = lambda x, f: " / ".join(format(v, f) for v in (x if isinstance(x, list) else [x]))  # noqa: E731
+            _status(
+                f"{name} step {h['step']:3d}  scale {fmt(h['scale'], '.3f')}  statistic {fmt(h['stat_mm'], '.1f')} mm"
+            )
 
     family = calibrate.fit_family(
         wc.config,

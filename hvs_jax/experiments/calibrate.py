@@ -1,13 +1,12 @@
 """Fit the sensors' error sizes to what the paper measured of its sensors, by gradient (optax).
 
 Fit targets are only the paper's measurements of the sensors and the cell (docs/fidelity.md,
-"The rule"); Table 1, straw and hand stay predictions. Four one-scale fits, each a scale k
-on configured sigmas (so the configured ratio between a translation and a rotation sigma
-is kept), in this order:
+"The rule"); Table 1, straw and hand stay predictions. Four fits, each of scales k on
+configured sigmas, in this order:
 
-1. Kinect registration (translation and rotation together) to Sec. 2.1's marker residual,
-   "~3 cm on average" (`tracking.registration_stats`); Sec. 4's "up to 5 cm error in the
-   far corners of the table" is then a check, not a target.
+1. Kinect registration (a scale on the translation and one on the rotation) to Sec. 2.1's
+   marker residual, "~3 cm on average", and Sec. 4's "up to 5 cm error in the far corners of
+   the table" as the corners' 95th percentile (`tracking.registration_stats`).
 2. Kinect temporal noise to Sec. 3.1's EtoH median, 38 mm, with the registration of 1 and
    the lag of the ~5 Hz frames and latency at 10 cm/s (`tracking.etoh_errors_m`).
 3. Stereo hand-eye (translation and rotation together) to Sec. 2.1's "~1 cm" static EinH
@@ -64,10 +63,12 @@ PRIOR_BOUNDARY_SD = 0.5
 MEETS_REL_TOL = 0.10
 
 
-def _fit(loss_fn, steps: int, learning_rate: float, progress=None, name: str = ""):
-    """Fit log_k; loss_fn returns (loss, (statistic, detections)). No detection at the start:
-    tracking.Undefined (nothing to fit), before any step is taken or reported."""
-    log_k = jnp.zeros(())
+def _fit(loss_fn, steps: int, learning_rate: float, progress=None, name: str = "", n_scales: int = 0):
+    """Fit log_k (a scalar, or n_scales of them); loss_fn returns (loss, (statistic, detections)).
+    No detection at the start: tracking.Undefined (nothing to fit), before any step is taken or
+    reported."""
+    log_k = jnp.zeros((n_scales,) if n_scales else ())
+    value = lambda x: np.asarray(x).tolist()  # noqa: E731  a float, or a list of n_scales
     # A decaying step: Adam's fixed step keeps circling the root of a noisy median.
     opt = optax.adam(optax.cosine_decay_schedule(learning_rate, steps, alpha=0.02))
     state = opt.init(log_k)
@@ -82,15 +83,15 @@ def _fit(loss_fn, steps: int, learning_rate: float, progress=None, name: str = "
         history.append(
             {
                 "step": i,
-                "scale": float(jnp.exp(log_k - updates)),
-                "stat_mm": float(stat) * 1e3,
+                "scale": value(jnp.exp(log_k - updates)),
+                "stat_mm": value(jnp.asarray(stat) * 1e3),
                 "loss": float(loss),
-                "grad": float(g),
+                "grad": value(g),
             }
         )
         if progress:
             progress(history[-1])
-    return float(jnp.exp(log_k)), history
+    return value(jnp.exp(log_k)), history
 
 
 def _log_ratio_sq(stat_m, paper_mm):
@@ -102,14 +103,25 @@ def _scaled(params, log_k, *names):
 
 
 def fit_registration(wc: Workcell, kp: kinect.KinectParams, key, steps, learning_rate, progress=None):
-    """Fit 1: the registration scale on kp's sigmas (both together) to Sec. 2.1's 30 mm mean
-    residual between cameras. (scale, history)."""
+    """Fit 1: two scales, on kp's translation and rotation sigmas, to the registration's two
+    figures: Sec. 2.1's ~30 mm mean residual between cameras and Sec. 4's "up to 5 cm error in
+    the far corners of the table", read as the corners' 95th percentile (docs/fidelity.md
+    F-2.1-registration-residual). The rotation's lever arm grows towards the corners, so the two
+    identify the split. ([translation scale, rotation scale], history)."""
 
     def registration_loss(log_k):
-        st = tracking.registration_stats(wc, _scaled(kp, log_k, "registration_trans_m", "registration_rot_rad"), key)
-        return _log_ratio_sq(st["mean_m"], tracking.PAPER_REGISTRATION_MEAN_MM), (st["mean_m"], 1)
+        kp_ = dataclasses.replace(
+            kp,
+            registration_trans_m=kp.registration_trans_m * jnp.exp(log_k[0]),
+            registration_rot_rad=kp.registration_rot_rad * jnp.exp(log_k[1]),
+        )
+        st = tracking.registration_stats(wc, kp_, key)
+        loss = _log_ratio_sq(st["mean_m"], tracking.PAPER_REGISTRATION_MEAN_MM) + _log_ratio_sq(
+            st["corner_p95_m"], tracking.PAPER_REGISTRATION_CORNER_MAX_MM
+        )
+        return loss, (jnp.stack([st["mean_m"], st["corner_p95_m"]]), 1)
 
-    return _fit(registration_loss, steps, learning_rate, progress, "registration")
+    return _fit(registration_loss, steps, learning_rate, progress, "registration", n_scales=2)
 
 
 def fit_temporal_noise(wc: Workcell, ts, kp, key, n_rollouts, steps, learning_rate, progress=None):
@@ -139,7 +151,10 @@ def fit(wc: Workcell, key, n_rollouts: int = 256, steps: int = 60, learning_rate
     scales["registration"], history["registration"] = fit_registration(
         wc, kp, k_reg, steps, learning_rate, tag("registration")
     )
-    kp = _scaled(kp, jnp.log(scales["registration"]), "registration_trans_m", "registration_rot_rad")
+    k_trans, k_rot = scales["registration"]
+    kp = dataclasses.replace(
+        kp, registration_trans_m=kp.registration_trans_m * k_trans, registration_rot_rad=kp.registration_rot_rad * k_rot
+    )
 
     scales["temporal_noise"], history["temporal_noise"] = fit_temporal_noise(
         wc, ts, kp, k_etoh, n_rollouts, steps, learning_rate, tag("etoh")
@@ -169,8 +184,8 @@ def fit(wc: Workcell, key, n_rollouts: int = 256, steps: int = 60, learning_rate
     return {
         "scales": scales,
         "fitted": {
-            "kinect.registration_trans_m": round(k.registration_trans_m * scales["registration"], 5),
-            "kinect.registration_rot_deg": round(k.registration_rot_deg * scales["registration"], 4),
+            "kinect.registration_trans_m": round(k.registration_trans_m * k_trans, 5),
+            "kinect.registration_rot_deg": round(k.registration_rot_deg * k_rot, 4),
             "kinect.temporal_noise_m": round(k.temporal_noise_m * scales["temporal_noise"], 5),
             "stereo.hand_eye_trans_m": round(st.hand_eye_trans_m * scales["hand_eye"], 5),
             "stereo.hand_eye_rot_deg": round(st.hand_eye_rot_deg * scales["hand_eye"], 4),
@@ -248,6 +263,8 @@ def fit_family(
                 "fit_etoh_median_mm": history[-1]["stat_mm"],
                 **check,
                 "meets_etoh": meets(check["etoh_median_mm"], tracking.PAPER_ETOH_MEDIAN_MM),
+                "meets_registration": meets(check["registration_mean_mm"], tracking.PAPER_REGISTRATION_MEAN_MM)
+                and meets(check["registration_corner_p95_mm"], tracking.PAPER_REGISTRATION_CORNER_MAX_MM),
                 "default": bool(np.isclose(lat, DEFAULT_LATENCY_S)),
             }
         )
@@ -291,6 +308,7 @@ FAMILY_CSV_COLUMNS = (
     "registration_corner_p95_mm",
     "registration_absolute_mean_mm",
     "meets_etoh",
+    "meets_registration",
     "default",
 )
 
@@ -307,6 +325,7 @@ def family_csv(family: dict) -> str:
             registration_rot_deg=f["kinect.registration_rot_deg"],
             **{c: m[c] for c in FAMILY_CSV_COLUMNS[4:9]},
             meets_etoh=int(m["meets_etoh"]),
+            meets_registration="" if m.get("meets_registration") is None else int(m["meets_registration"]),
             default=int(m["default"]),
         )
         rows.append(",".join("" if vals[c] is None else str(vals[c]) for c in FAMILY_CSV_COLUMNS))
