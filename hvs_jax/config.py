@@ -301,7 +301,7 @@ class KinectConfig:
         role=TRACED,
     )
     temporal_noise_m: float = param(
-        0.00257,
+        0.00104,
         "m",
         "temporal noise (Sec. 3.3) fitted to Sec. 3.1's 38 mm at the default member's 0.3 s latency by `hvs calibrate "
         "--seed 2018 --rollouts 128` (configs/kinect_family.json; docs/fidelity.md F-3.1-etoh-median)",
@@ -310,18 +310,19 @@ class KinectConfig:
         role=TRACED,
     )
     registration_trans_m: float = param(
-        0.01094,
+        0.01397,
         "m",
-        "a camera's total sigma; fitted to Sec. 2.1's ~3 cm mean residual between cameras by `hvs calibrate --seed "
-        "2018 --rollouts 128` at registration_common_fraction 0.2 (docs/fidelity.md F-2.1-registration-residual)",
+        "a camera's total sigma; fitted with registration_rot_deg to Sec. 2.1's ~3 cm mean residual between cameras "
+        "and Sec. 4's 5 cm at the far corners by `hvs calibrate --seed 2018 --rollouts 128` at "
+        "registration_common_fraction 0.2 (docs/fidelity.md F-2.1-registration-residual)",
         0.0,
         0.2,
         role=TRACED,
     )
     registration_rot_deg: float = param(
-        0.7297,
+        0.2468,
         "deg",
-        "assumed ratio to registration_trans_m, scaled with it (docs/fidelity.md F-2.1-registration-residual)",
+        "fitted with registration_trans_m (docs/fidelity.md F-2.1-registration-residual, F-4-corner-alignment)",
         0.0,
         10.0,
         role=TRACED,
@@ -399,7 +400,7 @@ class StereoConfig:
         role=TRACED,
     )
     hand_eye_trans_m: float = param(
-        0.00379,
+        0.0051,
         "m",
         "fitted to Sec. 2.1's ~1 cm static EinH error by `hvs calibrate` (docs/fidelity.md F-2.1-einh-static)",
         0.0,
@@ -407,7 +408,7 @@ class StereoConfig:
         role=TRACED,
     )
     hand_eye_rot_deg: float = param(
-        0.6323,
+        0.851,
         "deg",
         "assumed ratio to hand_eye_trans_m, scaled with it (docs/fidelity.md F-2.1-einh-static)",
         0.0,
@@ -415,7 +416,7 @@ class StereoConfig:
         role=TRACED,
     )
     pose_error_m: float = param(
-        0.00947,
+        0.00974,
         "m",
         "per-pose static error per axis (arm positioning, the sensor's systematic error where the target "
         "sits in the frustum), fitted to Sec. 3.1's 18 mm by `hvs calibrate` given depth_noise_m "
