@@ -151,3 +151,23 @@ def test_unknown_experiment_exits_2(tmp_path, capsys):
     cfg.write_text('[experiment]\nname = "juggling"\n')
     assert cli.main(["run", str(cfg), "--out", str(tmp_path / "o")]) == 2
     assert "experiment.name" in capsys.readouterr().err
+
+
+def test_straw_starts_scales_the_starts_and_restores_them(monkeypatch):
+    """benchmarks/straw_starts.py: the straw's Table 1 rows with every start offset scaled, the
+    builder's cache cleared so the scaled starts are built, and the module's starts restored."""
+    from benchmarks import straw_starts
+    from hvs_jax.experiments import straw
+
+    seen = []
+
+    def fake_run(cfg, seed, experiments):
+        seen.append((straw.STARTS_M.copy(), experiments, servo.build.cache_info().currsize))
+        return []
+
+    base = straw.STARTS_M.copy()
+    monkeypatch.setattr(table1, "run", fake_run)
+    assert straw_starts.rows_at(C.Config(), 2.0, seed=0) == []
+    np.testing.assert_array_equal(seen[0][0], 2.0 * base)
+    assert seen[0][1] == ("straw",) and seen[0][2] == 0
+    np.testing.assert_array_equal(straw.STARTS_M, base)
