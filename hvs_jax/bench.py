@@ -26,7 +26,7 @@ import numpy as np
 
 from hvs_jax import _env, _lock, kinematics, parallel, physics
 from hvs_jax import workcell as workcell_lib
-from hvs_jax._files import atomic_write_text
+from hvs_jax._files import write_summary
 
 PACKAGES = (
     "jax",
@@ -456,5 +456,5 @@ def run(
         "versions": versions(),
     }
     out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+    write_summary(out_dir / "summary.json", summary)
     return summary

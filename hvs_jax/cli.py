@@ -210,6 +210,13 @@ def _write_json(path: Path, obj) -> None:
     atomic_write_text(path, json.dumps(obj, indent=2) + "\n")
 
 
+def _write_summary(path: Path, obj) -> None:
+    """summary.json, with the code identity of `_files.code_identity`."""
+    from hvs_jax._files import write_summary
+
+    write_summary(path, obj)
+
+
 def cmd_tracking(args) -> int:
     import csv
 
@@ -260,7 +267,7 @@ def cmd_tracking(args) -> int:
         "seed": args.seed,
         "config": config_lib.to_dict(wc.config),
     }
-    _write_json(out / "summary.json", summary)
+    _write_summary(out / "summary.json", summary)
     for s in ("etoh", "einh"):
         print(f"{s}_median_mm {summary[f'{s}_median_mm']:.1f}   paper {summary[f'paper_{s}_median_mm']:.0f}")
     print(f"einh_static_median_mm {summary['einh_static_median_mm']:.1f}   paper ~{tracking.PAPER_EINH_STATIC_MM:.0f}")
@@ -300,7 +307,7 @@ def cmd_calibrate(args) -> int:
     )
     res = family["base"]
     res["seed"] = args.seed
-    _write_json(out / "summary.json", res)
+    _write_summary(out / "summary.json", res)
     lines = [
         f"{k.split('.')[1]} = {v}  # {k.split('.')[0]}; fitted by `hvs calibrate --seed {args.seed}`"
         for k, v in res["fitted"].items()
@@ -364,7 +371,7 @@ def _table1_summary(args, cfg, out: Path, t0: float, **fields) -> None:
 
     from hvs_jax import config as config_lib
 
-    _write_json(
+    _write_summary(
         out / "summary.json",
         {
             **fields,
@@ -428,7 +435,7 @@ def cmd_run(args) -> int:
         for i, m in enumerate(modes)
         for j, lab in enumerate(exp.labels)
     ]
-    _write_json(
+    _write_summary(
         out / "summary.json",
         {"experiment": exp.name, "rows": rows, "rollouts": per, "seed": args.seed, "config": config_lib.to_dict(cfg)},
     )

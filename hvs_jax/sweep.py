@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import hvs_jax
-from hvs_jax import _lock, loop, parallel, sizes, stats
+from hvs_jax import _files, _lock, loop, parallel, sizes, stats
 from hvs_jax import config as config_lib
 from hvs_jax import spec as spec_lib
 from hvs_jax._files import atomic_write_text
@@ -66,7 +66,7 @@ COLUMNS = [
 INT_COLUMNS = ("setting", "seed", "case", "success", "failed", "iterations", "einh_ticks", "lost_ticks")
 MM_COLUMNS = ("time_to_goal_s", "accuracy_mm", "min_distance_mm")  # stored as written: 3 decimals
 STORE, LOCK = "sweep.sqlite", "sweep.lock"
-STORE_FORMAT = 1
+STORE_FORMAT = 2  # 2: the code's source hash in the fingerprint
 
 
 class StoreError(ConfigError):
@@ -138,11 +138,13 @@ def _rows_plan(spec: SweepSpec):
 
 
 def fingerprint(spec: SweepSpec) -> dict:
-    """Everything a sweep's rows depend on: settings, chunking, seeds, modes, base config, packages."""
+    """Everything a sweep's rows depend on: settings, chunking, seeds, modes, base config, packages,
+    and the code (the hash of the package's source files, `_files.code_identity`)."""
     lock = _lock.lock_status()
     return {
         "format": STORE_FORMAT,
         "hvs_jax": hvs_jax.__version__,
+        "code": _files.code_identity()["source_sha256"],
         "experiments": list(spec.experiments),
         "modes": list(spec.modes),
         "seeds": list(spec.seeds),
@@ -234,13 +236,27 @@ def open_store(out: Path, fp: dict) -> sqlite3.Connection:
                 if stmt.strip():
                     con.execute(stmt)
             con.execute("INSERT INTO meta VALUES ('fingerprint', ?)", (json.dumps(fp, sort_keys=True),))
+            con.execute("INSERT INTO meta VALUES ('code', ?)", (json.dumps(_files.code_identity(), sort_keys=True),))
             con.execute("COMMIT")
             return con
         con.execute("COMMIT")
-        stored = json.loads(con.execute("SELECT value FROM meta WHERE key = 'fingerprint'").fetchone()[0])
-    except sqlite3.DatabaseError as e:
+        meta = dict(con.execute("SELECT key, value FROM meta"))
+        stored = json.loads(meta["fingerprint"])
+        stored_code = json.loads(meta.get("code", "{}"))
+        if not isinstance(stored, dict) or not isinstance(stored_code, dict):
+            raise ValueError("not a JSON object")
+    except (sqlite3.DatabaseError, KeyError, TypeError, ValueError) as e:
         con.close()
-        raise StoreError(f"{path} is not a readable sweep store ({e}): use --fresh or another --out") from None
+        raise StoreError(
+            f"{path} is not a readable sweep store ({type(e).__name__}: {e}): use --fresh or another --out"
+        ) from None
+    if stored.get("format") == fp["format"] and stored.get("code") != fp["code"]:
+        con.close()
+        raise StoreError(
+            f"{out} holds a sweep made by other code ({_files.describe_code(stored_code)}; now "
+            f"{_files.describe_code(_files.code_identity())}): its rows would mix two models; "
+            "rerun with --fresh to start over, or another --out"
+        )
     diff = first_difference(stored, json.loads(json.dumps(fp, sort_keys=True)))
     if diff:
         con.close()
@@ -402,7 +418,8 @@ def _run(spec: SweepSpec, out: Path, con: sqlite3.Connection, work: list, progre
     summary["complete"] = summary["complete"] and len(rows) == total_rollouts
     summary["rollouts"] = {"done": len(rows), "total": total_rollouts}
     atomic_write_text(out / "results.csv", results_csv(spec, rows))
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    _files.write_summary(out / "summary.json", summary)
+    summary["code"] = _files.code_identity()
     return summary
 
 

@@ -41,7 +41,6 @@ import csv
 import dataclasses
 import functools
 import io
-import json
 import time
 from pathlib import Path
 
@@ -53,7 +52,7 @@ import optax
 from hvs_jax import config as config_lib
 from hvs_jax import estimators, loop, parallel, stats
 from hvs_jax import spec as spec_lib
-from hvs_jax._files import atomic_write_text
+from hvs_jax._files import atomic_write_text, write_summary
 from hvs_jax.config import ConfigError
 from hvs_jax.experiments import servo
 
@@ -640,5 +639,5 @@ def run(spec: TuneSpec, out: Path, progress=None) -> dict:
         "steps": spec.steps,
         "learning_rate": spec.learning_rate,
     }
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    write_summary(out / "summary.json", summary)
     return summary

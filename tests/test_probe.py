@@ -1,0 +1,124 @@
+"""The probe suite of issue 38: what a new user or a hostile one does to the store, the output
+folders, the spec, the disk and the environment. Each case ends in one line on stderr and exit
+2 (or a clean exit 0), with the files left as they were or consistent.
+
+No loop is compiled here: `loop.run_batch` is replaced by a fake of the same contract (its
+metrics a function of the rows), so the store's logic runs on the tiny sweep of conftest.py
+(48 rollouts in 3 chunks of 16) in a few seconds.
+"""
+
+import json
+import shutil
+import sqlite3
+
+import jax
+import numpy as np
+import pytest
+
+from hvs_jax import _files, cli, loop, sweep
+
+
+def fake_run_batch(task, ps, scs, pad_to=None):
+    """Metrics of a chunk as the loop returns them, deterministic in each row's alpha and index."""
+    n = len(jax.tree.leaves(scs)[0])
+    a = np.asarray(ps.values.goal.alpha, float)
+    i = np.arange(n)
+    return {
+        "success": i % 3 != 0,
+        "failed": np.zeros(n, bool),
+        "time_to_goal_s": 1.0 + a + 0.01 * i,
+        "iterations": np.full(n, 5),
+        "accuracy_m": 0.01 + 0.001 * i * a,
+        "min_distance_m": np.full(n, 0.005),
+        "einh_ticks": i,
+        "lost_ticks": np.zeros(n, int),
+    }
+
+
+@pytest.fixture
+def fake(monkeypatch):
+    monkeypatch.setattr(loop, "run_batch", fake_run_batch)
+
+
+@pytest.fixture
+def spec_file(sweep_spec_path):
+    return str(sweep_spec_path)
+
+
+def hvs(capsys, *argv):
+    """(exit status, stderr lines) of `hvs ARGV` in this process."""
+    rc = cli.main([str(a) for a in argv])
+    err = capsys.readouterr().err.strip()
+    return rc, err.splitlines()
+
+
+def one_line(capsys, *argv, fragment=""):
+    """`hvs ARGV` must exit 2 with exactly one stderr line holding `fragment`; returns the line."""
+    rc, lines = hvs(capsys, *argv)
+    assert rc == 2 and len(lines) == 1, lines
+    assert fragment in lines[0] and "Traceback" not in lines[0], lines[0]
+    return lines[0]
+
+
+def tree(folder):
+    """{name: bytes} of a folder's files (a snapshot to compare with)."""
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.is_file()}
+
+
+def chunks_in(out):
+    with sqlite3.connect(out / sweep.STORE) as con:
+        return con.execute("SELECT count(*) FROM chunks").fetchone()[0]
+
+
+# ------------------------------------------------------------------------- 1. the code in the fingerprint
+
+
+def test_source_digest_follows_every_source_file_but_not_bytecode(tmp_path):
+    pkg = tmp_path / "pkg"
+    shutil.copytree(_files.PACKAGE_ROOT, pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    before = _files.source_digest(pkg)
+    assert before == _files.source_digest(_files.PACKAGE_ROOT)
+    (pkg / "__pycache__").mkdir(exist_ok=True)
+    (pkg / "__pycache__" / "x.cpython-311.pyc").write_bytes(b"\0")
+    assert _files.source_digest(pkg) == before
+    (pkg / "stats.py").write_text((pkg / "stats.py").read_text() + "\n# an edit\n")
+    assert _files.source_digest(pkg) != before
+
+
+def test_code_identity_names_the_checkout():
+    ident = _files.code_identity()
+    assert len(ident["source_sha256"]) == 64
+    if (_files.PACKAGE_ROOT.parent / ".git").exists() and shutil.which("git"):
+        assert len(ident["commit"]) == 40 and isinstance(ident["dirty"], bool)
+
+
+def test_a_resume_under_other_code_is_refused_and_fresh_starts_over(fake, spec_file, tmp_path, capsys, monkeypatch):
+    out = tmp_path / "out"
+    assert hvs(capsys, "sweep", spec_file, "--out", out)[0] == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["code"] == _files.code_identity()  # the summary names the code that made it
+    before = tree(out)
+
+    other = {"version": "0.1.0", "source_sha256": "f" * 64, "commit": "a" * 40, "dirty": True}
+    monkeypatch.setattr(_files, "code_identity", lambda: other)  # an edit, or a git pull
+    line = one_line(capsys, "sweep", spec_file, "--out", out, fragment="holds a sweep made by other code")
+    now = _files.describe_code(other)
+    assert f"source {summary['code']['source_sha256'][:12]}" in line and now in line and "--fresh" in line
+    assert tree(out) == before  # nothing lost, nothing mixed
+
+    assert hvs(capsys, "sweep", spec_file, "--out", out, "--fresh")[0] == 0
+    assert json.loads((out / "summary.json").read_text())["code"] == other
+    with sqlite3.connect(out / sweep.STORE) as con:
+        assert json.loads(dict(con.execute("SELECT key, value FROM meta"))["code"]) == other
+
+
+def test_a_store_of_the_previous_format_is_refused(fake, spec_file, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert hvs(capsys, "sweep", spec_file, "--out", out)[0] == 0
+    with sqlite3.connect(out / sweep.STORE) as con:
+        fp = json.loads(con.execute("SELECT value FROM meta WHERE key = 'fingerprint'").fetchone()[0])
+        fp["format"] = 1
+        del fp["code"]
+        con.execute("UPDATE meta SET value = ? WHERE key = 'fingerprint'", (json.dumps(fp),))
+        con.execute("DELETE FROM meta WHERE key = 'code'")
+    one_line(capsys, "sweep", spec_file, "--out", out, fragment="format: stored 1, now 2")
