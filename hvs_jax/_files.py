@@ -1,14 +1,18 @@
-"""Output files: the code that wrote them, and files written whole or not at all.
+"""Output files and folders: what wrote them, who owns them, and files written whole or not at all.
 
 - `code_identity`: the code a result came from: a hash of the package's source files, and the
   git commit and dirty flag when the package runs from a checkout. A sweep store keeps the
   hash in its fingerprint (a resume under other code is refused); every summary.json carries
   the whole identity (`write_summary`).
-- `atomic_write_text`: a temporary file in the same folder, then a rename.
+- `claim`: every command's --out folder carries a marker, `hvs_owner.json`, naming the command
+  that made it. A folder of another command, or one holding files no command of that name
+  writes, is refused, so that no command overwrites or deletes what is not its own.
+- `atomic_write_text` and `atomic_path`: a temporary file in the same folder, then a rename.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import json
@@ -17,7 +21,29 @@ import subprocess
 from collections.abc import Callable
 from pathlib import Path
 
+from hvs_jax.config import ConfigError
+
 PACKAGE_ROOT = Path(__file__).resolve().parent
+MARKER = "hvs_owner.json"
+# The files each command writes into its --out folder: an unmarked folder holding only these
+# (an output folder of an older hvs) is adopted; anything else in it is refused.
+OUTPUTS = {
+    "bench": ("summary.json",),
+    "tracking": ("summary.json", "tracking_errors.csv"),
+    "calibrate": ("summary.json", "fitted.toml", "family.json", "family.csv"),
+    "table1": ("summary.json", "table1.csv", "table1.md", "table1_band.csv", "table1_band.md"),
+    "run": ("summary.json", "table1.csv", "table1.md"),
+    "sweep": (
+        "summary.json",
+        "results.csv",
+        "sweep.sqlite",
+        "sweep.sqlite-journal",
+        "sweep.sqlite-wal",
+        "sweep.sqlite-shm",
+        "sweep.lock",
+    ),
+    "tune": ("summary.json", "history.csv"),
+}
 
 
 def source_digest(root: Path = PACKAGE_ROOT) -> str:
@@ -75,7 +101,78 @@ def write_summary(path: Path, summary: dict) -> None:
     atomic_write_text(path, json.dumps({**summary, "code": code_identity()}, indent=2) + "\n")
 
 
+# ------------------------------------------------------------------------- folder ownership
+
+
+def _ours(name: str) -> bool:
+    """A temporary file of an hvs write (`.NAME.PID.tmp`, a writability probe)."""
+    return name.startswith(".hvs-probe-") or (name.startswith(".") and ".tmp" in name)
+
+
+def owner(folder: Path) -> dict | None:
+    """The folder's marker ({"command", "code", ...}), None without one; ConfigError if unreadable."""
+    path = Path(folder) / MARKER
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        return None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{path} cannot be read ({getattr(e, 'strerror', None) or e}): not an hvs folder") from None
+    try:
+        mark = json.loads(text)
+    except ValueError:
+        mark = None
+    if not isinstance(mark, dict) or not isinstance(mark.get("command"), str):
+        raise ConfigError(f"{path} is not an hvs marker (no command named): move it away or use another folder")
+    return mark
+
+
+def claim(folder: Path, command: str, what: str | None = None) -> bool:
+    """Make the existing `folder` an output folder of `hvs command`, or ConfigError naming why not:
+    it is another command's, it holds files this command does not write (an unmarked folder
+    holding only this command's files, an older hvs's output, is adopted), or one of the names
+    this command writes is taken by a folder. Returns True if it wrote the marker now."""
+    folder = Path(folder)
+    what = what or str(folder)
+    mark = owner(folder)
+    if mark is not None and mark["command"] != command:
+        raise ConfigError(
+            f"{what} is the output folder of hvs {mark['command']} ({MARKER}): "
+            f"hvs {command} does not write into it; name another folder"
+        )
+    try:
+        names = sorted(p.name for p in folder.iterdir())
+        taken = [n for n in names if n in OUTPUTS[command] and not (folder / n).is_file()]
+    except OSError as e:
+        raise ConfigError(f"{what}: cannot be listed ({e.strerror})") from None
+    if taken:
+        raise ConfigError(f"{what}: {taken[0]} is not a file (a folder?): move it away or use another folder")
+    if mark is not None:
+        return False
+    foreign = [n for n in names if n not in OUTPUTS[command] and not _ours(n)]
+    if foreign:
+        shown = ", ".join(foreign[:3]) + (f" and {len(foreign) - 3} more" if len(foreign) > 3 else "")
+        raise ConfigError(
+            f"{what} holds files hvs {command} does not write ({shown}): "
+            "name a new or empty folder (hvs never overwrites or deletes what is not its own)"
+        )
+    mark_folder(folder, command)
+    return True
+
+
+def mark_folder(folder: Path, command: str, **fields) -> None:
+    """Write `folder`'s marker: the command, the code identity and `fields` (e.g. a spec's hash)."""
+    atomic_write_text(
+        Path(folder) / MARKER,
+        json.dumps({"command": command, **fields, "code": code_identity()}, indent=2, sort_keys=True) + "\n",
+    )
+
+
 # ------------------------------------------------------------------------- whole files
+
+
+def _tmp_of(path: Path) -> Path:
+    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
 
 
 def atomic_write_text(path: Path, text: str, halfway: Callable[[], None] | None = None) -> None:
@@ -83,7 +180,7 @@ def atomic_write_text(path: Path, text: str, halfway: Callable[[], None] | None 
 
     `halfway` (tests): called with half of the text written to the temporary file."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp = _tmp_of(path)
     try:
         with open(tmp, "w", newline="") as f:
             if halfway is not None:
@@ -94,6 +191,21 @@ def atomic_write_text(path: Path, text: str, halfway: Callable[[], None] | None 
             else:
                 f.write(text)
             f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+@contextlib.contextmanager
+def atomic_path(path: Path):
+    """A temporary path beside `path` for a writer that takes a file name (rerun's FileSink):
+    renamed onto `path` when the block ends without an error, removed otherwise."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    try:
+        yield tmp
+        with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
     finally:

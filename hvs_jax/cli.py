@@ -31,20 +31,33 @@ class _Parser(argparse.ArgumentParser):
 
 EXIT_UNDEFINED = 1  # the result does not exist (e.g. a median of no detection)
 _CREATED: list[Path] = []  # folders this process created for --out (removed again if left empty on an error)
+_MARKED: list[Path] = []  # folders this process put its marker into (the marker removed again on an error)
 
 
-def out_dir(value: str, what: str | None = None) -> Path:
-    """An output folder, called once every other argument is valid: created if missing, then
-    checked writable by a probe file; an empty path or an existing file is an error.
-    `what` names it in messages (default: --out VALUE)."""
+def out_dir(value: str, command: str, what: str | None = None) -> Path:
+    """The output folder of `hvs command`, called once every other argument is valid: created if
+    missing, checked writable by a probe file and claimed (`_files.claim`: a folder of another
+    command, or one holding files this command does not write, is refused); an empty path or an
+    existing file is an error. `what` names it in messages (default: --out VALUE)."""
+    from hvs_jax import _files
+
+    what = what or f"--out {value}"
+    path = make_dir(value, what)
+    if _files.claim(path, command, what):
+        _MARKED.append(path)
+    return path
+
+
+def make_dir(value: str, what: str) -> Path:
+    """A folder to write into: created if missing (each created folder noted in _CREATED), then
+    probed writable; an empty path, an existing file or a path the system refuses is a UsageError."""
     if not value.strip():
         raise UsageError("--out: an empty path (name a folder)")
-    what = what or f"--out {value}"
     path = Path(value)
-    if path.exists() and not path.is_dir():
-        raise UsageError(f"{what}: exists and is not a folder")
-    missing = [p for p in (path, *path.parents) if not p.exists()]
     try:
+        if path.exists() and not path.is_dir():
+            raise UsageError(f"{what}: exists and is not a folder")
+        missing = [p for p in (path, *path.parents) if not p.exists()]
         path.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise UsageError(f"{what}: cannot create folder ({e.strerror})") from None
@@ -64,7 +77,17 @@ def probe(folder: Path, what: str) -> None:
 
 
 def _remove_created() -> None:
-    """On an error: remove the --out folders this process created, if they are still empty."""
+    """On an error: remove the markers this process wrote into folders that hold nothing else,
+    and the --out folders it created, if they are then empty."""
+    from hvs_jax._files import MARKER
+
+    for path in _MARKED:
+        try:
+            if [p.name for p in path.iterdir()] == [MARKER]:
+                (path / MARKER).unlink()
+        except OSError:
+            pass
+    _MARKED.clear()
     for path in reversed(_CREATED):
         try:
             path.rmdir()
@@ -149,7 +172,7 @@ def cmd_info(args) -> int:
 def cmd_bench(args) -> int:
     from hvs_jax import bench
 
-    out = out_dir(args.out)
+    out = out_dir(args.out, "bench")
     s = bench.run(
         out,
         seed=args.seed,
@@ -226,7 +249,7 @@ def cmd_tracking(args) -> int:
     from hvs_jax.experiments import tracking
 
     wc = _load_workcell(args)
-    out = out_dir(args.out)
+    out = out_dir(args.out, "tracking")
     _status(f"Sec. 3.1 tracking: {args.rollouts} rollouts, seed {args.seed}")
     r = tracking.run(wc, jax.random.PRNGKey(args.seed), n_rollouts=args.rollouts)
     tracking.require_detections("hvs tracking", r["etoh_ok"], "Kinects (EtoH)")
@@ -288,7 +311,7 @@ def cmd_calibrate(args) -> int:
     from hvs_jax.experiments import calibrate
 
     wc = _load_workcell(args)
-    out = out_dir(args.out)
+    out = out_dir(args.out, "calibrate")
 
     def progress(name, h):
         if h["step"] % 10 == 0 or h["step"] == args.steps - 1:
@@ -336,7 +359,7 @@ def cmd_table1(args) -> int:
 
     cfg = _config(args)
     members = table1.load_family(args.band) if args.band else None
-    out = out_dir(args.out)
+    out = out_dir(args.out, "table1")
     t0 = time.perf_counter()
     if members is not None:
         return _table1_band(args, cfg, members, out, t0)
@@ -421,7 +444,7 @@ def cmd_run(args) -> int:
     from hvs_jax.experiments import servo, table1
 
     cfg = _config(args)
-    out = out_dir(args.out)
+    out = out_dir(args.out, "run")
     exp = _config_experiment(cfg, args.seed)
     modes = servo.MODES if args.mode == "both" else (args.mode,)
     per = sizes.loop_rollout_bytes(exp.task, loop.default_params(cfg), exp.scenarios)
@@ -445,7 +468,7 @@ def cmd_run(args) -> int:
 
 
 def cmd_record(args) -> int:
-    from hvs_jax import record
+    from hvs_jax import _files, record
 
     cfg = _config(args)
     out = Path(args.out)
@@ -456,7 +479,10 @@ def cmd_record(args) -> int:
     blocked = next((p for p in out.parents if p.exists() and not p.is_dir()), None)
     if blocked is not None:
         raise UsageError(f"--out {args.out}: cannot create its folder ({blocked} is a file)")
-    out_dir(str(out.parent), f"--out {args.out}")  # fail now, not after the rollout: created and probed
+    make_dir(str(out.parent), f"--out {args.out}")  # fail now, not after the rollout: created and probed
+    owner = _files.owner(out.parent)
+    if owner is not None:
+        raise UsageError(f"--out {args.out}: {out.parent} is the output folder of hvs {owner['command']}: name another")
     spawn = args.spawn and record.display_available()
     if args.spawn and not spawn:
         _status(f"hvs record: no display (DISPLAY and WAYLAND_DISPLAY unset): saving only; view it with `rerun {out}`")
@@ -477,7 +503,7 @@ def cmd_sweep(args) -> int:
     from hvs_jax import sweep
 
     spec = sweep.load_spec(args.sweep, sets=args.set)
-    out = out_dir(args.out)
+    out = out_dir(args.out, "sweep")
     summary = sweep.run(spec, out, progress=_status, fresh=args.fresh)
     for name, e in summary["experiments"].items():
         b = e["best"]
@@ -493,7 +519,7 @@ def cmd_tune(args) -> int:
     from hvs_jax import tune
 
     spec = tune.load_spec(args.tune, sets=args.set, estimator=args.estimator)
-    out = out_dir(args.out)
+    out = out_dir(args.out, "tune")
     s = tune.run(spec, out, progress=_status)
     check = s["gradient_check"]
     if check is not None:

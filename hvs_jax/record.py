@@ -41,6 +41,7 @@ import rerun.blueprint as rrb
 
 from hvs_jax import loop
 from hvs_jax import metrics as metrics_lib
+from hvs_jax._files import atomic_path
 from hvs_jax.experiments import servo
 from hvs_jax.experiments.servo import Experiment
 from hvs_jax.planner import trajectory
@@ -293,30 +294,34 @@ def record(
     spawn: bool = False,
 ) -> dict:
     """Run rollout `index` of `exp` in `mode`, write its recording to `path` (and stream it to a
-    spawned viewer if `spawn`); returns the rollout's metrics. `seed` is only noted in the recording."""
+    spawned viewer if `spawn`); returns the rollout's metrics. `seed` is only noted in the recording.
+    The file is written beside `path` and renamed onto it once whole."""
     wc = exp.task.wc
     p = params or loop.default_params(wc.config)
     metrics, tr = servo.trace_rollout(exp, index, mode, p)
     t_s = np.arange(exp.task.n_ticks) * wc.config.sim.tick_s
     poses = scene_poses(wc, tr.qpos, tr.mocap_pos_m, tr.mocap_quat)
 
-    rec = rr.RecordingStream(APP_ID)
-    if spawn:
-        rec.spawn(connect=False)
-        rec.set_sinks(rr.FileSink(str(path)), rr.GrpcSink(), default_blueprint=blueprint())
-    else:
-        rec.save(path, default_blueprint=blueprint())
-    rec.send_recording_name(f"{exp.name} rollout {index} ({exp.labels[index]}), {mode}")
-    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-    rec.log(
-        "rollout",
-        rr.TextDocument(_rollout_document(exp, index, mode, metrics, seed), media_type="text/markdown"),
-        static=True,
-    )
-    log_workcell(rec, exp.task, t_s, poses)
-    log_cameras(rec, wc, p, t_s, poses)
-    log_estimates(rec, exp.task, t_s, tr)
-    log_loop(rec, wc, t_s, tr)
-    rec.flush()
-    rec.disconnect()
+    with atomic_path(path) as tmp:  # written whole, then renamed: a kill mid-write keeps the previous file
+        rec = rr.RecordingStream(APP_ID)
+        if spawn:
+            rec.spawn(connect=False)
+            rec.set_sinks(rr.FileSink(str(tmp)), rr.GrpcSink(), default_blueprint=blueprint())
+        else:
+            rec.save(tmp, default_blueprint=blueprint())
+        try:
+            rec.send_recording_name(f"{exp.name} rollout {index} ({exp.labels[index]}), {mode}")
+            rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+            rec.log(
+                "rollout",
+                rr.TextDocument(_rollout_document(exp, index, mode, metrics, seed), media_type="text/markdown"),
+                static=True,
+            )
+            log_workcell(rec, exp.task, t_s, poses)
+            log_cameras(rec, wc, p, t_s, poses)
+            log_estimates(rec, exp.task, t_s, tr)
+            log_loop(rec, wc, t_s, tr)
+            rec.flush()
+        finally:
+            rec.disconnect()
     return metrics

@@ -11,7 +11,10 @@ The store keeps the spec's fingerprint (every setting, the chunking, seeds, mode
 config, the package lock): resuming under another spec is refused, naming what differs
 (`fresh=True`, `hvs sweep --fresh`, starts over). One process owns the folder at a time (an
 exclusive `flock` on `sweep.lock`, which names its pid). `results.csv` and `summary.json` are
-exported from the store after every run, each written to a temporary file and renamed.
+exported from the store after every run, each written to a temporary file and renamed. The
+folder carries `hvs_owner.json` (`_files.claim`: the command, the spec's hash, the code): a
+folder of another command, or one holding files a sweep does not write, is refused, and
+`--fresh` deletes only a store, never files it does not recognise.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import contextlib
 import csv
 import dataclasses
 import fcntl
+import hashlib
 import io
 import json
 import os
@@ -217,7 +221,17 @@ CREATE TABLE rows (
 
 
 def clear(out: Path) -> None:
-    """Discard a folder's sweep (store, exports); the caller owns the folder."""
+    """Discard a folder's sweep (store, exports); the caller owns the folder (`_files.claim`).
+
+    Only a store is cleared: exports without a sweep.sqlite beside them are not recognised as
+    a sweep's and are refused, never deleted."""
+    if not (out / STORE).is_file():
+        left = [n for n in ("results.csv", "summary.json") if (out / n).exists()]
+        if left:
+            raise StoreError(
+                f"{out} holds {' and '.join(left)} but no {STORE}: not a sweep store, so --fresh does not delete "
+                "them; move them away or use another --out"
+            )
     for name in (STORE, STORE + "-journal", STORE + "-wal", STORE + "-shm", "results.csv", "summary.json"):
         (out / name).unlink(missing_ok=True)
 
@@ -226,7 +240,10 @@ def open_store(out: Path, fp: dict) -> sqlite3.Connection:
     """The folder's store, created with fingerprint `fp`, or opened and checked against it."""
     path = out / STORE
     if not path.exists() and (out / "results.csv").exists():
-        raise StoreError(f"{out} holds a results.csv but no {STORE} (an older hvs sweep): use --fresh or another --out")
+        raise StoreError(
+            f"{out} holds a results.csv but no {STORE} (an older hvs sweep, or not a sweep): move it away or use "
+            "another --out"
+        )
     con = sqlite3.connect(path, isolation_level=None)
     try:
         con.execute("PRAGMA synchronous = FULL")
@@ -374,13 +391,17 @@ def run(spec: SweepSpec, out: Path, progress=None, max_chunks: int | None = None
     """Run (or resume) the sweep into the store in `out`; returns the summary (also exported)."""
     work = jobs(spec)  # builds and size checks first: a refused sweep leaves nothing behind
     out.mkdir(parents=True, exist_ok=True)
+    _files.claim(out, "sweep")  # a folder of another command, or of files not a sweep's, is refused
     with owned(out):
-        for name in ("results.csv", "summary.json"):  # a killed export's temporary files
+        for name in ("results.csv", "summary.json", _files.MARKER):  # a killed export's temporary files
             for tmp in out.glob(f".{name}.*.tmp"):
                 tmp.unlink()
         if fresh:
             clear(out)
-        con = open_store(out, fingerprint(spec))
+        fp = fingerprint(spec)
+        con = open_store(out, fp)
+        spec_hash = hashlib.sha256(json.dumps(fp, sort_keys=True).encode()).hexdigest()
+        _files.mark_folder(out, "sweep", spec_sha256=spec_hash)
         try:
             return _run(spec, out, con, work, progress, max_chunks)
         finally:

@@ -52,7 +52,7 @@ def test_out_that_is_a_file(tmp_path):
     f = tmp_path / "file"
     f.write_text("")
     with pytest.raises(cli.UsageError, match="not a folder"):
-        cli.out_dir(str(f))
+        cli.out_dir(str(f), "table1")
 
 
 def test_set_applies_to_the_config(capsys):

@@ -122,3 +122,110 @@ def test_a_store_of_the_previous_format_is_refused(fake, spec_file, tmp_path, ca
         con.execute("UPDATE meta SET value = ? WHERE key = 'fingerprint'", (json.dumps(fp),))
         con.execute("DELETE FROM meta WHERE key = 'code'")
     one_line(capsys, "sweep", spec_file, "--out", out, fragment="format: stored 1, now 2")
+
+
+# ------------------------------------------------------------------------- 2. a command deletes only what it owns
+
+
+def _folder(tmp_path, files, marker=None):
+    d = tmp_path / "d"
+    d.mkdir()
+    for name, text in files.items():
+        (d / name).write_text(text)
+    if marker:
+        _files.mark_folder(d, marker)
+    return d
+
+
+@pytest.mark.parametrize("fresh", [[], ["--fresh"]])
+def test_a_sweep_never_touches_a_users_folder(fake, spec_file, tmp_path, capsys, fresh):
+    """A user's results.csv and summary.json beside their own files (a scratch $HOME, `--out .`)."""
+    d = _folder(tmp_path, {"results.csv": "mine\n", "summary.json": "{}\n", "notes.txt": "x\n"})
+    before = tree(d)
+    line = one_line(capsys, "sweep", spec_file, "--out", d, *fresh, fragment="holds files hvs sweep does not write")
+    assert "notes.txt" in line and "--fresh" not in line.split(":", 2)[-1].replace("does not", "")
+    assert tree(d) == before and sorted(p.name for p in d.iterdir()) == sorted(before)
+
+
+def test_fresh_keeps_exports_that_have_no_store(fake, spec_file, tmp_path, capsys):
+    d = _folder(tmp_path, {"results.csv": "mine\n", "summary.json": "{}\n"})
+    before = tree(d)
+    one_line(
+        capsys, "sweep", spec_file, "--out", d, "--fresh", fragment="not a sweep store, so --fresh does not delete"
+    )
+    after = tree(d)
+    assert {k: after[k] for k in before} == before and set(after) - set(before) <= {_files.MARKER, sweep.LOCK}
+
+
+@pytest.mark.parametrize("other", ["table1", "tune", "tracking", "calibrate", "bench", "run"])
+def test_a_sweep_does_not_write_into_another_commands_folder(fake, spec_file, tmp_path, capsys, other):
+    d = _folder(tmp_path, {"summary.json": '{"theirs": 1}\n'}, marker=other)
+    before = tree(d)
+    for fresh in ([], ["--fresh"]):
+        one_line(capsys, "sweep", spec_file, "--out", d, *fresh, fragment=f"is the output folder of hvs {other}")
+    assert tree(d) == before
+
+
+def test_run_does_not_replace_a_table1_folders_table(tmp_path, capsys):
+    d = _folder(tmp_path, {"table1.csv": "t\n", "table1.md": "t\n", "summary.json": "{}\n"}, marker="table1")
+    before = tree(d)
+    one_line(capsys, "run", "configs/ball.toml", "--out", d, fragment="is the output folder of hvs table1")
+    one_line(capsys, "tracking", "--out", d, fragment="is the output folder of hvs table1")
+    assert tree(d) == before
+
+
+def test_a_sweeps_folder_takes_no_other_command(fake, spec_file, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert hvs(capsys, "sweep", spec_file, "--out", out)[0] == 0
+    before = tree(out)
+    one_line(capsys, "table1", "--out", out, fragment="is the output folder of hvs sweep")
+    one_line(capsys, "record", "configs/ball.toml", "--out", out / "x.rrd", fragment="output folder of hvs sweep")
+    assert tree(out) == before
+
+
+def test_the_marker_names_the_command_the_spec_and_the_code(fake, spec_file, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert hvs(capsys, "sweep", spec_file, "--out", out)[0] == 0
+    mark = json.loads((out / _files.MARKER).read_text())
+    assert mark["command"] == "sweep" and len(mark["spec_sha256"]) == 64 and mark["code"] == _files.code_identity()
+
+
+def test_an_older_output_folder_is_adopted_by_its_own_command_only(tmp_path):
+    d = _folder(tmp_path, {"table1.csv": "t\n", "table1.md": "t\n", "summary.json": "{}\n"})  # no marker
+    with pytest.raises(cli.ConfigError, match="hvs tracking does not write"):
+        _files.claim(d, "tracking")
+    assert not (d / _files.MARKER).exists()
+    assert _files.claim(d, "table1") and _files.owner(d)["command"] == "table1"
+    assert not _files.claim(d, "table1")  # already its own
+
+
+@pytest.mark.parametrize("text", ["not json", '{"cmd": "x"}', "[1]"])
+def test_an_unreadable_marker_is_refused(tmp_path, capsys, spec_file, text):
+    d = _folder(tmp_path, {_files.MARKER: text})
+    one_line(capsys, "sweep", spec_file, "--out", d, fragment="is not an hvs marker")
+    assert (d / _files.MARKER).read_text() == text
+
+
+def test_a_refused_command_leaves_no_marker_behind(fake, spec_file, tmp_path, capsys, monkeypatch):
+    d = tmp_path / "empty"
+    d.mkdir()
+
+    def refuse(*a, **k):
+        raise cli.ConfigError("refused")
+
+    monkeypatch.setattr(sweep, "run", refuse)
+    one_line(capsys, "sweep", spec_file, "--out", d, fragment="refused")
+    assert list(d.iterdir()) == []
+
+
+def test_a_file_written_through_atomic_path_is_whole_or_not_at_all(tmp_path):
+    path = tmp_path / "x.rrd"
+    path.write_bytes(b"previous")
+    with pytest.raises(KeyboardInterrupt):  # killed mid-write
+        with _files.atomic_path(path) as tmp:
+            tmp.write_bytes(b"half")
+            raise KeyboardInterrupt
+    assert path.read_bytes() == b"previous" and [p.name for p in tmp_path.iterdir()] == ["x.rrd"]
+    with _files.atomic_path(path) as tmp:
+        tmp.write_bytes(b"new")
+    assert path.read_bytes() == b"new" and [p.name for p in tmp_path.iterdir()] == ["x.rrd"]

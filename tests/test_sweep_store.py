@@ -4,6 +4,7 @@ spec and a second writer are refused with one line (exit 2)."""
 import csv
 import json
 import os
+import shutil
 import signal
 import sqlite3
 import subprocess
@@ -81,7 +82,8 @@ def test_sigkill_anywhere_then_resume(spec_dir, uninterrupted, tmp_path, capsys)
     assert len(mine) == 48 == len(set(mine))
     assert (out / "results.csv").read_bytes() == (ref_out / "results.csv").read_bytes()
     assert json.loads((out / "summary.json").read_text()) == json.loads(json.dumps(ref_summary))
-    assert sorted(x.name for x in out.iterdir()) == ["results.csv", "summary.json", "sweep.lock", "sweep.sqlite"]
+    names = sorted(x.name for x in out.iterdir())
+    assert names == ["hvs_owner.json", "results.csv", "summary.json", "sweep.lock", "sweep.sqlite"]
 
 
 @pytest.mark.parametrize(
@@ -109,9 +111,12 @@ def test_fresh_starts_over_and_old_folders_are_refused(spec_dir, uninterrupted, 
     out = tmp_path / "out"
     out.mkdir()
     (out / "results.csv").write_text((uninterrupted[0] / "results.csv").read_text())  # an older sweep's folder
-    assert cli.main(["sweep", str(spec_dir / "s.toml"), "--out", str(out)]) == 2
-    assert "no sweep.sqlite" in capsys.readouterr().err
+    for fresh in ([], ["--fresh"]):  # exports without a store are not recognised: never deleted
+        assert cli.main(["sweep", str(spec_dir / "s.toml"), "--out", str(out), *fresh]) == 2
+        assert "no sweep.sqlite" in capsys.readouterr().err
+    assert (out / "results.csv").read_text() == (uninterrupted[0] / "results.csv").read_text()
     spec = sweep.load_spec(spec_dir / "s.toml")
+    shutil.copy(uninterrupted[0] / sweep.STORE, out / sweep.STORE)  # a whole sweep's store: cleared by fresh
     s = sweep.run(spec, out, fresh=True, max_chunks=0)
     assert s["rollouts"] == {"done": 0, "total": 48} and not s["complete"]
     assert _stored(out) == ([], []) and len(_csv_rows(out / "results.csv")) == 0
