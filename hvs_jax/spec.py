@@ -90,7 +90,17 @@ def integers(table, key, default, lo: int, hi: int, what: str, section="tune") -
     v = table.get(key, default)
     if not isinstance(v, list) or not v or not all(_is_int(x) and lo <= x < hi for x in v):
         raise ConfigError(f"{section}.{key} must be a non-empty list of {what} in [{lo}, {hi})")
+    _no_repeats(v, f"{section}.{key}")
     return tuple(v)
+
+
+def _no_repeats(values, where: str) -> None:
+    """ConfigError naming the first value listed twice (a rollout or a setting would run twice)."""
+    seen = set()
+    for x in values:
+        if x in seen:
+            raise ConfigError(f"{where} lists {x!r} twice: list each value once")
+        seen.add(x)
 
 
 def choices(table, key, default, allowed, section: str, what: str = "value") -> tuple:
@@ -99,6 +109,7 @@ def choices(table, key, default, allowed, section: str, what: str = "value") -> 
     if not isinstance(v, list) or not v:
         raise ConfigError(f"{section}.{key} must be a non-empty list")
     for x in v:
-        if x not in allowed:
+        if not isinstance(x, str) or x not in allowed:
             raise ConfigError(f"{section}.{key}: unknown {what} {x!r} (known: {', '.join(allowed)})")
+    _no_repeats(v, f"{section}.{key}")
     return tuple(v)

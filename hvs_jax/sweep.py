@@ -26,6 +26,7 @@ import fcntl
 import hashlib
 import io
 import json
+import math
 import os
 import sqlite3
 import time
@@ -87,6 +88,15 @@ class SweepSpec:
     base: config_lib.Config
 
 
+# Config keys a sweep sets itself, per row, from its own lists: a [grid] or [random] over them
+# would be ignored (rows labelled kinect_only holding Hybrid results), so it is refused.
+SET_BY_THE_SWEEP = {
+    "master.mode": "list the modes in sweep.modes",
+    "experiment.name": "list the experiments in sweep.experiments",
+    "experiment.repeats": "a sweep runs each protocol case once per seed: list more seeds in sweep.seeds",
+}
+
+
 def _is_static(key: str) -> bool:
     """Keys that change the compiled task (shapes, schedules, the model): a group each (config roles)."""
     return config_lib.role(key) == config_lib.STATIC
@@ -108,22 +118,55 @@ def load_spec(path: str | Path, sets=()) -> SweepSpec:
     rnd = spec_lib.check_table(t.get("random", {}), "random")
     if grid and rnd:
         raise ConfigError("a sweep has either [grid] or [random], not both")
+    for section, table in (("grid", grid), ("random", rnd)):
+        for k in table:
+            if k in SET_BY_THE_SWEEP:
+                raise ConfigError(f"{section}.{k} cannot vary within a sweep: {SET_BY_THE_SWEEP[k]}")
     if grid:
         settings = spec_lib.grid_settings(grid)
     elif rnd:
         n = spec_lib.integer(s, "samples", 16, 1, spec_lib.MAX_SETTINGS, "sweep")
         rng = np.random.default_rng(spec_lib.integer(s, "sample_seed", 0, 0, spec_lib.SEED_MAX - 1, "sweep"))
         for k, v in rnd.items():
-            if not (
-                isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) for x in v) and v[0] <= v[1]
-            ):
-                raise ConfigError(f"random.{k} must be [low, high]")
+            _check_bounds(base, k, v)
         settings = [{k: float(rng.uniform(*v)) for k, v in rnd.items()} for _ in range(n)]
     else:
         settings = [{}]
-    for st in settings:  # every setting must make a valid config
-        config_lib.replace(base, st)
+    settings = [_normalised(base, st) for st in settings]  # every setting must make a valid config
+    for k in grid:  # two spellings of one value (10 and 10.0) are one value: listed twice
+        values = [json.dumps(st[k]) for st in settings]
+        if len(set(values)) < len(grid[k]):
+            twice = next(json.loads(v) for i, v in enumerate(values) if v in values[:i])
+            raise ConfigError(f"grid.{k} lists {twice!r} twice (as written or as the key's type reads it)")
     return SweepSpec(experiments, modes, seeds, tuple(settings), chunk, base)
+
+
+def _normalised(base: config_lib.Config, setting: dict) -> dict:
+    """`setting` checked on `base` (ConfigError if invalid), each value as the config holds it
+    (a float key's 10 as 10.0, an array as a list): the fingerprint and the chunks' ids see one
+    spelling of each value."""
+    table = config_lib.to_dict(config_lib.replace(base, setting))
+    out = {}
+    for k in setting:
+        node = table
+        for part in k.split("."):
+            node = node[part]
+        out[k] = node
+    return out
+
+
+def _check_bounds(base: config_lib.Config, key: str, v) -> None:
+    """random.KEY = [low, high]: two finite numbers, low <= high, each valid for the key."""
+    is_num = lambda x: isinstance(x, (int, float)) and not isinstance(x, bool)
+    if not (isinstance(v, list) and len(v) == 2 and all(is_num(x) for x in v)):
+        raise ConfigError(f"random.{key} must be [low, high]")
+    for x in v:
+        config_lib.replace(base, {key: x})  # the key's type and range (and finite): one line naming it
+    lo, hi = (float(x) for x in v)
+    if not lo <= hi:
+        raise ConfigError(f"random.{key} must be [low, high] with low <= high, got {v}")
+    if not math.isfinite(hi - lo):
+        raise ConfigError(f"random.{key} = {v} spans more than a float holds: narrow it")
 
 
 def _rows_plan(spec: SweepSpec):

@@ -229,3 +229,56 @@ def test_a_file_written_through_atomic_path_is_whole_or_not_at_all(tmp_path):
     with _files.atomic_path(path) as tmp:
         tmp.write_bytes(b"new")
     assert path.read_bytes() == b"new" and [p.name for p in tmp_path.iterdir()] == ["x.rrd"]
+
+
+# ------------------------------------------------------------------------- 3. the spec validator
+
+
+def _spec(tmp_path, text):
+    (tmp_path / "s.toml").write_text(text)
+    return tmp_path / "s.toml"
+
+
+@pytest.mark.parametrize(
+    "text, fragment",
+    [
+        ("[sweep]\nseeds = [0, 1, 0]\n", "sweep.seeds lists 0 twice"),
+        ('[sweep]\nmodes = ["hybrid", "hybrid"]\n', "sweep.modes lists 'hybrid' twice"),
+        ('[sweep]\nexperiments = ["ball", "straw", "ball"]\n', "sweep.experiments lists 'ball' twice"),
+        ("[sweep]\nmodes = [1]\n", "unknown mode 1"),
+        ('[grid]\n"master.mode" = ["hybrid", "kinect_only"]\n', "grid.master.mode cannot vary within a sweep"),
+        ('[grid]\n"experiment.name" = ["ball", "straw"]\n', "grid.experiment.name cannot vary within a sweep"),
+        ('[grid]\n"experiment.repeats" = [1, 2]\n', "grid.experiment.repeats cannot vary within a sweep"),
+        ('[random]\n"master.mode" = [0, 1]\n', "random.master.mode cannot vary within a sweep"),
+        ('[grid]\n"kinect.rate_hz" = [10, 10.0]\n', "grid.kinect.rate_hz lists 10.0 twice"),
+        ('[grid]\n"goal.alpha" = [0.5, 0.5]\n', "grid.goal.alpha lists 0.5 twice"),
+        ('[random]\n"goal.alpha" = [0.5, inf]\n', "'goal.alpha' = inf is out of range"),
+        ('[random]\n"goal.alpha" = [-1e308, 1e308]\n', "'goal.alpha' = -1e+308 is out of range"),
+        ('[random]\n"goal.alpha" = [nan, 0.5]\n', "'goal.alpha' = nan is out of range"),
+        ('[random]\n"goal.alpha" = [0.9, 0.5]\n', "low <= high"),
+        ('[random]\n"goal.alpha" = [true, 0.5]\n', "must be [low, high]"),
+    ],
+)
+def test_a_spec_the_store_or_the_loop_cannot_honour_is_refused(tmp_path, capsys, text, fragment):
+    one_line(capsys, "sweep", _spec(tmp_path, text), "--out", tmp_path / "out", fragment=fragment)
+    assert not (tmp_path / "out").exists()
+
+
+def test_random_bounds_wider_than_a_float_are_refused(tmp_path, monkeypatch):
+    """A key without bounds of its own: low and high each valid, their span not a float."""
+    import hvs_jax.config as C
+
+    real = C.replace
+    monkeypatch.setattr(C, "replace", lambda cfg, o: real(cfg, {}) if "goal.alpha" in o else real(cfg, o))
+    with pytest.raises(cli.ConfigError, match="spans more than a float holds"):
+        sweep.load_spec(_spec(tmp_path, '[random]\n"goal.alpha" = [-1e308, 1.7e308]\n'))
+
+
+def test_two_spellings_of_one_value_are_one_setting(tmp_path):
+    """10 and 10.0 of a float key: one fingerprint, one chunk id (a static key names its chunks)."""
+    a = sweep.load_spec(_spec(tmp_path, '[grid]\n"kinect.rate_hz" = [10, 15]\n'))
+    b = sweep.load_spec(_spec(tmp_path, '[grid]\n"kinect.rate_hz" = [10.0, 15.0]\n'))
+    assert a.settings == b.settings and json.dumps(a.settings) == json.dumps(b.settings)
+    assert list(sweep._rows_plan(a)) == list(sweep._rows_plan(b))
+    c = sweep.load_spec(_spec(tmp_path, '[grid]\n"workspace.box_min_m" = [[-1, -1, 0.0]]\n'))
+    assert c.settings == ({"workspace.box_min_m": [-1.0, -1.0, 0.0]},)
