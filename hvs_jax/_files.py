@@ -193,6 +193,10 @@ def atomic_write_text(path: Path, text: str, halfway: Callable[[], None] | None 
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as e:  # name the file the write was for (fsync's error names none)
+        if e.filename is None and e.errno is not None:
+            raise OSError(e.errno, e.strerror, str(path)) from None
+        raise
     finally:
         tmp.unlink(missing_ok=True)
 

@@ -6,6 +6,7 @@ import argparse
 import io
 import json
 import os
+import sqlite3
 import sys
 import tempfile
 from pathlib import Path
@@ -58,10 +59,10 @@ def make_dir(value: str, what: str) -> Path:
         if path.exists() and not path.is_dir():
             raise UsageError(f"{what}: exists and is not a folder")
         missing = [p for p in (path, *path.parents) if not p.exists()]
+        _CREATED.extend(reversed(missing))  # before mkdir: a failure halfway removes what it made
         path.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise UsageError(f"{what}: cannot create folder ({e.strerror})") from None
-    _CREATED.extend(reversed(missing))
     probe(path, what)
     return path
 
@@ -661,6 +662,15 @@ def main(argv=None) -> int:
         _remove_created()
         print(f"hvs: no result: {e}", file=sys.stderr)
         return EXIT_UNDEFINED
+    except OSError as e:  # the system refused a path or a write not checked above: still one line
+        _remove_created()
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"hvs: error: {where}{e.strerror or e}", file=sys.stderr)
+        return EXIT_USAGE
+    except sqlite3.Error as e:
+        _remove_created()
+        print(f"hvs: error: the sweep store: {e}", file=sys.stderr)
+        return EXIT_USAGE
     except KeyboardInterrupt:
         print("hvs: interrupted", file=sys.stderr)
         return 130

@@ -22,12 +22,14 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import errno
 import fcntl
 import hashlib
 import io
 import json
 import math
 import os
+import shutil
 import sqlite3
 import time
 from pathlib import Path
@@ -233,7 +235,10 @@ def first_difference(stored, now, path: str = "") -> str | None:
 @contextlib.contextmanager
 def owned(out: Path):
     """Hold `out` for this process (an exclusive flock on out/sweep.lock, which names the pid)."""
-    fd = os.open(out / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fd = os.open(out / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as e:
+        raise StoreError(f"{out / LOCK} cannot be opened ({e.strerror}): {_advice(out, e)}") from None
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -287,7 +292,10 @@ def open_store(out: Path, fp: dict) -> sqlite3.Connection:
             f"{out} holds a results.csv but no {STORE} (an older hvs sweep, or not a sweep): move it away or use "
             "another --out"
         )
-    con = sqlite3.connect(path, isolation_level=None)
+    try:
+        con = sqlite3.connect(path, isolation_level=None)
+    except sqlite3.Error as e:
+        raise StoreError(f"{path} cannot be opened ({e}): {_advice(out, e)}") from None
     try:
         con.execute("PRAGMA synchronous = FULL")
         con.execute("BEGIN IMMEDIATE")
@@ -305,8 +313,10 @@ def open_store(out: Path, fp: dict) -> sqlite3.Connection:
         stored_code = json.loads(meta.get("code", "{}"))
         if not isinstance(stored, dict) or not isinstance(stored_code, dict):
             raise ValueError("not a JSON object")
-    except (sqlite3.DatabaseError, KeyError, TypeError, ValueError) as e:
+    except (sqlite3.DatabaseError, KeyError, TypeError, ValueError, RecursionError) as e:
         con.close()
+        if isinstance(e, sqlite3.OperationalError) and _kind(e) != "corrupt":  # read-only, full, locked
+            raise StoreError(f"{path} cannot be used ({e}): {_advice(out, e)}") from None
         raise StoreError(
             f"{path} is not a readable sweep store ({type(e).__name__}: {e}): use --fresh or another --out"
         ) from None
@@ -335,7 +345,10 @@ def _stored_value(col: str, v):
 
 
 def write_chunk(con: sqlite3.Connection, cid: str, records: list[tuple]) -> None:
-    """One chunk's rows and its id, in one transaction: all of them or none."""
+    """One chunk's rows and its id, in one transaction: all of them or none.
+
+    On an error the transaction is rolled back if SQLite has not done so itself (a full disk
+    ends it), and the original error is raised, not the rollback's."""
     con.execute("BEGIN IMMEDIATE")
     try:
         con.execute("INSERT INTO chunks VALUES (?, ?)", (cid, len(records)))
@@ -343,8 +356,58 @@ def write_chunk(con: sqlite3.Connection, cid: str, records: list[tuple]) -> None
             con.execute("INSERT INTO rows VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", rec)
         con.execute("COMMIT")
     except BaseException:
-        con.execute("ROLLBACK")
+        if con.in_transaction:
+            with contextlib.suppress(sqlite3.Error):
+                con.execute("ROLLBACK")
         raise
+
+
+def _kind(e: BaseException) -> str:
+    """What a store's or an export's write failed on: 'full', 'readonly', 'corrupt' or 'other'."""
+    name = getattr(e, "sqlite_errorname", "") or ""
+    text = str(e).lower()
+    if name.startswith(("SQLITE_FULL", "SQLITE_IOERR")) or "disk is full" in text or "disk i/o error" in text:
+        return "full"  # SQLite reports a write over `ulimit -f` (EFBIG) as a disk I/O error
+    if getattr(e, "errno", None) in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT):
+        return "full"
+    if name.startswith(("SQLITE_READONLY", "SQLITE_CANTOPEN", "SQLITE_PERM")) or "readonly" in text:
+        return "readonly"
+    if getattr(e, "errno", None) in (errno.EACCES, errno.EPERM, errno.EROFS):
+        return "readonly"
+    if name.startswith(("SQLITE_CORRUPT", "SQLITE_NOTADB")) or "malformed" in text or "not a database" in text:
+        return "corrupt"
+    return "other"
+
+
+def _advice(out: Path, e: BaseException) -> str:
+    """What to do about a failed write into `out`, naming its disk when that is full."""
+    kind = _kind(e)
+    if kind == "full":
+        try:
+            free = f", {shutil.disk_usage(out).free / 1e6:.0f} MB free"
+        except OSError:
+            free = ""
+        mount = out.resolve()
+        while not os.path.ismount(mount) and mount != mount.parent:
+            mount = mount.parent
+        return (
+            f"the disk of {out} (mounted at {mount}{free}) refused the write (full, or the file size limit): "
+            "free space and rerun"
+        )
+    if kind == "readonly":
+        return f"{out} cannot be written: make it writable and rerun"
+    if kind == "corrupt":
+        return "use --fresh or another --out"
+    return "rerun, or use another --out"
+
+
+def _kept(con: sqlite3.Connection, work: list) -> str:
+    """'the store keeps K of N chunks (R of T rollouts)', read back after a failure."""
+    try:
+        k, r = con.execute("SELECT count(*), coalesce(sum(rollouts), 0) FROM chunks").fetchone()
+    except sqlite3.Error:
+        return "the store keeps every chunk committed before it"
+    return f"the store keeps {k} of {len(work)} chunks ({r} of {sum(len(j[3]) for j in work)} rollouts), each whole"
 
 
 def stored_rows(con: sqlite3.Connection) -> list[dict]:
@@ -444,7 +507,11 @@ def run(spec: SweepSpec, out: Path, progress=None, max_chunks: int | None = None
         fp = fingerprint(spec)
         con = open_store(out, fp)
         spec_hash = hashlib.sha256(json.dumps(fp, sort_keys=True).encode()).hexdigest()
-        _files.mark_folder(out, "sweep", spec_sha256=spec_hash)
+        try:
+            _files.mark_folder(out, "sweep", spec_sha256=spec_hash)
+        except OSError as e:
+            con.close()
+            raise StoreError(f"{out}: {_files.MARKER} not written ({e.strerror}): {_advice(out, e)}") from None
         try:
             return _run(spec, out, con, work, progress, max_chunks)
         finally:
@@ -452,7 +519,10 @@ def run(spec: SweepSpec, out: Path, progress=None, max_chunks: int | None = None
 
 
 def _run(spec: SweepSpec, out: Path, con: sqlite3.Connection, work: list, progress, max_chunks) -> dict:
-    done = dict(con.execute("SELECT id, rollouts FROM chunks"))
+    try:
+        done = dict(con.execute("SELECT id, rollouts FROM chunks"))
+    except sqlite3.Error as e:
+        raise StoreError(f"{out / STORE} cannot be read ({e}): {_advice(out, e)}") from None
     for cid, _, _, rows in work:
         if cid in done and done[cid] != len(rows):
             raise StoreError(f"{out}: stored chunk {cid} has {done[cid]} rollouts, the spec {len(rows)}: use --fresh")
@@ -468,7 +538,10 @@ def _run(spec: SweepSpec, out: Path, con: sqlite3.Connection, work: list, progre
         task = builds[spec.seeds[0]].task
         ps, scs = _batch(spec, cfg_static, builds, rows)
         m = loop.run_batch(task, ps, scs, pad_to=spec.chunk)
-        write_chunk(con, cid, _records(cid, exp_name, rows, m))
+        try:
+            write_chunk(con, cid, _records(cid, exp_name, rows, m))
+        except (sqlite3.Error, OSError) as e:
+            raise StoreError(f"{out}: chunk {cid} not written ({e}); {_kept(con, work)}: {_advice(out, e)}") from None
         ran += len(rows)
         n_done += len(rows)
         if progress:
@@ -477,12 +550,24 @@ def _run(spec: SweepSpec, out: Path, con: sqlite3.Connection, work: list, progre
             eta = (total_rollouts - n_done) / rate if rate > 0 else float("inf")
             bar = "#" * int(30 * n_done / total_rollouts)
             progress(f"[{bar:<30}] {n_done}/{total_rollouts} rollouts  {rate:.1f} rollouts/s  ETA {eta:.0f} s")
-    rows = stored_rows(con)
+    try:
+        rows = stored_rows(con)
+    except sqlite3.Error as e:
+        raise StoreError(f"{out / STORE} cannot be read back ({e}): {_advice(out, e)}") from None
     summary = summarise(spec, rows)
     summary["complete"] = summary["complete"] and len(rows) == total_rollouts
     summary["rollouts"] = {"done": len(rows), "total": total_rollouts}
-    atomic_write_text(out / "results.csv", results_csv(spec, rows))
-    _files.write_summary(out / "summary.json", summary)
+    for name, write in (
+        ("results.csv", lambda p: atomic_write_text(p, results_csv(spec, rows))),
+        ("summary.json", lambda p: _files.write_summary(p, summary)),
+    ):
+        try:
+            write(out / name)
+        except OSError as e:
+            raise StoreError(
+                f"{out}: {name} not written ({e.strerror}); {_kept(con, work)}, the previous {name} is kept: "
+                f"{_advice(out, e)} to export"
+            ) from None
     summary["code"] = _files.code_identity()
     return summary
 

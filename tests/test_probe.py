@@ -8,31 +8,20 @@ metrics a function of the rows), so the store's logic runs on the tiny sweep of 
 """
 
 import json
+import os
 import shutil
 import sqlite3
+import subprocess
+import sys
+from pathlib import Path
 
-import jax
-import numpy as np
 import pytest
 
 from hvs_jax import _files, cli, loop, sweep
 
-
-def fake_run_batch(task, ps, scs, pad_to=None):
-    """Metrics of a chunk as the loop returns them, deterministic in each row's alpha and index."""
-    n = len(jax.tree.leaves(scs)[0])
-    a = np.asarray(ps.values.goal.alpha, float)
-    i = np.arange(n)
-    return {
-        "success": i % 3 != 0,
-        "failed": np.zeros(n, bool),
-        "time_to_goal_s": 1.0 + a + 0.01 * i,
-        "iterations": np.full(n, 5),
-        "accuracy_m": 0.01 + 0.001 * i * a,
-        "min_distance_m": np.full(n, 0.005),
-        "einh_ticks": i,
-        "lost_ticks": np.zeros(n, int),
-    }
+FAKE = Path(__file__).with_name("_fake_batch.py")  # `hvs` with the fake batch, as a script
+sys.path.insert(0, str(FAKE.parent))
+from _fake_batch import fake_run_batch  # noqa: E402
 
 
 @pytest.fixture
@@ -53,8 +42,10 @@ def hvs(capsys, *argv):
 
 
 def one_line(capsys, *argv, fragment=""):
-    """`hvs ARGV` must exit 2 with exactly one stderr line holding `fragment`; returns the line."""
+    """`hvs ARGV` must exit 2 with exactly one stderr line holding `fragment` (besides the
+    progress bar of the chunks it ran before); returns the line."""
     rc, lines = hvs(capsys, *argv)
+    lines = [x for x in lines if not x.startswith("[")]
     assert rc == 2 and len(lines) == 1, lines
     assert fragment in lines[0] and "Traceback" not in lines[0], lines[0]
     return lines[0]
@@ -282,3 +273,172 @@ def test_two_spellings_of_one_value_are_one_setting(tmp_path):
     assert list(sweep._rows_plan(a)) == list(sweep._rows_plan(b))
     c = sweep.load_spec(_spec(tmp_path, '[grid]\n"workspace.box_min_m" = [[-1, -1, 0.0]]\n'))
     assert c.settings == ({"workspace.box_min_m": [-1.0, -1.0, 0.0]},)
+
+
+# ------------------------------------------------------------------------- 4. the disk and the paths
+
+
+@pytest.fixture
+def reference(fake, spec_file, tmp_path_factory):
+    """The tiny sweep run whole with the fake batch: its folder."""
+    out = tmp_path_factory.mktemp("reference") / "out"
+    assert cli.main(["sweep", spec_file, "--out", str(out)]) == 0
+    return out
+
+
+@pytest.mark.parametrize("name", [sweep.STORE, sweep.LOCK, "results.csv", "summary.json"])
+def test_a_folder_where_the_store_expects_a_file(fake, spec_file, tmp_path, capsys, name, monkeypatch):
+    out = tmp_path / "out"
+    (out / name).mkdir(parents=True)
+    monkeypatch.setattr(loop, "run_batch", lambda *a, **k: pytest.fail("computed before refusing"))
+    one_line(capsys, "sweep", spec_file, "--out", out, fragment=f"{name} is not a file")
+    assert [p.name for p in out.iterdir()] == [name]
+
+
+def test_a_corrupted_fingerprint(reference, spec_file, capsys):
+    with sqlite3.connect(reference / sweep.STORE) as con:
+        con.execute("UPDATE meta SET value = '{\"format\": 2, ' WHERE key = 'fingerprint'")
+    before = tree(reference)
+    one_line(capsys, "sweep", spec_file, "--out", reference, fragment="is not a readable sweep store")
+    assert tree(reference) == before
+
+
+def test_a_corrupted_store_page(reference, spec_file, capsys):
+    data = bytearray((reference / sweep.STORE).read_bytes())
+    data[4096 : 4096 * 3] = b"\xa5" * (4096 * 2)  # pages 2 and 3: the tables' roots
+    (reference / sweep.STORE).write_bytes(bytes(data))
+    before = tree(reference)
+    line = one_line(capsys, "sweep", spec_file, "--out", reference)
+    assert "sweep.sqlite" in line and ("malformed" in line or "not a readable" in line)
+    assert tree(reference) == before
+    assert hvs(capsys, "sweep", spec_file, "--out", reference, "--fresh")[0] == 0  # a store of its own: cleared
+
+
+class FailingStore:
+    """The store's connection, failing at the middle row of a chunk as SQLite does on a full disk
+    (its transaction already rolled back) or a read-only folder."""
+
+    def __init__(self, con, message):
+        self._con, self._message, self._n = con, message, 0
+
+    def execute(self, sql, *args):
+        if sql.startswith("INSERT INTO rows"):
+            self._n += 1
+            if self._n == 8:
+                self._con.execute("ROLLBACK")
+                raise sqlite3.OperationalError(self._message)
+        return self._con.execute(sql, *args)
+
+    def __getattr__(self, name):
+        return getattr(self._con, name)
+
+
+@pytest.mark.parametrize(
+    "message, advice",
+    [
+        ("database or disk is full", "refused the write (full, or the file size limit): free space and rerun"),
+        ("attempt to write a readonly database", "cannot be written: make it writable and rerun"),
+    ],
+)
+def test_a_full_disk_or_a_read_only_folder_mid_sweep(
+    fake, reference, spec_file, tmp_path, capsys, monkeypatch, message, advice
+):
+    out = tmp_path / "out"
+    real, calls = sweep.write_chunk, [0]
+
+    def write_chunk(con, cid, records):
+        calls[0] += 1
+        real(FailingStore(con, message) if calls[0] == 2 else con, cid, records)
+
+    monkeypatch.setattr(sweep, "write_chunk", write_chunk)
+    line = one_line(capsys, "sweep", spec_file, "--out", out, fragment=message)
+    assert "the store keeps 1 of 3 chunks (16 of 48 rollouts), each whole" in line and advice in line
+    assert "no transaction is active" not in line and chunks_in(out) == 1
+
+    monkeypatch.setattr(sweep, "write_chunk", real)  # space freed: the rerun resumes, nothing lost
+    assert hvs(capsys, "sweep", spec_file, "--out", out)[0] == 0
+    assert (out / "results.csv").read_bytes() == (reference / "results.csv").read_bytes()
+
+
+def test_a_full_disk_at_the_export_keeps_the_previous_files(reference, spec_file, capsys, monkeypatch):
+    import errno
+    import os
+
+    before = tree(reference)
+    real_fsync, real_csv, full = os.fsync, sweep.results_csv, []
+
+    def fsync(fd):
+        if full:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real_fsync(fd)
+
+    def results_csv(*a):  # the disk fills up once the chunks are stored
+        full.append(True)
+        return real_csv(*a)
+
+    monkeypatch.setattr(_files.os, "fsync", fsync)
+    monkeypatch.setattr(sweep, "results_csv", results_csv)
+    line = one_line(capsys, "sweep", spec_file, "--out", reference, fragment="results.csv not written")
+    assert "No space left on device" in line and "the store keeps 3 of 3 chunks" in line and "mounted at" in line
+    assert tree(reference) == before  # the previous exports, no temporary file
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into a read-only folder")
+def test_a_folder_made_read_only_after_the_first_chunk(fake, reference, spec_file, tmp_path, capsys):
+    out = tmp_path / "out"
+    sweep.run(sweep.load_spec(spec_file), out, max_chunks=1)
+    out.chmod(0o555)
+    try:
+        one_line(capsys, "sweep", spec_file, "--out", out)
+        assert chunks_in(out) == 1
+    finally:
+        out.chmod(0o755)
+    assert hvs(capsys, "sweep", spec_file, "--out", out)[0] == 0
+
+
+LONG = "a" * 300  # one path component over the 255 bytes of ext4, tmpfs, ...
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["sweep", "SPEC", "--out", f"OUT/{LONG}"],
+        ["sweep", "SPEC", "--out", f"OUT/{LONG}/x"],
+        ["sweep", "SPEC", "--out", f"OUT/new/{LONG}"],
+        ["sweep", f"OUT/{LONG}.toml", "--out", "OUT/o"],
+        ["table1", "--out", f"OUT/{LONG}"],
+        ["info", "--config", f"OUT/{LONG}.toml"],
+        ["run", f"OUT/{LONG}.toml", "--out", "OUT/o"],
+        ["record", "configs/ball.toml", "--out", f"OUT/{LONG}.rrd"],
+        ["record", "configs/ball.toml", "--out", f"OUT/{LONG}/x.rrd"],
+    ],
+)
+def test_a_path_component_over_255_bytes(spec_file, tmp_path, capsys, argv):
+    argv = [a.replace("OUT", str(tmp_path)).replace("SPEC", spec_file) for a in argv]
+    one_line(capsys, *argv)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root searches any folder")
+def test_a_config_or_out_in_a_folder_without_search_permission(spec_file, tmp_path, capsys):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    shutil.copy(spec_file, locked / "s.toml")
+    locked.chmod(0o600)
+    try:
+        one_line(capsys, "sweep", locked / "s.toml", "--out", tmp_path / "o")
+        one_line(capsys, "sweep", spec_file, "--out", locked / "o")
+        one_line(capsys, "info", "--config", locked / "s.toml")
+    finally:
+        locked.chmod(0o755)
+
+
+def test_a_file_size_limit_ulimit_f(fake, spec_file, tmp_path, capsys):
+    """`ulimit -f 16` (KiB): the store cannot be created; a rerun without the limit runs whole."""
+    out = tmp_path / "out"
+    script = f"ulimit -f 16 && exec {sys.executable} {FAKE} sweep {spec_file} --out {out}"
+    env = dict(os.environ, PYTHONPATH=str(FAKE.parents[1]))
+    r = subprocess.run(["bash", "-c", script], capture_output=True, text=True, env=env)
+    lines = [x for x in r.stderr.splitlines() if not x.startswith("[")]
+    assert r.returncode == 2 and len(lines) == 1 and "refused the write" in lines[0], r.stderr[-2000:]
+    assert hvs(capsys, "sweep", spec_file, "--out", out)[0] == 0 and chunks_in(out) == 3
