@@ -42,6 +42,9 @@ CACHE_MIN_COMPILE_S = 0.0
 # and other environment variables it set -> why.
 FLAG_STATUS: dict[str, str] = {}
 ENV_STATUS: dict[str, str] = {}
+# Environment variables of hvs_jax's own with a value it could not use, one line each.
+ENV_PROBLEMS: list[str] = []
+HOST_DEVICES_VAR = "HVS_JAX_HOST_DEVICES"
 
 
 def cpu_cores() -> int:
@@ -52,10 +55,33 @@ def cpu_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def host_device_count() -> int:
-    """CPU devices to expose: one per core (HVS_JAX_HOST_DEVICES overrides)."""
-    n = os.environ.get("HVS_JAX_HOST_DEVICES")
-    return max(1, int(n)) if n is not None else cpu_cores()
+def max_host_devices() -> int:
+    """The most CPU devices HVS_JAX_HOST_DEVICES may ask for (XLA aborts minutes in at 1000)."""
+    return max(64, cpu_cores())
+
+
+def host_device_count(environ=os.environ) -> int:
+    """CPU devices to expose: one per core (HVS_JAX_HOST_DEVICES overrides).
+
+    A value that is not an integer in [1, max_host_devices()] is not used: one device per core
+    instead, and the problem is noted in ENV_PROBLEMS (the CLI refuses to run with one line;
+    `import hvs_jax` warns)."""
+    text = environ.get(HOST_DEVICES_VAR)
+    if text is None:
+        return cpu_cores()
+    try:
+        n = int(text.strip())
+    except ValueError:
+        n = None
+    if n is None or not 1 <= n <= max_host_devices():
+        problem = (
+            f"{HOST_DEVICES_VAR}={text!r} must be an integer in [1, {max_host_devices()}] (CPU devices; "
+            f"this machine has {cpu_cores()} cores; unset: one per core)"
+        )
+        if problem not in ENV_PROBLEMS:
+            ENV_PROBLEMS.append(problem)
+        return cpu_cores()
+    return n
 
 
 def default_flags() -> dict[str, str]:
@@ -259,6 +285,11 @@ def _quiet_import_mjx() -> None:
         pass
 
 
+def _in_cli() -> bool:
+    """True while the `hvs` command (or `python -m hvs_jax.cli`) imports the package."""
+    return sys.argv[:1] == ["-m"] or Path(sys.argv[0] if sys.argv else "").name == "hvs"
+
+
 def setup() -> None:
     """Run once at `import hvs_jax`."""
     if _backend_started():
@@ -274,6 +305,8 @@ def setup() -> None:
         set_xla_flags()
         if quiet_aot_loader():
             ENV_STATUS[LOG_LEVEL_VAR] = "3: this jaxlib logs an error per compilation-cache hit (jax-ml/jax#38445)"
+        for problem in ENV_PROBLEMS if not _in_cli() else ():  # the CLI says it itself, in one line
+            warnings.warn(f"{problem}: running with one device per core", RuntimeWarning, stacklevel=3)
         if FLAG_STATUS.get(FUSION_FLAG) == "not in this jaxlib":
             warnings.warn(
                 f"the installed jaxlib does not know {FUSION_FLAG}: MJX will run 100-500x slower "

@@ -247,9 +247,12 @@ def cmd_tracking(args) -> int:
     import jax
 
     from hvs_jax import config as config_lib
+    from hvs_jax import sizes
     from hvs_jax.experiments import tracking
 
     wc = _load_workcell(args)
+    ts = tracking._programs(wc, args.rollouts)[0]  # the setup tracking.run uses (cached)
+    sizes.check(args.rollouts, tracking.rollout_bytes(ts), "tracking")  # refused before its header line
     out = out_dir(args.out, "tracking")
     _status(f"Sec. 3.1 tracking: {args.rollouts} rollouts, seed {args.seed}")
     r = tracking.run(wc, jax.random.PRNGKey(args.seed), n_rollouts=args.rollouts)
@@ -641,10 +644,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def check_packages() -> None:
-    """Before any command: the installed mujoco and mujoco-mjx must be a pair this code supports."""
-    from hvs_jax import _lock
+    """Before any command: the installed mujoco and mujoco-mjx must be a pair this code supports,
+    and hvs_jax's environment variables must hold values it can use."""
+    from hvs_jax import _env, _lock
 
-    problem = _lock.check_mjx_pair()
+    problem = _lock.check_mjx_pair() or next(iter(_env.ENV_PROBLEMS), None)
     if problem:
         raise UsageError(f"hvs: {problem}")
 

@@ -861,9 +861,9 @@ def from_dict(table: Mapping[str, Any]) -> Config:
 def read_toml(path: str | Path, what: str = "config") -> dict:
     """Parse a TOML file; a missing file or bad TOML is a ConfigError naming it."""
     path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"{what} file not found: {path}")
     try:
+        if not path.is_file():
+            raise ConfigError(f"{what} file not found: {path}")
         text = path.read_bytes().decode("utf-8")
     except OSError as e:
         raise ConfigError(f"{what} file {path} cannot be read ({e.strerror})") from None
@@ -875,6 +875,8 @@ def read_toml(path: str | Path, what: str = "config") -> dict:
         raise ConfigError(f"{what} file {path} is not valid TOML: {' '.join(str(e).split())}") from None
     except ValueError as e:  # e.g. an integer literal of more digits than Python converts
         raise ConfigError(f"{what} file {path} has a value Python cannot read: {' '.join(str(e).split())}") from None
+    except RecursionError:
+        raise ConfigError(f"{what} file {path} nests arrays or tables too deeply for Python's parser") from None
 
 
 def load(path: str | Path | None = None) -> Config:
@@ -907,6 +909,8 @@ def replace(cfg: Config, overrides: Mapping[str, Any]) -> Config:
             node = node[p]
         if leaf not in node:
             raise ConfigError(f"unknown config key '{dotted}'")
+        if isinstance(node[leaf], dict):  # a whole section would reset its other keys to their defaults
+            raise ConfigError(f"'{dotted}' is a section: set its keys one by one, e.g. {dotted}.KEY=VALUE")
         node[leaf] = value
     return from_dict(table)
 
@@ -997,6 +1001,8 @@ def parse_set(item: str) -> tuple[str, Any]:
         value = text
     except ValueError:  # an integer of more digits than Python converts
         raise ConfigError(f"--set {key}: the value has too many digits") from None
+    except RecursionError:
+        raise ConfigError(f"--set {key}: the value nests arrays or tables too deeply") from None
     return key, value
 
 

@@ -442,3 +442,64 @@ def test_a_file_size_limit_ulimit_f(fake, spec_file, tmp_path, capsys):
     lines = [x for x in r.stderr.splitlines() if not x.startswith("[")]
     assert r.returncode == 2 and len(lines) == 1 and "refused the write" in lines[0], r.stderr[-2000:]
     assert hvs(capsys, "sweep", spec_file, "--out", out)[0] == 0 and chunks_in(out) == 3
+
+
+# ------------------------------------------------------------------------- 4. the environment and the values
+
+
+@pytest.mark.parametrize("value", ["abc", "", "2.5", "0", "-3", "1000"])
+def test_a_malformed_host_device_count_is_one_line(value, capsys, monkeypatch):
+    from hvs_jax import _env
+
+    monkeypatch.setattr(_env, "ENV_PROBLEMS", [])
+    assert _env.host_device_count({"HVS_JAX_HOST_DEVICES": value}) == _env.cpu_cores()  # not used
+    assert len(_env.ENV_PROBLEMS) == 1 and repr(value) in _env.ENV_PROBLEMS[0]
+    one_line(capsys, "info", fragment=f"HVS_JAX_HOST_DEVICES={value!r} must be an integer in [1, ")
+    assert _env.host_device_count({"HVS_JAX_HOST_DEVICES": " 3 "}) == 3
+
+
+def test_a_malformed_host_device_count_at_import():
+    """Read when the package is imported: --help still prints, a command exits 2 in one line."""
+    env = dict(os.environ, HVS_JAX_HOST_DEVICES="abc")
+    env.pop("XLA_FLAGS", None)
+    run = lambda *a: subprocess.run([sys.executable, "-m", "hvs_jax.cli", *a], capture_output=True, text=True, env=env)
+    r = run("--help")
+    assert r.returncode == 0 and "usage: hvs" in r.stdout and r.stderr == "", r.stderr
+    r = run("info")
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "'abc' must be an integer" in r.stderr
+
+
+def test_the_wilson_interval_is_exact_at_zero_and_at_all(tmp_path):
+    from hvs_jax import stats
+
+    assert stats.wilson(0, 22)[0] == 0.0 and stats.wilson(22, 22)[1] == 1.0
+    assert 0.0 < stats.wilson(1, 22)[0] < stats.wilson(21, 22)[1] < 1.0
+    spec = sweep.load_spec(_spec(tmp_path, '[sweep]\nexperiments = ["ball"]\n'))
+    rows = [{"experiment": "ball", "setting": 0, "success": 0, "failed": 0, "time_to_goal_s": None}] * 5
+    assert sweep.summarise(spec, rows)["experiments"]["ball"]["best"]["ci95"][0] == 0.0
+
+
+DEEP = "[" * 3000 + "]" * 3000
+
+
+@pytest.mark.parametrize(
+    "argv, text, fragment",
+    [
+        (["info", "--config", "FILE"], f"a = {DEEP}\n", "nests arrays or tables too deeply"),
+        (["sweep", "FILE", "--out", "OUT"], f'[grid]\n"goal.alpha" = {DEEP}\n', "nests arrays or tables too deeply"),
+        (["info", "--set", f"goal.alpha={DEEP}"], None, "--set goal.alpha: the value nests"),
+        (["info", "--set", "goal={alpha=0.5}"], None, "'goal' is a section: set its keys one by one"),
+        (["sweep", "FILE", "--out", "OUT"], "[grid]\ngoal = [{alpha = 0.5}]\n", "'goal' is a section"),
+    ],
+)
+def test_nesting_and_whole_sections_are_refused(tmp_path, capsys, argv, text, fragment):
+    if text is not None:
+        (tmp_path / "f.toml").write_text(text)
+    argv = [str(tmp_path / "f.toml") if a == "FILE" else str(tmp_path / "out") if a == "OUT" else a for a in argv]
+    one_line(capsys, *argv, fragment=fragment)
+    assert not (tmp_path / "out").exists()
+
+
+def test_trackings_size_refusal_is_its_only_line(tmp_path, capsys):
+    one_line(capsys, "tracking", "--rollouts", 10**9, "--out", tmp_path / "out", fragment="tracking: 1000000000")
+    assert not (tmp_path / "out").exists()
