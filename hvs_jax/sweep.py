@@ -10,7 +10,8 @@ SIGKILL, mid-write) keeps whole chunks only and a rerun runs the rest, nothing l
 The store keeps the spec's fingerprint (every setting, the chunking, seeds, modes, the base
 config, the package lock): resuming under another spec is refused, naming what differs
 (`fresh=True`, `hvs sweep --fresh`, starts over). One process owns the folder at a time (an
-exclusive `flock` on `sweep.lock`, which names its pid). `results.csv` and `summary.json` are
+exclusive `flock` on the folder itself and on `sweep.lock`, which names its pid: removing the
+file lets no second writer in). `results.csv` and `summary.json` are
 exported from the store after every run, each written to a temporary file and renamed. The
 folder carries `hvs_owner.json` (`_files.claim`: the command, the spec's hash, the code): a
 folder of another command, or one holding files a sweep does not write, is refused, and
@@ -232,28 +233,54 @@ def first_difference(stored, now, path: str = "") -> str | None:
     return None if stored == now else f"{path}: stored {_short(stored)}, now {_short(now)}"
 
 
+def _owner_pid(out: Path) -> str:
+    try:
+        return (out / LOCK).read_text(errors="replace").strip() or "unknown"
+    except OSError:
+        return f"unknown: its {LOCK} was removed"
+
+
+def _in_use(out: Path) -> StoreError:
+    return StoreError(f"{out} is in use by another hvs sweep (pid {_owner_pid(out)}): wait for it or stop it")
+
+
 @contextlib.contextmanager
 def owned(out: Path):
-    """Hold `out` for this process (an exclusive flock on out/sweep.lock, which names the pid)."""
+    """Hold `out` for this process: an exclusive flock on the folder itself, so that removing
+    sweep.lock lets no second writer in (nor a --fresh delete the running sweep's store), and
+    one on out/sweep.lock, which names the pid. The kernel releases both when the process ends,
+    however it ends."""
     try:
-        fd = os.open(out / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+        dfd = os.open(out, os.O_RDONLY | os.O_DIRECTORY)
     except OSError as e:
-        raise StoreError(f"{out / LOCK} cannot be opened ({e.strerror}): {_advice(out, e)}") from None
+        raise StoreError(f"{out} cannot be opened ({e.strerror}): {_advice(out, e)}") from None
     try:
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(dfd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            pid = os.pread(fd, 64, 0).decode(errors="replace").strip() or "unknown"
-            raise StoreError(f"{out} is in use by another hvs sweep (pid {pid}): wait for it or stop it") from None
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+            raise _in_use(out) from None
+        except OSError:  # a file system without flock on folders: sweep.lock alone
+            pass
         try:
-            yield
-        finally:
+            fd = os.open(out / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:
+            raise StoreError(f"{out / LOCK} cannot be opened ({e.strerror}): {_advice(out, e)}") from None
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                raise _in_use(out) from None
             os.ftruncate(fd, 0)
-            fcntl.flock(fd, fcntl.LOCK_UN)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+            try:
+                yield
+            finally:
+                os.ftruncate(fd, 0)
+                fcntl.flock(fd, fcntl.LOCK_UN)
+        finally:
+            os.close(fd)
     finally:
-        os.close(fd)
+        os.close(dfd)
 
 
 _SCHEMA = """

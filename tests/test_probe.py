@@ -503,3 +503,33 @@ def test_nesting_and_whole_sections_are_refused(tmp_path, capsys, argv, text, fr
 def test_trackings_size_refusal_is_its_only_line(tmp_path, capsys):
     one_line(capsys, "tracking", "--rollouts", 10**9, "--out", tmp_path / "out", fragment="tracking: 1000000000")
     assert not (tmp_path / "out").exists()
+
+
+# ------------------------------------------------------------------------- 5. the lock
+
+
+def test_removing_sweep_lock_lets_no_second_writer_in(fake, reference, spec_file, capsys):
+    before = tree(reference)
+    with sweep.owned(reference):  # a running sweep
+        (reference / sweep.LOCK).unlink()
+        for fresh in ([], ["--fresh"]):
+            line = one_line(capsys, "sweep", spec_file, "--out", reference, *fresh, fragment="in use by another")
+            assert f"its {sweep.LOCK} was removed" in line
+        assert chunks_in(reference) == 3  # --fresh deleted nothing
+    before.pop(sweep.LOCK)
+    assert tree(reference) == before  # all but the lock file it removed
+    assert hvs(capsys, "sweep", spec_file, "--out", reference)[0] == 0  # released with its owner
+
+
+def test_a_folder_held_by_another_process(fake, reference, spec_file, capsys):
+    """Another process holds the folder (as a running sweep does, whatever became of sweep.lock)."""
+    code = "import fcntl, os, sys; fd = os.open(sys.argv[1], os.O_RDONLY); fcntl.flock(fd, fcntl.LOCK_EX); "
+    code += "print('held', flush=True); sys.stdin.read()"
+    p = subprocess.Popen([sys.executable, "-c", code, str(reference)], stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+    try:
+        assert p.stdout.readline() == b"held\n"
+        one_line(capsys, "sweep", spec_file, "--out", reference, "--fresh", fragment="in use by another hvs sweep")
+        assert chunks_in(reference) == 3
+    finally:
+        p.communicate(b"")
+    assert hvs(capsys, "sweep", spec_file, "--out", reference)[0] == 0
