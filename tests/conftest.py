@@ -80,6 +80,7 @@ SLOW_FILES_FIRST = (
     "test_trajectory.py",
     "test_estimators.py",
     "test_raycast.py",
+    "test_probe.py",
 )
 
 
