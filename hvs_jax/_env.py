@@ -285,6 +285,43 @@ def _quiet_import_mjx() -> None:
         pass
 
 
+def exit_on_signals() -> None:
+    """For the `hvs` command: Ctrl-C (SIGINT) or SIGTERM at any moment ends the process at once,
+    with one line on stderr and exit status 130 / 143.
+
+    Python runs a signal's handler only between bytecodes of the main thread: a Ctrl-C during
+    an XLA compile was acted on only after it (or lost), and the KeyboardInterrupt then unwound
+    into an interpreter exit with XLA's threads still running, which segfaulted (exit 139). Here
+    the signal's C-level handler writes its number to a pipe (`signal.set_wakeup_fd`); a thread
+    blocked on the pipe (XLA releases the GIL while it compiles) writes the line and calls
+    `os._exit`, skipping the interpreter's teardown. What is on disk is as after a SIGKILL: a
+    sweep's store keeps whole chunks only, every result file is the old one or the new one.
+    """
+    import signal
+    import threading
+
+    r, w = os.pipe()
+    os.set_blocking(w, False)
+    try:
+        signal.set_wakeup_fd(w, warn_on_full_buffer=False)
+    except ValueError:  # not the main thread: Python's own handling stays
+        os.close(r)
+        os.close(w)
+        return
+    names = {signal.SIGINT: "interrupted (SIGINT)", signal.SIGTERM: "terminated (SIGTERM)"}
+    for sig in names:
+        signal.signal(sig, lambda *_: None)  # the C handler, and the pipe, do the work
+
+    def watch():
+        while True:
+            for sig in os.read(r, 64):
+                if sig in names:
+                    os.write(2, f"hvs: {names[sig]}: stopped; whole files and stored chunks are kept\n".encode())
+                    os._exit(128 + sig)
+
+    threading.Thread(target=watch, name="hvs-signals", daemon=True).start()
+
+
 def _in_cli() -> bool:
     """True while the `hvs` command (or `python -m hvs_jax.cli`) imports the package."""
     return sys.argv[:1] == ["-m"] or Path(sys.argv[0] if sys.argv else "").name == "hvs"
@@ -292,6 +329,8 @@ def _in_cli() -> bool:
 
 def setup() -> None:
     """Run once at `import hvs_jax`."""
+    if _in_cli():  # first: a Ctrl-C while jax and MJX are imported ends in one line too
+        exit_on_signals()
     if _backend_started():
         if FUSION_FLAG not in os.environ.get("XLA_FLAGS", ""):
             warnings.warn(

@@ -81,6 +81,7 @@ SLOW_FILES_FIRST = (
     "test_estimators.py",
     "test_raycast.py",
     "test_probe.py",
+    "test_signals.py",
 )
 
 
