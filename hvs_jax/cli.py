@@ -625,7 +625,10 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("sweep", help="sweep TOML, e.g. sweeps/alpha_hysteresis.toml")
     sw.add_argument("--out", required=True, help="output folder, a store (rerun to resume)")
     sw.add_argument(
-        "--fresh", action="store_true", help="discard what --out holds (another spec's sweep) and start over"
+        "--fresh",
+        action="store_true",
+        help="discard the sweep store --out holds (another spec's, or other code's) and start over; "
+        "never files that are not a sweep's",
     )
     sw.set_defaults(fn=cmd_sweep)
 

@@ -419,6 +419,28 @@ def test_a_path_component_over_255_bytes(spec_file, tmp_path, capsys, argv):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_a_folder_without_search_permission_as_the_system_reports_it(spec_file, tmp_path, capsys, monkeypatch):
+    """As a user who is not root sees it (stat fails with EACCES), on any machine."""
+    import errno
+    import pathlib
+
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    shutil.copy(spec_file, locked / "s.toml")
+    real_stat = pathlib.Path.stat
+
+    def stat(self, **kw):
+        if str(self).startswith(str(locked) + os.sep):
+            raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(self))
+        return real_stat(self, **kw)
+
+    monkeypatch.setattr(pathlib.Path, "stat", stat)
+    one_line(capsys, "sweep", locked / "s.toml", "--out", tmp_path / "o", fragment="Permission denied")
+    one_line(capsys, "sweep", spec_file, "--out", locked / "o", fragment="Permission denied")
+    one_line(capsys, "info", "--config", locked / "s.toml", fragment="Permission denied")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["locked"] and os.listdir(locked) == ["s.toml"]
+
+
 @pytest.mark.skipif(os.geteuid() == 0, reason="root searches any folder")
 def test_a_config_or_out_in_a_folder_without_search_permission(spec_file, tmp_path, capsys):
     locked = tmp_path / "locked"
