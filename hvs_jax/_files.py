@@ -46,12 +46,23 @@ OUTPUTS = {
 }
 
 
+def _hashed(rel: Path) -> bool:
+    """A file of the package's source: not bytecode, an editor's swap or backup file, or hidden."""
+    return not (
+        "__pycache__" in rel.parts
+        or any(part.startswith(".") for part in rel.parts)
+        or rel.suffix in (".pyc", ".pyo", ".swp", ".swo")
+        or rel.name.endswith("~")
+    )
+
+
 def source_digest(root: Path = PACKAGE_ROOT) -> str:
-    """sha256 over the package's files (names and contents; __pycache__ left out)."""
+    """sha256 over the package's files (names and contents; bytecode, hidden files and editors'
+    swap and backup files left out)."""
     h = hashlib.sha256()
     for p in sorted(root.rglob("*")):
         rel = p.relative_to(root)
-        if "__pycache__" in rel.parts or p.suffix in (".pyc", ".pyo") or not p.is_file():
+        if not _hashed(rel) or not p.is_file():
             continue
         h.update(rel.as_posix().encode() + b"\0" + hashlib.sha256(p.read_bytes()).digest())
     return h.hexdigest()
@@ -104,11 +115,6 @@ def write_summary(path: Path, summary: dict) -> None:
 # ------------------------------------------------------------------------- folder ownership
 
 
-def _ours(name: str) -> bool:
-    """A temporary file of an hvs write (`.NAME.PID.tmp`, a writability probe)."""
-    return name.startswith(".hvs-probe-") or (name.startswith(".") and ".tmp" in name)
-
-
 def owner(folder: Path) -> dict | None:
     """The folder's marker ({"command", "code", ...}), None without one; ConfigError if unreadable."""
     path = Path(folder) / MARKER
@@ -149,7 +155,7 @@ def claim(folder: Path, command: str, what: str | None = None) -> bool:
         raise ConfigError(f"{what}: {taken[0]} is not a file (a folder?): move it away or use another folder")
     if mark is not None:
         return False
-    foreign = [n for n in names if n not in OUTPUTS[command] and not _ours(n)]
+    foreign = [n for n in names if n not in OUTPUTS[command] and not n.startswith(".")]  # hidden: never touched
     if foreign:
         shown = ", ".join(foreign[:3]) + (f" and {len(foreign) - 3} more" if len(foreign) > 3 else "")
         raise ConfigError(

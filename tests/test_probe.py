@@ -71,6 +71,8 @@ def test_source_digest_follows_every_source_file_but_not_bytecode(tmp_path):
     assert before == _files.source_digest(_files.PACKAGE_ROOT)
     (pkg / "__pycache__").mkdir(exist_ok=True)
     (pkg / "__pycache__" / "x.cpython-311.pyc").write_bytes(b"\0")
+    for name in (".stats.py.swp", "stats.py~", ".DS_Store"):  # an editor's files, a file browser's
+        (pkg / name).write_bytes(b"\0")
     assert _files.source_digest(pkg) == before
     (pkg / "stats.py").write_text((pkg / "stats.py").read_text() + "\n# an edit\n")
     assert _files.source_digest(pkg) != before
@@ -182,7 +184,7 @@ def test_the_marker_names_the_command_the_spec_and_the_code(fake, spec_file, tmp
 
 
 def test_an_older_output_folder_is_adopted_by_its_own_command_only(tmp_path):
-    d = _folder(tmp_path, {"table1.csv": "t\n", "table1.md": "t\n", "summary.json": "{}\n"})  # no marker
+    d = _folder(tmp_path, {"table1.csv": "t\n", "table1.md": "t\n", "summary.json": "{}\n", ".DS_Store": ""})
     with pytest.raises(cli.ConfigError, match="hvs tracking does not write"):
         _files.claim(d, "tracking")
     assert not (d / _files.MARKER).exists()
