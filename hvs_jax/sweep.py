@@ -8,14 +8,15 @@ The `--out` folder is a store (SQLite, `sweep.sqlite`): each finished chunk's ro
 written in one transaction, beside the chunk's id, so a sweep killed at any point (even by
 SIGKILL, mid-write) keeps whole chunks only and a rerun runs the rest, nothing lost or repeated.
 The store keeps the spec's fingerprint (every setting, the chunking, seeds, modes, the base
-config, the package lock): resuming under another spec is refused, naming what differs
-(`fresh=True`, `hvs sweep --fresh`, starts over). One process owns the folder at a time (an
-exclusive `flock` on the folder itself and on `sweep.lock`, which names its pid: removing the
-file lets no second writer in). `results.csv` and `summary.json` are
-exported from the store after every run, each written to a temporary file and renamed. The
-folder carries `hvs_owner.json` (`_files.claim`: the command, the spec's hash, the code): a
-folder of another command, or one holding files a sweep does not write, is refused, and
-`--fresh` deletes only a store, never files it does not recognise.
+config, the package lock, the hash of the package's source): resuming under another spec or
+other code is refused, naming what differs (`fresh=True`, `hvs sweep --fresh`, starts over).
+One process owns the folder at a time (an exclusive `flock` on the folder itself and on
+`sweep.lock`, which names its pid: removing the file lets no second writer in). `results.csv`
+and `summary.json` are exported from the store after every run, each written to a temporary
+file and renamed. The folder carries `hvs_owner.json` (`_files.claim`: the command, the spec's
+hash, the code): a folder of another command, or one holding files a sweep does not write, is
+refused, and `--fresh` deletes only a store, never files it does not recognise. A full disk, a
+read-only folder or a corrupted store is one line naming what the store kept (`StoreError`).
 """
 
 from __future__ import annotations
