@@ -268,6 +268,53 @@ def enable_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
+class CorruptCacheEntry(Exception):
+    """A persistent compilation cache entry that could not be read (and was removed)."""
+
+
+def heal_cache_reads() -> None:
+    """Remove a persistent compilation cache entry that cannot be read, so that it is rewritten.
+
+    jax warns on such an entry (its error in full, for an executable XLA cannot deserialize
+    dozens of lines), recompiles, and then keeps the bad file: its cache's put() leaves an
+    existing entry alone, so every later run warns again. Here a failed read removes the entry
+    and reports the error in one line; jax's write after the compile stores a good one.
+    A cache verification error is left to jax, as it raises it.
+    """
+    try:
+        from jax._src import compilation_cache, lru_cache
+    except ImportError:  # private modules moved: jax's own behaviour stays
+        return
+    real = getattr(compilation_cache, "get_executable_and_time", None)
+    if real is None or getattr(real, "heals", False):
+        return
+    verification = getattr(compilation_cache, "CacheVerificationError", ())
+    suffix = getattr(lru_cache, "_CACHE_SUFFIX", "-cache")
+
+    def get_executable_and_time(cache_key, *args, **kwargs):
+        try:
+            return real(cache_key, *args, **kwargs)
+        except Exception as e:
+            if verification and isinstance(e, verification):
+                raise
+            import jax
+
+            removed = False
+            folder = jax.config.jax_compilation_cache_dir
+            if folder and isinstance(cache_key, str) and cache_key:
+                try:
+                    (Path(folder) / f"{cache_key}{suffix}").unlink()
+                    removed = True
+                except OSError:
+                    pass
+            first = (str(e).strip().splitlines() or [""])[0][:200]
+            fate = "removed, rewritten after this compile" if removed else "could not be removed"
+            raise CorruptCacheEntry(f"{type(e).__name__}: {first} (the entry {fate})") from None
+
+    get_executable_and_time.heals = True
+    compilation_cache.get_executable_and_time = get_executable_and_time
+
+
 def _quiet_import_mjx() -> None:
     """Import mujoco.mjx once with its output muted: it prints 'Failed to import warp' (twice
     with mujoco-mjx 4.1) where warp is absent, as on every CPU machine.
@@ -354,4 +401,5 @@ def setup() -> None:
                 stacklevel=3,
             )
     enable_compilation_cache()
+    heal_cache_reads()
     _quiet_import_mjx()

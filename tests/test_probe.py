@@ -557,3 +557,22 @@ def test_a_folder_held_by_another_process(fake, reference, spec_file, capsys):
     finally:
         p.communicate(b"")
     assert hvs(capsys, "sweep", spec_file, "--out", reference)[0] == 0
+
+
+def test_a_corrupted_compilation_cache_entry_is_rewritten(tmp_path):
+    """jax warned on every later run (its cache keeps an existing entry); now the entry is removed
+    at the failed read, reported in one warning, and the compile's write stores a good one."""
+    code = "import hvs_jax, jax, jax.numpy as jnp; print(float(jax.jit(lambda x: jnp.sin(x) * 3 + 1.25)(2.0)))"
+    env = dict(os.environ, HVS_JAX_CACHE_DIR=str(tmp_path / "cache"), PYTHONPATH=str(FAKE.parents[1]))
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    run = lambda: subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+    first = run().stdout
+    (entry,) = (tmp_path / "cache").glob("jit__lambda-*-cache")
+    data = bytearray(entry.read_bytes())
+    data[len(data) // 2 : len(data) // 2 + 64] = b"\0" * 64
+    entry.write_bytes(bytes(data))
+    r = run()
+    assert r.stdout == first and "CorruptCacheEntry" in r.stderr and "removed, rewritten" in r.stderr
+    assert len(r.stderr.strip().splitlines()) <= 2  # the warning and its source line
+    r = run()
+    assert r.stdout == first and r.stderr == "" and entry.read_bytes() != bytes(data)
