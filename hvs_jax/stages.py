@@ -420,15 +420,18 @@ def measure(
             item_m=item,
         )
         plan_before = inputs.plan_before
-        settled = plan_before.settled()  # at rest after Eq. 1's last segment: converged (tick start)
+        # Converged (Sec. 2.3, "until convergence"; Sec. 3.2, "until servoing converged to its
+        # goal"): at rest after Eq. 1's last segment, and the estimate now still asks for no
+        # motion: from it, Eq. 1 would plan another final (alpha = 1) segment, its aim point within
+        # goal.near_m of the settled segment's end. A rest on an estimate the target has since left
+        # is not convergence.
+        aim_now = master_st.s_m - task.standoff_m * plan_before.a_goal
+        still = master_st.s_ok & goal_lib.final_approach(plan_before.y_goal_m, aim_now, p.goal.near_m)
+        settled = plan_before.settled() & still
         if task.planning == "velocity":  # or the law has held the tip at the aim (planner.rate)
             settled = settled | inputs.rate_before.settled(settle_ticks(v.planner.velocity_settle_s, tick_s))
         release, near_centre = None, False
         if deliver:  # one release, once servoing has converged on the hand at rest (Sec. 3.5)
-            # the estimate now still asks for no motion: from it, Eq. 1 would plan another final
-            # (alpha = 1) segment, its aim point within goal.near_m of the settled segment's end
-            aim_now = master_st.s_m - task.standoff_m * plan_before.a_goal
-            still = master_st.s_ok & goal_lib.final_approach(plan_before.y_goal_m, aim_now, p.goal.near_m)
             release = metrics_lib.release_step(state.released, settled, still)
             ok, bad = metrics_lib.deliver_outcome(ok, release)
             near_centre = metrics_lib.within_radius(tip, aim)

@@ -534,3 +534,22 @@ def test_the_release_comes_at_rest_after_the_final_segment_and_after_the_hand_ar
         # the plan's estimate came after the hand's arrival: the segment started after it
         assert b >= goal[i]
         assert np.all(np.isfinite(tr.tip_m))
+
+
+# --------------------------------------------- convergence at the loop's real call site (Sec. 3.2)
+
+
+@pytest.mark.e2e
+def test_a_rest_on_an_estimate_the_ball_has_left_is_not_convergence():
+    """Ball case 1 (seed 0), Kinect-only, at a 1.5 s cycle: the arm rests after an alpha = 1
+    segment planned before the ball set off, and the ball arrives (the goal tick) while the
+    estimate, 0.3 s late, still trails it by ~20 cm. That rest is not "servoing converged to its
+    goal": the action must go on until the arm rests at an estimate that asks for no motion.
+    Before the rule, the action ended at the arrival with the tip 206 mm from the ball."""
+    cfg = C.replace(C.Config(), {"planner.cycle_s": 1.5})
+    exp = servo.build("ball", cfg, repeats=1, seed=0, horizon_s=10.0)
+    m, tr = servo.trace_rollout(exp, 1, "kinect_only")
+    arrival_s = int(exp.scenarios.goal_tick[1]) * cfg.sim.tick_s
+    assert bool(m["ended"]) and bool(m["success"])
+    assert float(m["time_to_goal_s"]) > arrival_s + 1.0
+    assert float(m["min_distance_m"]) <= M.SUCCESS_TOL_M
