@@ -1,0 +1,153 @@
+"""The loop's wiring, tested at the level where it lives (issue 41): what connects the rules,
+not the rules themselves. Each test fails on a one-line bug that every rule-level test passes:
+a delay line one row too long, IK weights swapped on their way into the loop, rollouts sharing
+a key. No loop is compiled here.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hvs_jax import config as C
+from hvs_jax import loop, stages, workcell
+from hvs_jax.sensing import sense
+from hvs_jax.sensing.detection import Detection
+
+# ------------------------------------------------------------------ sensor latency (Sec. 3)
+
+STEP_M = 0.01  # the target moves this far along x each tick: its position names the tick
+
+
+def _seen(d, s, n=None) -> Detection:
+    """A detection of exactly the target body's true position in scene `d` (one camera, or n)."""
+    pos = d.xpos[s.target.body]
+    shape = () if n is None else (n,)
+    full = lambda v, dt: jnp.full(shape, v, dt)  # noqa: E731
+    return Detection(
+        position_m=jnp.broadcast_to(pos, shape + (3,)),
+        detected=full(True, bool),
+        pixels=full(100.0, jnp.float32),
+        range_m=full(1.0, jnp.float32),
+        rays=full(10, jnp.int32),
+        in_view=full(True, bool),
+        view_range_m=jnp.arange(1.0, 1.0 + (n or 1), dtype=jnp.float32).reshape(shape),
+        sigma_m=full(0.01, jnp.float32),
+    )
+
+
+@pytest.fixture
+def exact_cameras(monkeypatch):
+    """Every camera sees the target's true position: what reaches the Master is then a frame's
+    position, delayed and held by the sense stage's wiring alone."""
+    monkeypatch.setattr(sense, "sense_kinects", lambda s, p, reg, d, key: _seen(d, s, len(s.kinect_cams)))
+    monkeypatch.setattr(sense, "sense_stereo", lambda s, p, he, d, key, dither=False: _seen(d, s))
+
+
+def _fired(t: int, every: int, delay: int) -> int:
+    """The tick of the frame the Master reads at tick t: the last firing at or before t - delay
+    (-1: none has arrived yet)."""
+    u = t - delay
+    return -1 if u < 0 else (u // every) * every
+
+
+def _stage_run(cfg, n_ticks: int):
+    """The loop's own wiring of the sense stage over n_ticks, the target at STEP_M * (tick + 1)
+    along x: the Task's schedule, init_state's delay lines, _world's scene, stages.sense.
+    Returns (schedule, the target's true position per tick, the Sensed per tick)."""
+    wc = workcell.load(cfg)
+    task = loop.Task(wc=wc, sensing=sense.sensing_setup(wc, "ball"), n_ticks=n_ticks)
+    p = loop.default_params(cfg)
+    ticks = jnp.arange(n_ticks)
+    path = jnp.stack([STEP_M * (ticks + 1.0), jnp.full(n_ticks, -0.15), jnp.full(n_ticks, 0.7)], axis=1)
+    sc = loop.Scenario(
+        q0=jnp.asarray(wc.home_q, jnp.float32),
+        target_pos_m=path,
+        target_quat=jnp.array([1.0, 0.0, 0.0, 0.0]),
+        key=jax.random.PRNGKey(0),
+        goal_tick=jnp.int32(0),
+    )
+    cal = stages.calibration(p, jax.random.PRNGKey(1), jax.random.PRNGKey(2))
+    xs = loop.tick_inputs(task, sc, jax.random.PRNGKey(3))
+
+    def step(st, x):
+        world = loop._world(task, sc.q0, x)
+        st, seen = stages.sense(task, p, st, stages.SenseInputs(world, cal, x.tick, x.key))
+        return st, (world.pose.xpos[task.sensing.target.body], seen)
+
+    st0 = loop.init_state(task, p, sc).sense
+    _, (truth, seen) = jax.jit(lambda st: jax.lax.scan(step, st, xs))(st0)
+    return task.schedule, np.asarray(truth), seen
+
+
+def _frame_ticks(truth, estimates, ok):
+    """The tick whose true position each estimate is (-1 where no estimate is valid)."""
+    d = np.linalg.norm(np.asarray(estimates)[:, None, :] - truth[None, :, :], axis=2)
+    tick = np.argmin(d, axis=1)
+    ok = np.asarray(ok)
+    assert np.all(d[np.arange(len(tick)), tick][ok] < 1e-5), "an estimate that is no frame's position"
+    return np.where(ok, tick, -1)
+
+
+LATENCY_CONFIGS = {
+    "default": {},
+    # distinct rates and latencies for the two sensors, none the default
+    "other": {"kinect.latency_s": 0.2, "kinect.rate_hz": 10.0 / 3.0, "stereo.latency_s": 0.4, "stereo.rate_hz": 5.0},
+}
+
+
+@pytest.mark.parametrize("name", LATENCY_CONFIGS)
+def test_a_frame_fired_at_tick_t_reaches_the_master_at_t_plus_the_delay(exact_cameras, name):
+    """Each sensor: the estimate the Master reads at tick t is the frame fired at the last firing
+    tick f <= t - delay (frames every `every` ticks, held between), valid from tick `delay` on."""
+    cfg = C.replace(C.Config(), LATENCY_CONFIGS[name])
+    schedule, truth, seen = _stage_run(cfg, 16)
+    tick = cfg.sim.tick_s
+    assert schedule.kinect_delay == round(cfg.kinect.latency_s / tick)
+    assert schedule.stereo_delay == round(cfg.stereo.latency_s / tick)
+    assert schedule.kinect_every == round(1 / (cfg.kinect.rate_hz * tick))
+    assert schedule.stereo_every == round(1 / (cfg.stereo.rate_hz * tick))
+    for sensor, est, ok, every, delay in (
+        ("kinect", seen.etoh_m, seen.etoh_ok, schedule.kinect_every, schedule.kinect_delay),
+        ("stereo", seen.einh_m, seen.einh_ok, schedule.stereo_every, schedule.stereo_delay),
+    ):
+        expected = [_fired(t, every, delay) for t in range(len(truth))]
+        assert _frame_ticks(truth, est, ok).tolist() == expected, (sensor, every, delay)
+    fired = [t % schedule.kinect_every == 0 for t in range(len(truth))]
+    assert np.asarray(seen.kinect_fresh).tolist() == fired
+
+
+def test_the_configs_schedules_differ_in_every_field():
+    """The second config exercises rates and delays that are neither the default nor each other's."""
+    a, b = (sense.Schedule.from_config(C.replace(C.Config(), o)) for o in LATENCY_CONFIGS.values())
+    assert (a.kinect_every, a.stereo_every, a.kinect_delay, a.stereo_delay) == (2, 1, 3, 1)
+    assert (b.kinect_every, b.stereo_every, b.kinect_delay, b.stereo_delay) == (3, 2, 2, 4)
+
+
+@pytest.mark.parametrize("schedule", [sense.Schedule(1, 1, 0, 0), sense.Schedule(4, 3, 1, 5)])
+def test_the_sense_function_delays_each_sensor_by_its_own_schedule(wc, exact_cameras, schedule):
+    """sense.sense itself, on schedules no config gives: no latency at all, and latencies
+    shorter and longer than the rates."""
+    s = sense.sensing_setup(wc, "ball")
+    cfg = wc.config
+    p = loop.default_params(cfg)
+    cal = stages.calibration(p, jax.random.PRNGKey(1), jax.random.PRNGKey(2))
+    q = jnp.asarray(wc.home_q)
+    n = 14
+
+    def step(st, t):
+        mocap = jnp.asarray(wc.mocap_pos0).at[s.target.mocap].set(jnp.array([STEP_M * (t + 1.0), -0.15, 0.7]))
+        d = sense.scene_kinematics(wc, q, mocap)
+        st, seen = sense.sense(
+            s, schedule, p.kinect, p.stereo, cal.registration, cal.hand_eye, st, d, t, jax.random.PRNGKey(0)
+        )
+        return st, (d.xpos[s.target.body], seen)
+
+    _, (truth, seen) = jax.jit(lambda st: jax.lax.scan(step, st, jnp.arange(n)))(sense.SenseState.init(schedule))
+    truth = np.asarray(truth)
+    k = [_fired(t, schedule.kinect_every, schedule.kinect_delay) for t in range(n)]
+    e = [_fired(t, schedule.stereo_every, schedule.stereo_delay) for t in range(n)]
+    assert _frame_ticks(truth, seen.etoh_m, seen.etoh_ok).tolist() == k
+    assert _frame_ticks(truth, seen.einh_m, seen.einh_ok).tolist() == e
+    fired = [t % schedule.stereo_every == 0 for t in range(n)]
+    assert (np.asarray(seen.stereo_rays) > 0).tolist() == fired
