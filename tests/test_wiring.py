@@ -151,3 +151,97 @@ def test_the_sense_function_delays_each_sensor_by_its_own_schedule(wc, exact_cam
     assert _frame_ticks(truth, seen.einh_m, seen.einh_ok).tolist() == e
     fired = [t % schedule.stereo_every == 0 for t in range(n)]
     assert (np.asarray(seen.stereo_rays) > 0).tolist() == fired
+
+
+# ------------------------------------------------------------------ the IK weights (Eq. 2)
+
+SCALES = {"planner.w1_m": 0.003, "planner.w2_rad": 0.07, "planner.c_rad": 2.5}  # none the default, all distinct
+
+
+def _expected_weights():
+    w1, w2, c = (1.0 / SCALES[k] ** 2 for k in ("planner.w1_m", "planner.w2_rad", "planner.c_rad"))
+    return {"w1": np.full(3, w1), "w2": np.full(3, w2), "c": np.full(6, c)}
+
+
+def _assert_weights(w, what):
+    for name, want in _expected_weights().items():
+        np.testing.assert_allclose(np.asarray(getattr(w, name)), want, rtol=1e-6, err_msg=f"{what}: {name}")
+
+
+def test_the_scales_are_not_the_defaults():
+    d = C.Config()
+    assert all(SCALES[k] != C.get(d, k) for k in SCALES) and len(set(SCALES.values())) == 3
+
+
+def _params_by_every_public_way(tmp_path):
+    """{how: LoopParams} with SCALES set, each through one public way of setting a traced key."""
+    from hvs_jax import tune
+
+    base = C.Config()
+    toml = "[planner]\n" + "".join(f"{k.split('.')[1]} = {v}\n" for k, v in SCALES.items())
+    (tmp_path / "weights.toml").write_text(toml)
+    sets = [f"{k}={v}" for k, v in SCALES.items()]
+    traced = {k: jnp.asarray(v, jnp.float32) for k, v in SCALES.items()}
+    return {
+        "config file": loop.default_params(C.load(tmp_path / "weights.toml")),
+        "--set": loop.default_params(C.with_sets(base, sets)),
+        "config.replace": loop.default_params(C.replace(base, SCALES)),
+        "default_params overrides": loop.default_params(base, traced),
+        "replace_values": loop.replace_values(loop.default_params(base), SCALES),
+        "replace_values, traced": loop.replace_values(loop.default_params(base), traced),
+        "with_mode after": loop.with_mode(loop.default_params(C.replace(base, SCALES)), "kinect_only"),
+        "tune.with_values": tune.with_values(base, "hybrid", list(SCALES), list(SCALES.values())),
+    }
+
+
+def test_the_loops_ik_weights_follow_every_public_way_of_setting_their_scales(tmp_path):
+    """W1 = 1/w1_m^2, W2 = 1/w2_rad^2, C = 1/c_rad^2 (Eq. 2) in what the loop reads (p.weights),
+    whichever way the three scales are set; and ik.default_weights, from a Config or from scales."""
+    for how, p in _params_by_every_public_way(tmp_path).items():
+        _assert_weights(p.weights, how)
+    _assert_weights(loop.ik.default_weights(C.replace(C.Config(), SCALES)), "ik.default_weights(cfg)")
+    scales = {k.split(".")[1]: v for k, v in SCALES.items()}
+    _assert_weights(loop.ik.default_weights(**scales), "ik.default_weights(**scales)")
+    _assert_weights(loop.ik.weights_from_scales(*scales.values()), "ik.weights_from_scales")
+
+
+def test_a_sweeps_batch_carries_each_settings_weights():
+    """A sweep's rows get the weights of their own setting (sweep._batch, vmapped leaves)."""
+    from hvs_jax import sweep
+
+    other = {"planner.w1_m": 0.02, "planner.w2_rad": 0.5, "planner.c_rad": 40.0}
+    spec = sweep.SweepSpec(("bullseye",), ("hybrid",), (0,), (SCALES, other), 4, C.Config())
+    sc = loop.Scenario(
+        q0=jnp.zeros((2, 6)),
+        target_pos_m=jnp.zeros((2, 3, 3)),
+        target_quat=jnp.zeros((2, 4)),
+        key=jax.random.split(jax.random.PRNGKey(0), 2),
+        goal_tick=jnp.zeros(2, jnp.int32),
+    )
+    builds = {0: type("Build", (), {"scenarios": sc})()}
+    rows = [(0, 1, "hybrid", 0, 0), (1, 0, "hybrid", 0, 1), (2, 1, "hybrid", 0, 1)]  # (seq, setting, mode, seed, case)
+    ps, _ = sweep._batch(spec, spec.base, builds, rows)
+    for j, (_, si, *_) in enumerate(rows):
+        w = jax.tree.map(lambda x, j=j: x[j], ps).weights  # the loop reads them per rollout, under vmap
+        st = spec.settings[si]
+        np.testing.assert_allclose(np.asarray(w.w1), np.full(3, 1 / st["planner.w1_m"] ** 2), rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(w.w2), np.full(3, 1 / st["planner.w2_rad"] ** 2), rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(w.c), np.full(6, 1 / st["planner.c_rad"] ** 2), rtol=1e-6)
+
+
+def test_the_plan_stage_hands_the_loops_weights_to_the_planner(wc, monkeypatch):
+    """stages.plan passes p.weights on to segments.plan_step: the call site, not a copy of it."""
+    from hvs_jax.planner import segments
+
+    seen = {}
+
+    def plan_step(*args, **kwargs):
+        seen["weights"] = next(a for a in args if isinstance(a, loop.ik.IKWeights))
+        return "state", "planned"
+
+    monkeypatch.setattr(segments, "plan_step", plan_step)
+    task = loop.Task(wc=wc, sensing=sense.sensing_setup(wc, "ball"), n_ticks=4)
+    p = loop.replace_values(loop.default_params(wc.config), SCALES)
+    est = stages.Estimate(s_plan_m=jnp.zeros(3), s_now_m=jnp.zeros(3), s_ok=jnp.bool_(True))
+    assert stages.plan(task, p, None, est) == ("state", "planned")
+    _assert_weights(seen["weights"], "stages.plan")
