@@ -4,6 +4,8 @@ a delay line one row too long, IK weights swapped on their way into the loop, ro
 a key. No loop is compiled here.
 """
 
+import itertools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,6 +13,7 @@ import pytest
 
 from hvs_jax import config as C
 from hvs_jax import loop, stages, workcell
+from hvs_jax.experiments import servo
 from hvs_jax.sensing import sense
 from hvs_jax.sensing.detection import Detection
 
@@ -245,3 +248,66 @@ def test_the_plan_stage_hands_the_loops_weights_to_the_planner(wc, monkeypatch):
     est = stages.Estimate(s_plan_m=jnp.zeros(3), s_now_m=jnp.zeros(3), s_ok=jnp.bool_(True))
     assert stages.plan(task, p, None, est) == ("state", "planned")
     _assert_weights(seen["weights"], "stages.plan")
+
+
+# ------------------------------------------------------------------ the rollouts' random keys
+
+
+def _key_rows(keys) -> list[tuple]:
+    data = keys if keys.dtype == jnp.uint32 else jax.random.key_data(keys)
+    return [tuple(r) for r in np.asarray(data).reshape(len(data), -1).tolist()]
+
+
+@pytest.fixture
+def quick_starts(monkeypatch):
+    """servo.build without its start-pose IK (every start the home pose): the keys do not depend on it."""
+    monkeypatch.setattr(servo, "_ik_starts", lambda wc, tips, axes, q_seed: np.tile(wc.home_q, (len(tips), 1)))
+    return servo.build.__wrapped__  # uncached: these builds must not be handed to other tests
+
+
+KEY_CASES = [(name, {}) for name in servo.EXPERIMENTS] + [("ball", {"experiment.ball_order": "random"})]
+
+
+@pytest.mark.parametrize(
+    "name, overrides", KEY_CASES, ids=[f"{n}-{'-'.join(o.values()) or 'default'}" for n, o in KEY_CASES]
+)
+@pytest.mark.parametrize("repeats", [1, 3])
+def test_every_rollout_of_an_experiment_has_its_own_key_and_seeds_share_none(quick_starts, name, overrides, repeats):
+    """servo.build(name, cfg, repeats, seed): n scenarios, n distinct keys; another seed's n keys
+    are n others. (One key for all would give every rollout the same registration, hand-eye and
+    noise draws.)"""
+    cfg = C.replace(C.Config(), overrides)
+    keys = {}
+    for seed in (0, 1):
+        exp = quick_starts(name, cfg, repeats=repeats, seed=seed)
+        n = len(exp.labels)
+        assert all(x.shape[0] == n for x in jax.tree.leaves(exp.scenarios)), "one scenario per label"
+        keys[seed] = _key_rows(exp.scenarios.key)
+        assert len(set(keys[seed])) == n, f"seed {seed}: {n - len(set(keys[seed]))} repeated keys"
+    assert not set(keys[0]) & set(keys[1]), "two seeds share keys"
+    if not overrides:  # ball_order = random draws each repeat's start: its labels differ
+        assert n == repeats * len(set(exp.labels)), "each protocol case run `repeats` times"
+
+
+def test_a_sweeps_rows_get_their_seeds_and_cases_keys():
+    """sweep._batch: a row's key is its (seed, case)'s, whatever its setting (common random numbers
+    across settings), and distinct (seed, case) pairs get distinct keys."""
+    from hvs_jax import sweep
+
+    spec = sweep.SweepSpec(
+        ("bullseye",), ("hybrid",), (0, 5), ({"goal.alpha": 0.6}, {"goal.alpha": 0.9}), 8, C.Config()
+    )
+
+    def scenarios(seed):
+        keys = jax.random.split(jax.random.PRNGKey(seed), 2)
+        z = lambda *s: jnp.zeros((2, *s))  # noqa: E731
+        return loop.Scenario(z(6), z(3, 3), z(4), keys, jnp.zeros(2, jnp.int32))
+
+    builds = {s: type("Build", (), {"scenarios": scenarios(s)})() for s in spec.seeds}
+    pairs = itertools.product(range(2), spec.seeds, range(2))  # (setting, seed, case)
+    rows = [(i, si, "hybrid", seed, c) for i, (si, seed, c) in enumerate(pairs)]
+    _, sc = sweep._batch(spec, spec.base, builds, rows)
+    got = _key_rows(sc.key)
+    want = {(seed, c): _key_rows(builds[seed].scenarios.key)[c] for seed in spec.seeds for c in range(2)}
+    assert got == [want[(seed, c)] for _, _, _, seed, c in rows]
+    assert len(set(want.values())) == 4
