@@ -1,10 +1,15 @@
 """The loop's wiring, tested at the level where it lives (issue 41): what connects the rules,
 not the rules themselves. Each test fails on a one-line bug that every rule-level test passes:
 a delay line one row too long, IK weights swapped on their way into the loop, rollouts sharing
-a key. No loop is compiled here.
+a key, a sweep's resume skipping or repeating a chunk. No loop is compiled here (the sweep's
+batch is tests/_fake_batch.py's).
 """
 
 import itertools
+import sqlite3
+import sys
+from pathlib import Path
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -12,10 +17,13 @@ import numpy as np
 import pytest
 
 from hvs_jax import config as C
-from hvs_jax import loop, stages, workcell
+from hvs_jax import loop, stages, sweep, workcell
 from hvs_jax.experiments import servo
 from hvs_jax.sensing import sense
 from hvs_jax.sensing.detection import Detection
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _fake_batch import fake_run_batch  # noqa: E402  (tests/: the loop's batch without a compile)
 
 # ------------------------------------------------------------------ sensor latency (Sec. 3)
 
@@ -210,8 +218,6 @@ def test_the_loops_ik_weights_follow_every_public_way_of_setting_their_scales(tm
 
 def test_a_sweeps_batch_carries_each_settings_weights():
     """A sweep's rows get the weights of their own setting (sweep._batch, vmapped leaves)."""
-    from hvs_jax import sweep
-
     other = {"planner.w1_m": 0.02, "planner.w2_rad": 0.5, "planner.c_rad": 40.0}
     spec = sweep.SweepSpec(("bullseye",), ("hybrid",), (0,), (SCALES, other), 4, C.Config())
     sc = loop.Scenario(
@@ -221,7 +227,7 @@ def test_a_sweeps_batch_carries_each_settings_weights():
         key=jax.random.split(jax.random.PRNGKey(0), 2),
         goal_tick=jnp.zeros(2, jnp.int32),
     )
-    builds = {0: type("Build", (), {"scenarios": sc})()}
+    builds = {0: SimpleNamespace(scenarios=sc)}
     rows = [(0, 1, "hybrid", 0, 0), (1, 0, "hybrid", 0, 1), (2, 1, "hybrid", 0, 1)]  # (seq, setting, mode, seed, case)
     ps, _ = sweep._batch(spec, spec.base, builds, rows)
     for j, (_, si, *_) in enumerate(rows):
@@ -292,8 +298,6 @@ def test_every_rollout_of_an_experiment_has_its_own_key_and_seeds_share_none(qui
 def test_a_sweeps_rows_get_their_seeds_and_cases_keys():
     """sweep._batch: a row's key is its (seed, case)'s, whatever its setting (common random numbers
     across settings), and distinct (seed, case) pairs get distinct keys."""
-    from hvs_jax import sweep
-
     spec = sweep.SweepSpec(
         ("bullseye",), ("hybrid",), (0, 5), ({"goal.alpha": 0.6}, {"goal.alpha": 0.9}), 8, C.Config()
     )
@@ -303,7 +307,7 @@ def test_a_sweeps_rows_get_their_seeds_and_cases_keys():
         z = lambda *s: jnp.zeros((2, *s))  # noqa: E731
         return loop.Scenario(z(6), z(3, 3), z(4), keys, jnp.zeros(2, jnp.int32))
 
-    builds = {s: type("Build", (), {"scenarios": scenarios(s)})() for s in spec.seeds}
+    builds = {s: SimpleNamespace(scenarios=scenarios(s)) for s in spec.seeds}
     pairs = itertools.product(range(2), spec.seeds, range(2))  # (setting, seed, case)
     rows = [(i, si, "hybrid", seed, c) for i, (si, seed, c) in enumerate(pairs)]
     _, sc = sweep._batch(spec, spec.base, builds, rows)
@@ -311,3 +315,118 @@ def test_a_sweeps_rows_get_their_seeds_and_cases_keys():
     want = {(seed, c): _key_rows(builds[seed].scenarios.key)[c] for seed in spec.seeds for c in range(2)}
     assert got == [want[(seed, c)] for _, _, _, seed, c in rows]
     assert len(set(want.values())) == 4
+
+
+# ------------------------------------------------------------------ the sweep store's resume
+
+# Two static groups (kinect.latency_s) x 2 settings x 2 seeds x 12 bulls-eye cases: 96 rollouts in
+# 6 chunks of 16, three per group (a partial chunk would be one more shape: none here).
+RESUME_SWEEP = """
+[sweep]
+experiments = ["bullseye"]
+modes = ["hybrid"]
+seeds = [0, 1]
+chunk = 16
+config = "base.toml"
+[grid]
+"goal.alpha" = [0.6, 0.9]
+"kinect.latency_s" = [0.2, 0.3]
+"""
+RESUME_BASE = '[experiment]\nhorizon_s = 6.0\n[planner]\nexecution = "kinematic"\nplanning = "parallel"\n'  # conftest's
+
+
+class Interrupted(Exception):
+    """The sweep stopped mid-run (as Ctrl-C or a crash would), before a chunk was written."""
+
+
+@pytest.fixture(scope="module")
+def resume_spec(tmp_path_factory):
+    d = tmp_path_factory.mktemp("resume")
+    (d / "base.toml").write_text(RESUME_BASE)
+    (d / "s.toml").write_text(RESUME_SWEEP)
+    return sweep.load_spec(d / "s.toml")
+
+
+@pytest.fixture
+def store_log(monkeypatch):
+    """The fake batch (tests/_fake_batch.py: metrics from the rows, no compile) and a log of every
+    chunk committed to a store, by id; `log.stop_at = k` interrupts the k-th computed chunk."""
+    log = SimpleNamespace(committed=[], computed=0, stop_at=None)
+    real_write = sweep.write_chunk
+
+    def run_batch(task, ps, scs, pad_to=None):
+        if log.computed == log.stop_at:
+            log.stop_at = None
+            raise Interrupted
+        log.computed += 1
+        return fake_run_batch(task, ps, scs, pad_to)
+
+    def write_chunk(con, cid, records):
+        real_write(con, cid, records)
+        log.committed.append(cid)
+
+    monkeypatch.setattr(loop, "run_batch", run_batch)
+    monkeypatch.setattr(sweep, "write_chunk", write_chunk)
+    return log
+
+
+def _stored(out):
+    with sqlite3.connect(out / sweep.STORE) as con:
+        chunks = [r[0] for r in con.execute("SELECT id FROM chunks")]
+        rows = con.execute('SELECT experiment, setting, mode, seed, "case" FROM rows').fetchall()
+    return chunks, rows
+
+
+@pytest.fixture(scope="module")
+def resume_reference(resume_spec, tmp_path_factory):
+    """The sweep run whole, once: (its job ids, its results.csv)."""
+    out = tmp_path_factory.mktemp("resume_reference") / "out"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(loop, "run_batch", fake_run_batch)
+        sweep.run(resume_spec, out)
+        ids = [j[0] for j in sweep.jobs(resume_spec)]
+    return ids, (out / "results.csv").read_bytes()
+
+
+def _check_once(out, log, reference):
+    ids, csv_bytes = reference
+    assert len(ids) == 6 and len(set(ids)) == 6
+    assert sorted(log.committed) == sorted(ids), "a chunk skipped or written twice"
+    chunks, rows = _stored(out)
+    assert sorted(chunks) == sorted(ids) and len(rows) == 96 == len(set(rows))
+    assert (out / "results.csv").read_bytes() == csv_bytes
+
+
+@pytest.mark.parametrize("k", range(6))
+def test_a_sweep_interrupted_at_any_chunk_stores_each_chunk_once_after_resume(
+    resume_spec, resume_reference, store_log, tmp_path, k
+):
+    """Interrupted while computing chunk k (k chunks committed), then rerun: the store ends with
+    each of the 6 chunks committed exactly once, and the same results as a run never interrupted."""
+    out = tmp_path / "out"
+    store_log.stop_at = k
+    with pytest.raises(Interrupted):
+        sweep.run(resume_spec, out)
+    assert len(_stored(out)[0]) == k == len(store_log.committed)
+    summary = sweep.run(resume_spec, out)
+    assert summary["complete"] and summary["rollouts"] == {"done": 96, "total": 96}
+    _check_once(out, store_log, resume_reference)
+
+
+def test_a_sweep_run_in_pieces_and_interrupted_twice_stores_each_chunk_once(
+    resume_spec, resume_reference, store_log, tmp_path
+):
+    """max_chunks pieces (1, then 2), an interruption, a resume interrupted again, a last resume."""
+    out = tmp_path / "out"
+    assert sweep.run(resume_spec, out, max_chunks=1)["rollouts"] == {"done": 16, "total": 96}
+    assert sweep.run(resume_spec, out, max_chunks=2)["rollouts"] == {"done": 48, "total": 96}
+    store_log.stop_at = store_log.computed + 1  # the second chunk of this run
+    with pytest.raises(Interrupted):
+        sweep.run(resume_spec, out)
+    assert len(store_log.committed) == 4
+    store_log.stop_at = store_log.computed  # this run's first chunk
+    with pytest.raises(Interrupted):
+        sweep.run(resume_spec, out)
+    assert sweep.run(resume_spec, out)["complete"]
+    _check_once(out, store_log, resume_reference)
+    assert sweep.run(resume_spec, out)["complete"] and len(store_log.committed) == 6  # a rerun computes nothing
