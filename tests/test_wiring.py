@@ -317,6 +317,58 @@ def test_a_sweeps_rows_get_their_seeds_and_cases_keys():
     assert len(set(want.values())) == 4
 
 
+class _BeforeTheScan(Exception):
+    """Raised where loop.rollout starts its scan: what it drew from the scenario's key is recorded."""
+
+
+def test_a_rollout_draws_registration_hand_eye_and_each_ticks_noise_from_streams_of_their_own(wc, monkeypatch):
+    """loop.rollout splits the scenario's key: the registration's, the hand-eye's and the ticks'
+    keys are three, each tick's key its own, and two scenarios' keys share none of them. (Run up
+    to the scan, eagerly: stages.calibration and loop.tick_inputs recorded, nothing compiled.)"""
+    drawn = {}
+    real_cal, real_ticks = stages.calibration, loop.tick_inputs
+
+    def calibration(p, k_reg, k_he):
+        drawn["registration"], drawn["hand_eye"] = _key_rows(k_reg[None])[0], _key_rows(k_he[None])[0]
+        # the keys the calibration's own draws split off (split(k, n)[i] does not depend on n)
+        drawn["children"] = _key_rows(jax.random.split(k_reg, 8)) + _key_rows(jax.random.split(k_he, 8))
+        return real_cal(p, k_reg, k_he)
+
+    def tick_inputs(task, sc, key):
+        xs = real_ticks(task, sc, key)
+        drawn["ticks"] = _key_rows(xs.key)
+        return xs
+
+    def stop(*a, **k):
+        raise _BeforeTheScan
+
+    monkeypatch.setattr(stages, "calibration", calibration)
+    monkeypatch.setattr(loop, "tick_inputs", tick_inputs)
+    monkeypatch.setattr(loop.batching, "batched_like", stop)
+    task = loop.Task(wc=wc, sensing=sense.sensing_setup(wc, "ball"), n_ticks=6)
+    p = loop.default_params(wc.config)
+    streams = []
+    for key in jax.random.split(jax.random.PRNGKey(4), 2):
+        sc = loop.Scenario(jnp.asarray(wc.home_q), jnp.zeros((6, 3)), jnp.array([1.0, 0, 0, 0]), key, jnp.int32(0))
+        with pytest.raises(_BeforeTheScan):
+            loop.rollout(task, p, sc)
+        streams.append([drawn["registration"], drawn["hand_eye"], *drawn["ticks"]])
+        assert len(drawn["ticks"]) == task.n_ticks
+        assert len(set(streams[-1])) == 2 + task.n_ticks, "two draws share a key"
+        assert not set(drawn["ticks"]) & set(drawn["children"]), "a tick's noise is a calibration draw's key"
+    assert not set(streams[0]) & set(streams[1]), "two scenarios share a key"
+
+
+def test_the_registration_and_the_hand_eye_each_follow_their_own_key(wc):
+    """stages.calibration: the registration changes with its key alone, the hand-eye with its own."""
+    p = loop.default_params(wc.config)
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(6), 3)
+    a, b, c = stages.calibration(p, k1, k2), stages.calibration(p, k1, k3), stages.calibration(p, k3, k2)
+    same = lambda x, y: all(np.array_equal(u, v) for u, v in zip(jax.tree.leaves(x), jax.tree.leaves(y)))  # noqa: E731
+    assert same(a.registration, b.registration) and not same(a.hand_eye, b.hand_eye)
+    assert same(a.hand_eye, c.hand_eye) and not same(a.registration, c.registration)
+
+
 # ------------------------------------------------------------------ the sweep store's resume
 
 # Two static groups (kinect.latency_s) x 2 settings x 2 seeds x 12 bulls-eye cases: 96 rollouts in
