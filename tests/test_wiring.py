@@ -5,6 +5,7 @@ a key, a sweep's resume skipping or repeating a chunk. No loop is compiled here 
 batch is tests/_fake_batch.py's).
 """
 
+import dataclasses
 import itertools
 import sqlite3
 import sys
@@ -367,6 +368,56 @@ def test_the_registration_and_the_hand_eye_each_follow_their_own_key(wc):
     same = lambda x, y: all(np.array_equal(u, v) for u, v in zip(jax.tree.leaves(x), jax.tree.leaves(y)))  # noqa: E731
     assert same(a.registration, b.registration) and not same(a.hand_eye, b.hand_eye)
     assert same(a.hand_eye, c.hand_eye) and not same(a.registration, c.registration)
+
+
+# ------------------------------------------------------------------ the gripper's release (Sec. 3.5)
+
+
+def _measure_release(task, p, sc, *, final_running, at_rest=True, offset_m=0.0):
+    """stages.measure (the loop's call site) on one tick after the hand's arrival, the plan at its
+    start resting (or not) at the end of a segment, Eq. 1's last (final_running) or not, the
+    Master's estimate `offset_m` from asking no more motion. Returns (released, release_s)."""
+    from hvs_jax.planner import segments
+
+    st = loop.init_state(task, p, sc)
+    plan = st.plan.replace(final_running=jnp.bool_(final_running))
+    assert bool(plan.at_rest())  # init: a zero-length segment that has ended
+    if not at_rest:
+        plan = plan.replace(seg_t_s=jnp.asarray(-0.1))  # the next segment starts 0.1 s from now
+    aim = plan.y_goal_m + task.standoff_m * plan.a_goal  # the estimate the resting segment aimed at
+    master = dataclasses.replace(st.master, s_m=aim + jnp.array([offset_m, 0.0, 0.0]), s_ok=jnp.bool_(True))
+    i = int(sc.goal_tick) + 1
+    x = jax.tree.map(lambda a: a[i], loop.tick_inputs(task, sc, jax.random.PRNGKey(0)))
+    world = loop._world(task, sc.q0, x)
+    d = world.pose
+    sensed = sense.Sensed(
+        etoh_m=aim, etoh_ok=jnp.bool_(True), einh_m=aim, einh_ok=jnp.bool_(True),
+        etoh_sigma_m=jnp.asarray(0.01), einh_sigma_m=jnp.asarray(0.01),
+        etoh_margin_m=jnp.ones(2), einh_margin_m=jnp.asarray(1.0),
+        kinects=_seen(d, task.sensing, 4), kinect_fresh=jnp.bool_(False), stereo_rays=jnp.int32(0),
+    )  # fmt: skip
+    f = jnp.bool_(False)
+    planned = segments.Planned(jnp.asarray(0.0), f, f, jnp.bool_(True), f, f)
+    inputs = stages.MeasureInputs(world, x, plan, st.rate, master, jnp.bool_(True), sensed, planned)
+    new, _ = stages.measure(task, p, st.metrics, inputs)
+    return bool(new.released), float(new.release_s)
+
+
+def test_the_gripper_releases_only_at_rest_after_eq1s_last_segment(quick_starts):
+    """The hand's Task at stages.measure: the release needs the arm at rest after the final
+    (alpha = 1) segment and the estimate still there; at rest after any other segment, moving,
+    or with the estimate moved on, no release."""
+    exp = quick_starts("hand", C.Config(), repeats=1, seed=0)
+    task, p = exp.task, loop.default_params(exp.task.wc.config)
+    assert task.criterion == "deliver"
+    sc = jax.tree.map(lambda a: a[1], exp.scenarios)
+    near = float(p.values.goal.near_m)
+    release, release_s = _measure_release(task, p, sc, final_running=True)
+    assert release and release_s == pytest.approx((int(sc.goal_tick) + 1) * task.wc.config.sim.tick_s)
+    assert _measure_release(task, p, sc, final_running=True, offset_m=0.5 * near)[0]
+    assert not _measure_release(task, p, sc, final_running=False)[0], "a release at a rest that is not the final one"
+    assert not _measure_release(task, p, sc, final_running=True, at_rest=False)[0], "a release while moving"
+    assert not _measure_release(task, p, sc, final_running=True, offset_m=2.0 * near)[0], "the hand has moved on"
 
 
 # ------------------------------------------------------------------ the sweep store's resume
