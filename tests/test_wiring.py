@@ -94,6 +94,7 @@ def _stage_run(cfg, n_ticks: int):
 
 def _frame_ticks(truth, estimates, ok):
     """The tick whose true position each estimate is (-1 where no estimate is valid)."""
+    assert np.all(np.diff(truth[:, 0]) > 0.5 * STEP_M), "the target must move: its position names the tick"
     d = np.linalg.norm(np.asarray(estimates)[:, None, :] - truth[None, :, :], axis=2)
     tick = np.argmin(d, axis=1)
     ok = np.asarray(ok)
@@ -132,8 +133,8 @@ def test_a_frame_fired_at_tick_t_reaches_the_master_at_t_plus_the_delay(exact_ca
 def test_the_configs_schedules_differ_in_every_field():
     """The second config exercises rates and delays that are neither the default nor each other's."""
     a, b = (sense.Schedule.from_config(C.replace(C.Config(), o)) for o in LATENCY_CONFIGS.values())
-    assert (a.kinect_every, a.stereo_every, a.kinect_delay, a.stereo_delay) == (2, 1, 3, 1)
-    assert (b.kinect_every, b.stereo_every, b.kinect_delay, b.stereo_delay) == (3, 2, 2, 4)
+    fields = lambda s: (s.kinect_every, s.stereo_every, s.kinect_delay, s.stereo_delay)  # noqa: E731
+    assert fields(b) == (3, 2, 2, 4) and all(x != y for x, y in zip(fields(a), fields(b)))
 
 
 @pytest.mark.parametrize("schedule", [sense.Schedule(1, 1, 0, 0), sense.Schedule(4, 3, 1, 5)])
