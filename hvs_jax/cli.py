@@ -505,9 +505,17 @@ def cmd_record(args) -> int:
 
 def cmd_sweep(args) -> int:
     from hvs_jax import sweep
+    from hvs_jax._files import MARKER
 
     spec = sweep.load_spec(args.sweep, sets=args.set)
     out = out_dir(args.out, "sweep")
+    try:  # exports without a store are not a sweep's: refused, the folder left as it was
+        sweep.refuse_exports_without_store(out, args.fresh)
+    except sweep.StoreError:
+        if out in _MARKED:  # the marker out_dir just wrote
+            (out / MARKER).unlink(missing_ok=True)
+            _MARKED.remove(out)
+        raise
     summary = sweep.run(spec, out, progress=_status, fresh=args.fresh)
     for name, e in summary["experiments"].items():
         b = e["best"]

@@ -296,18 +296,30 @@ CREATE TABLE rows (
 """
 
 
+def refuse_exports_without_store(out: Path, fresh: bool) -> None:
+    """StoreError if `out` holds a sweep's exports but no store: not recognised as a sweep's, so
+    neither resumed nor (fresh) deleted."""
+    if (out / STORE).is_file():
+        return
+    left = [n for n in ("results.csv", "summary.json") if (out / n).exists()]
+    if fresh and left:
+        raise StoreError(
+            f"{out} holds {' and '.join(left)} but no {STORE}: not a sweep store, so --fresh does not delete "
+            "them; move them away or use another --out"
+        )
+    if "results.csv" in left:
+        raise StoreError(
+            f"{out} holds a results.csv but no {STORE} (an older hvs sweep, or not a sweep): move it away or use "
+            "another --out"
+        )
+
+
 def clear(out: Path) -> None:
     """Discard a folder's sweep (store, exports); the caller owns the folder (`_files.claim`).
 
     Only a store is cleared: exports without a sweep.sqlite beside them are not recognised as
     a sweep's and are refused, never deleted."""
-    if not (out / STORE).is_file():
-        left = [n for n in ("results.csv", "summary.json") if (out / n).exists()]
-        if left:
-            raise StoreError(
-                f"{out} holds {' and '.join(left)} but no {STORE}: not a sweep store, so --fresh does not delete "
-                "them; move them away or use another --out"
-            )
+    refuse_exports_without_store(out, fresh=True)
     for name in (STORE, STORE + "-journal", STORE + "-wal", STORE + "-shm", "results.csv", "summary.json"):
         (out / name).unlink(missing_ok=True)
 
@@ -315,11 +327,7 @@ def clear(out: Path) -> None:
 def open_store(out: Path, fp: dict) -> sqlite3.Connection:
     """The folder's store, created with fingerprint `fp`, or opened and checked against it."""
     path = out / STORE
-    if not path.exists() and (out / "results.csv").exists():
-        raise StoreError(
-            f"{out} holds a results.csv but no {STORE} (an older hvs sweep, or not a sweep): move it away or use "
-            "another --out"
-        )
+    refuse_exports_without_store(out, fresh=False)
     try:
         con = sqlite3.connect(path, isolation_level=None)
     except sqlite3.Error as e:
@@ -525,6 +533,7 @@ def run(spec: SweepSpec, out: Path, progress=None, max_chunks: int | None = None
     """Run (or resume) the sweep into the store in `out`; returns the summary (also exported)."""
     work = jobs(spec)  # builds and size checks first: a refused sweep leaves nothing behind
     out.mkdir(parents=True, exist_ok=True)
+    refuse_exports_without_store(out, fresh)  # before the claim: a refused folder is left as it was
     _files.claim(out, "sweep")  # a folder of another command, or of files not a sweep's, is refused
     with owned(out):
         for name in ("results.csv", "summary.json", _files.MARKER):  # a killed export's temporary files

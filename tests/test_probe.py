@@ -146,8 +146,14 @@ def test_fresh_keeps_exports_that_have_no_store(fake, spec_file, tmp_path, capsy
     one_line(
         capsys, "sweep", spec_file, "--out", d, "--fresh", fragment="not a sweep store, so --fresh does not delete"
     )
-    after = tree(d)
-    assert {k: after[k] for k in before} == before and set(after) - set(before) <= {_files.MARKER, sweep.LOCK}
+    assert tree(d) == before  # refused before the claim: no marker, no lock left in the user's folder
+
+
+def test_exports_without_a_store_are_refused_and_left_as_they_were(fake, spec_file, tmp_path, capsys):
+    d = _folder(tmp_path, {"results.csv": "mine\n"})
+    before = tree(d)
+    one_line(capsys, "sweep", spec_file, "--out", d, fragment="holds a results.csv but no sweep.sqlite")
+    assert tree(d) == before
 
 
 @pytest.mark.parametrize("other", ["table1", "tune", "tracking", "calibrate", "bench", "run"])
