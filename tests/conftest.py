@@ -82,6 +82,9 @@ SLOW_FILES_FIRST = (
     "test_raycast.py",
     "test_probe.py",
     "test_signals.py",
+    "test_rays.py",
+    "test_protocols.py",
+    "test_wiring.py",
 )
 
 
