@@ -665,6 +665,8 @@ def check_packages() -> None:
 
 
 def main(argv=None) -> int:
+    _MARKED.clear()  # what an earlier call in this process marked is not this call's to undo
+    _CREATED.clear()
     try:
         args = build_parser().parse_args(argv)
         check_packages()

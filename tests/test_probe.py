@@ -582,3 +582,16 @@ def test_a_corrupted_compilation_cache_entry_is_rewritten(tmp_path):
     assert len(r.stderr.strip().splitlines()) <= 2  # the warning and its source line
     r = run()
     assert r.stdout == first and r.stderr == "" and entry.read_bytes() != bytes(data)
+
+
+def test_a_later_calls_error_does_not_undo_an_earlier_calls_marker(fake, spec_file, tmp_path, capsys):
+    """In one process (as tests and notebooks call cli.main): a folder an earlier, successful call
+    marked while it held nothing else keeps its marker when a later call fails."""
+    first = tmp_path / "first"
+    first.mkdir()
+    cli._MARKED.append(first)  # as out_dir records a folder it marked
+    _files.mark_folder(first, "sweep")
+    bad = _folder(tmp_path, {"results.csv": "mine\n"})
+    assert cli.main(["sweep", spec_file, "--out", str(tmp_path / "second")]) == 0  # a successful call
+    one_line(capsys, "sweep", spec_file, "--out", bad, fragment="holds a results.csv but no sweep.sqlite")
+    assert (first / _files.MARKER).is_file()
