@@ -9,7 +9,7 @@ sweeps (which vmap over it) and in the key-walking test without further code.
 `LoopParams` stores `values` and nothing else. The parameter structures of the paper's pieces
 -- the goal update (Eq. 1), the IK weights (Eq. 2) and the two sensor models -- are properties
 derived from `values` where the loop reads them (float32 jax arithmetic, traced or not), so
-every public way of setting a key changes what the loop reads (tests/test_params.py walks
+every public way of setting a key changes what the loop reads (tests/test_config_roles.py walks
 every traced key through each). Tunable keys may also be given as traced values (`overrides`)
 for `hvs tune`'s gradients.
 """
