@@ -612,11 +612,14 @@ def _run(spec: SweepSpec, out: Path, con: sqlite3.Connection, work: list, progre
 def summarise(spec: SweepSpec, rows: list[dict]) -> dict:
     """Per experiment: each setting's metric with a 95% interval, and the best setting."""
     out = {"experiments": {}, "settings": list(spec.settings), "complete": True}
+    groups: dict = {}  # (experiment, setting) -> its rows, in the rows' order: one pass, O(rows)
+    for r in rows:
+        groups.setdefault((r["experiment"], int(r["setting"])), []).append(r)
     for exp in spec.experiments:
         metric = METRIC_OF[exp]
         per = []
         for si, st in enumerate(spec.settings):
-            sel = [r for r in rows if r["experiment"] == exp and int(r["setting"]) == si]
+            sel = groups.get((exp, si), [])
             if not sel:
                 out["complete"] = False
                 continue

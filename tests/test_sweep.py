@@ -1,6 +1,7 @@
 """Sweeps: a 2 x 2 grid equals four single runs; a killed sweep resumes with nothing lost or repeated."""
 
 import csv
+import dataclasses
 
 import numpy as np
 import pytest
@@ -98,3 +99,44 @@ def test_bad_sweep_files(tmp_path, text, fragment):
     p.write_text(text)
     with pytest.raises(ConfigError, match=fragment):
         sweep.load_spec(p)
+
+
+def _summary_by_filter(spec, rows):
+    """The summary computed the slow, obvious way: each setting's rows filtered from all rows."""
+    out = {}
+    for exp in spec.experiments:
+        metric = sweep.METRIC_OF[exp]
+        per = {}
+        for si in range(len(spec.settings)):
+            sel = [r for r in rows if r["experiment"] == exp and int(r["setting"]) == si]
+            if not sel:
+                continue
+            ok = [bool(int(r["success"])) and not int(r["failed"]) for r in sel]
+            if metric == "success_rate":
+                val = sum(ok) / len(ok)
+            else:
+                acc = [float(r["accuracy_mm"]) for r, o in zip(sel, ok) if o]
+                val = float(np.median(acc)) if acc else None
+            per[si] = (val, len(sel))
+        out[exp] = per
+    return out
+
+
+def test_the_summary_groups_rows_as_a_filter_per_setting_would():
+    """sweep.summarise groups the rows once (O(rows)); its values equal a per-setting filter's,
+    with settings missing from the rows, failures, and the bulls-eye's accuracy metric."""
+    from benchmarks import sweep_summary
+
+    spec, rows = sweep_summary.synthetic(40, 7, seed=3)
+    spec = dataclasses.replace(spec, experiments=("ball", "bullseye"))
+    rng = np.random.default_rng(4)
+    more = [dict(r, experiment="bullseye", failed=int(rng.random() < 0.1)) for r in rows]
+    rows = [r for r in rows + more if int(r["setting"]) % 9 != 4]  # some settings have no rows
+    rng.shuffle(rows)
+    got = sweep.summarise(spec, rows)
+    want = _summary_by_filter(spec, rows)
+    assert got["complete"] is False
+    for exp in spec.experiments:
+        metric = sweep.METRIC_OF[exp]
+        per = got["experiments"][exp]["settings"]
+        assert {p["setting"]: (p[metric], p["rollouts"]) for p in per} == want[exp]
