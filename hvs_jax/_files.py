@@ -46,10 +46,14 @@ OUTPUTS = {
 }
 
 
+DATA_FILES = ("configs", "sweeps", "requirements.lock")  # in a checkout, links to the checkout's own
+
+
 def _hashed(rel: Path) -> bool:
     """A file of the package's source: not bytecode, an editor's swap or backup file, or hidden."""
     return not (
-        "__pycache__" in rel.parts
+        rel.parts[0] in DATA_FILES  # the shipped configs, sweeps and lock: data, not code
+        or "__pycache__" in rel.parts
         or any(part.startswith(".") for part in rel.parts)
         or rel.suffix in (".pyc", ".pyo", ".swp", ".swo")
         or rel.name.endswith("~")

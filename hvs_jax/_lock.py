@@ -12,7 +12,7 @@ import re
 from importlib import metadata
 from pathlib import Path
 
-LOCK_FILE = Path(__file__).resolve().parents[1] / "requirements.lock"
+LOCK_FILE = Path(__file__).resolve().parent / "requirements.lock"  # the checkout's, or the wheel's copy
 
 # mujoco-mjx is released beside mujoco, and an MJX of one release reads fields of the MjModel of
 # that release (mujoco-mjx 3.17.0 under mujoco 4.1.0 fails in mjx.put_model on `geom_solmix`).

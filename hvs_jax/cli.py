@@ -170,6 +170,23 @@ def cmd_info(args) -> int:
     return 0
 
 
+def cmd_keys(args) -> int:
+    from hvs_jax import config as config_lib
+
+    rows = config_lib.key_rows(args.pattern)
+    if not rows:
+        raise UsageError(f"no config key matches {args.pattern!r} (hvs keys lists them all)")
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return 0
+    width = max(len(r["key"]) for r in rows)
+    for r in rows:
+        default = json.dumps(r["default"])
+        default = default if len(default) <= 24 else default[:21] + "..."
+        print(f"{r['key']:<{width}}  {default:<24}  {r['unit']:<8}  {r['range']:<16}  {r['role']:<8}  {r['source']}")
+    return 0
+
+
 def cmd_bench(args) -> int:
     from hvs_jax import bench
 
@@ -561,6 +578,11 @@ def build_parser() -> argparse.ArgumentParser:
     info.add_argument("--config", help="TOML config (default: the built-in defaults)")
     info.add_argument("--json", action="store_true", help="print JSON")
     info.set_defaults(fn=cmd_info)
+
+    k = sub.add_parser("keys", help="every config key: default, unit, range, role and source")
+    k.add_argument("pattern", nargs="?", help="a prefix or substring (goal.) or a glob (*_m); default: all")
+    k.add_argument("--json", action="store_true", help="print JSON")
+    k.set_defaults(fn=cmd_keys)
 
     b = sub.add_parser("bench", help="throughput and compile-time ratios -> DIR/summary.json")
     b.add_argument("--out", required=True, help="output folder")

@@ -24,6 +24,7 @@ import math
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -863,7 +864,7 @@ def read_toml(path: str | Path, what: str = "config") -> dict:
     path = Path(path)
     try:
         if not path.is_file():
-            raise ConfigError(f"{what} file not found: {path}")
+            raise ConfigError(not_found(path, what))
         text = path.read_bytes().decode("utf-8")
     except OSError as e:
         raise ConfigError(f"{what} file {path} cannot be read ({e.strerror})") from None
@@ -879,9 +880,49 @@ def read_toml(path: str | Path, what: str = "config") -> dict:
         raise ConfigError(f"{what} file {path} nests arrays or tables too deeply for Python's parser") from None
 
 
+# The files the package ships (importlib.resources), by kind: folder, suffix, and which names.
+SHIPPED = {
+    "config": ("configs", ".toml", lambda n: True),
+    "family": ("configs", ".json", lambda n: True),
+    "sweep": ("sweeps", ".toml", lambda n: not n.startswith("tune_")),
+    "tune": ("sweeps", ".toml", lambda n: n.startswith("tune_")),
+}
+
+
+def shipped_names(kind: str) -> list[str]:
+    """The names of the `kind` files the package ships ("config", "family", "sweep", "tune")."""
+    folder, suffix, keep = SHIPPED[kind]
+    root = resources.files("hvs_jax") / folder
+    if not root.is_dir():
+        return []
+    return sorted(p.name[: -len(suffix)] for p in root.iterdir() if p.name.endswith(suffix) and keep(p.name))
+
+
+def resolve(name: str | Path, kind: str) -> Path:
+    """The file `name` names: the path as given if it exists, else the `kind` file of that name
+    the package ships (`hvs run ball` is the package's configs/ball.toml, from any folder);
+    a name that is neither is returned as given (the reader then says it is not found)."""
+    path = Path(name)
+    if path.exists() or kind not in SHIPPED or len(path.parts) != 1:
+        return path
+    folder, suffix, _ = SHIPPED[kind]
+    stem = path.name[: -len(suffix)] if path.name.endswith(suffix) else path.name
+    if stem in shipped_names(kind):
+        return Path(str(resources.files("hvs_jax") / folder / f"{stem}{suffix}"))
+    return path
+
+
+def not_found(path: str | Path, kind: str) -> str:
+    """'config file not found: X (shipped: ball, bullseye, ...; or give a path)'."""
+    names = shipped_names(kind) if kind in SHIPPED else []
+    shipped = f" (shipped: {', '.join(names)}; or give a path)" if names else ""
+    return f"{kind} file not found: {path}{shipped}"
+
+
 def load(path: str | Path | None = None) -> Config:
-    """Load a TOML config; None gives the defaults (identical to configs/default.toml)."""
-    return Config() if path is None else from_dict(read_toml(path))
+    """Load a TOML config (a path, or the name of a shipped one: `resolve`); None gives the
+    defaults (identical to configs/default.toml)."""
+    return Config() if path is None else from_dict(read_toml(resolve(path, "config")))
 
 
 def load_named(name: str | Path | None, spec_path: str | Path) -> Config:
@@ -987,6 +1028,41 @@ def traced_keys() -> tuple[str, ...]:
 def tunable_keys() -> tuple[str, ...]:
     """Traced keys whose derivation takes a traced value: `hvs tune` may optimise them."""
     return keys(TUNABLE)
+
+
+def key_rows(pattern: str | None = None) -> list[dict]:
+    """Every config key matching `pattern` (a prefix or substring such as 'goal.', or a glob such as
+    '*_m'; None: all), in declaration order: {key, default, unit, range, role, source}."""
+    import fnmatch
+
+    def match(k: str) -> bool:
+        if not pattern:
+            return True
+        return fnmatch.fnmatchcase(k, pattern) if any(c in pattern for c in "*?[") else pattern in k
+
+    rows = []
+    for k, f in _walk(Config):
+        if not match(k):
+            continue
+        m = f.metadata
+        if m["choices"] is not None:
+            rng = " | ".join(str(c) for c in m["choices"])
+        elif m["lo"] is not None or m["hi"] is not None:
+            lo = "-inf" if m["lo"] is None else _shown(m["lo"])
+            rng = f"[{lo}, {'inf' if m['hi'] is None else _shown(m['hi'])}]"
+        else:
+            rng = ""
+        rows.append(
+            {
+                "key": k,
+                "default": _plain(f.default),
+                "unit": m["unit"],
+                "range": rng,
+                "role": m["role"],
+                "source": m["source"],
+            }
+        )
+    return rows
 
 
 def parse_set(item: str) -> tuple[str, Any]:

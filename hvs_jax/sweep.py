@@ -107,8 +107,9 @@ def _is_static(key: str) -> bool:
 
 
 def load_spec(path: str | Path, sets=()) -> SweepSpec:
-    """Read and check a sweep file (`sets`: --set items on its base config); ConfigError names what is wrong."""
-    path = Path(path)
+    """Read and check a sweep file, a path or a shipped sweep's name (`config.resolve`; `sets`:
+    --set items on its base config); ConfigError names what is wrong."""
+    path = config_lib.resolve(path, "sweep")
     t = spec_lib.read(path, "sweep", {"sweep", "grid", "random"})
     s = spec_lib.check_table(
         t.get("sweep", {}), "sweep", {"experiments", "modes", "seeds", "chunk", "config", "samples", "sample_seed"}

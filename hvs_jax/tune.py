@@ -124,9 +124,10 @@ def _one_of(table: dict, key: str, default: str, allowed) -> str:
 
 
 def load_spec(path: str | Path, sets=(), estimator: str | None = None) -> TuneSpec:
-    """Read and check a tune file (`sets`: --set items on its base config; `estimator`: the
-    command line's, over the file's); ConfigError names what is wrong."""
-    path = Path(path)
+    """Read and check a tune file, a path or a shipped tune file's name (`config.resolve`; `sets`:
+    --set items on its base config; `estimator`: the command line's, over the file's);
+    ConfigError names what is wrong."""
+    path = config_lib.resolve(path, "tune")
     t = spec_lib.read(path, "tune", {"tune", "relax", "grid"})
     s = spec_lib.check_table(
         t.get("tune", {}),

@@ -93,7 +93,7 @@ def test_hvs_table1_band_end_to_end_with_fake_runs(tmp_path, monkeypatch, capsys
 @pytest.mark.parametrize(
     "content, fragment",
     [
-        (None, "no family file"),
+        (None, "family file not found"),
         ("{not json", "cannot read the family file"),
         ('{"members": []}', "has no family members"),
         ('{"members": [{"latency_s": 0.1}]}', "lacks latency_s or fitted"),

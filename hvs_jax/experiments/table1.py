@@ -189,7 +189,7 @@ def load_family(path) -> list[dict]:
     fitted config values; a missing, unreadable or empty family is a ConfigError (one line)."""
     import json
 
-    path = Path(path)
+    path = config_lib.resolve(path, "family")
     try:
         data = json.loads(path.read_text())
     except FileNotFoundError:
