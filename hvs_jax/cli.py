@@ -236,8 +236,10 @@ def _load_workcell(args):
 
 
 def _status(msg: str) -> None:
-    """A progress or status line: stderr, so stdout keeps only the results."""
-    print(msg, file=sys.stderr, flush=True)
+    """A phase line (`hvs_jax.progress`): stderr, so stdout keeps only the results."""
+    from hvs_jax import progress
+
+    progress.phase(msg)
 
 
 def _config_experiment(cfg, seed: int):
@@ -264,15 +266,17 @@ def cmd_tracking(args) -> int:
     import jax
 
     from hvs_jax import config as config_lib
-    from hvs_jax import sizes
+    from hvs_jax import progress, sizes
     from hvs_jax.experiments import tracking
 
     wc = _load_workcell(args)
     ts = tracking._programs(wc, args.rollouts)[0]  # the setup tracking.run uses (cached)
     sizes.check(args.rollouts, tracking.rollout_bytes(ts), "tracking")  # refused before its header line
     out = out_dir(args.out, "tracking")
-    _status(f"Sec. 3.1 tracking: {args.rollouts} rollouts, seed {args.seed}")
-    r = tracking.run(wc, jax.random.PRNGKey(args.seed), n_rollouts=args.rollouts)
+    with progress.working(
+        f"Sec. 3.1 tracking: {args.rollouts} rollouts, seed {args.seed} (compiles first, cached after the first run)"
+    ):
+        r = tracking.run(wc, jax.random.PRNGKey(args.seed), n_rollouts=args.rollouts)
     tracking.require_detections("hvs tracking", r["etoh_ok"], "Kinects (EtoH)")
     tracking.require_detections("hvs tracking", r["einh_ok"], "stereo (EinH)")
     buf = io.StringIO()
@@ -329,6 +333,7 @@ def cmd_tracking(args) -> int:
 def cmd_calibrate(args) -> int:
     import jax
 
+    from hvs_jax import progress as progress_lib
     from hvs_jax.experiments import calibrate
 
     wc = _load_workcell(args)
@@ -341,14 +346,18 @@ def cmd_calibrate(args) -> int:
                 f"{name} step {h['step']:3d}  scale {fmt(h['scale'], '.3f')}  statistic {fmt(h['stat_mm'], '.1f')} mm"
             )
 
-    family = calibrate.fit_family(
-        wc.config,
-        jax.random.PRNGKey(args.seed),
-        latencies_s=args.latencies,
-        n_rollouts=args.rollouts,
-        steps=args.steps,
-        progress=progress,
-    )
+    with progress_lib.working(
+        f"calibrating: {args.rollouts} rollouts, {args.steps} Adam steps per fit, latencies {list(args.latencies)} s "
+        "(each fit's first step compiles, cached after the first run)"
+    ):
+        family = calibrate.fit_family(
+            wc.config,
+            jax.random.PRNGKey(args.seed),
+            latencies_s=args.latencies,
+            n_rollouts=args.rollouts,
+            steps=args.steps,
+            progress=progress,
+        )
     res = family["base"]
     res["seed"] = args.seed
     _write_summary(out / "summary.json", res)
@@ -489,7 +498,7 @@ def cmd_run(args) -> int:
 
 
 def cmd_record(args) -> int:
-    from hvs_jax import _files, record
+    from hvs_jax import _files, progress, record
 
     cfg = _config(args)
     out = Path(args.out)
@@ -510,8 +519,11 @@ def cmd_record(args) -> int:
     exp = _config_experiment(cfg, args.seed)
     if not 0 <= args.rollout < len(exp.labels):
         raise UsageError(f"--rollout {args.rollout}: {exp.name} has rollouts 0..{len(exp.labels) - 1}")
-    _status(f"{exp.name} rollout {args.rollout} ({exp.labels[args.rollout]}), {args.mode}")
-    m = record.record(exp, args.rollout, args.mode, out, seed=args.seed, spawn=spawn)
+    with progress.working(
+        f"{exp.name} rollout {args.rollout} ({exp.labels[args.rollout]}), {args.mode}: compiling and running, "
+        "then logging each tick"
+    ):
+        m = record.record(exp, args.rollout, args.mode, out, seed=args.seed, spawn=spawn)
     print(
         f"success {bool(m['success'])}  time_to_goal_s {float(m['time_to_goal_s']):.1f}  "
         f"final_distance_m {float(m['final_distance_m']):.3f}  einh_ticks {int(m['einh_ticks'])}"
@@ -533,7 +545,7 @@ def cmd_sweep(args) -> int:
             (out / MARKER).unlink(missing_ok=True)
             _MARKED.remove(out)
         raise
-    summary = sweep.run(spec, out, progress=_status, fresh=args.fresh)
+    summary = sweep.run(spec, out, fresh=args.fresh)  # its bar: hvs_jax.progress
     for name, e in summary["experiments"].items():
         b = e["best"]
         if b:
@@ -673,6 +685,8 @@ def build_parser() -> argparse.ArgumentParser:
     tu.set_defaults(fn=cmd_tune)
     for cmd in (info, t, c, t1, r, rec, sw, tu):  # every command that takes a config
         cmd.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help=SET_HELP)
+    for cmd in sub.choices.values():
+        cmd.add_argument("--quiet", action="store_true", help="no progress lines or bars on stderr")
     return p
 
 
@@ -691,6 +705,9 @@ def main(argv=None) -> int:
     _CREATED.clear()
     try:
         args = build_parser().parse_args(argv)
+        from hvs_jax import progress
+
+        progress.configure(quiet=args.quiet)
         check_packages()
         return args.fn(args)
     except (UsageError, ConfigError) as e:

@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 from jax.tree_util import register_dataclass
 
-from hvs_jax import batching, parallel, physics, stages
+from hvs_jax import batching, parallel, physics, progress, stages
 from hvs_jax import metrics as metrics_lib
 from hvs_jax.metrics import INTERNAL_METRICS, SUCCESS_TOL_M, Metrics, soft_progress  # noqa: F401  (loop API)
 from hvs_jax.params import LoopParams, default_params, replace_values, with_mode  # noqa: F401  (loop API)
@@ -319,5 +319,11 @@ def run_batch(task: Task, params: LoopParams, scenarios: Scenario, pad_to: int |
     n = jax.tree.leaves(scenarios)[0].shape[0]
     size = parallel.padded_size(max(n, pad_to or 0))
     args = parallel.shard_batch(parallel.pad_batch((params, scenarios), size))
-    metrics = batched_rollout(task)(*args)
-    return {k: parallel.to_host(v)[:n] for k, v in dataclasses.asdict(metrics).items()}
+    fn = batched_rollout(task)
+    what = f"{n} rollouts of {task.n_ticks * task.wc.config.sim.tick_s:g} s"
+    if fn._cache_size() == 0:  # this process has not compiled the loop for this task yet
+        what = f"compiling the loop for {size} rollouts (cached on disk after the first run), then {what}"
+    with progress.working(f"  {what}"):
+        metrics = fn(*args)
+        host = {k: parallel.to_host(v)[:n] for k, v in dataclasses.asdict(metrics).items()}
+    return host

@@ -33,7 +33,6 @@ import math
 import os
 import shutil
 import sqlite3
-import time
 from pathlib import Path
 
 import jax
@@ -43,6 +42,7 @@ import numpy as np
 import hvs_jax
 from hvs_jax import _files, _lock, loop, parallel, sizes, stats
 from hvs_jax import config as config_lib
+from hvs_jax import progress as progress_lib
 from hvs_jax import spec as spec_lib
 from hvs_jax._files import atomic_write_text
 from hvs_jax.config import ConfigError
@@ -566,28 +566,27 @@ def _run(spec: SweepSpec, out: Path, con: sqlite3.Connection, work: list, progre
             raise StoreError(f"{out}: stored chunk {cid} has {done[cid]} rollouts, the spec {len(rows)}: use --fresh")
     total_rollouts = sum(len(j[3]) for j in work)
     todo = [j for j in work if j[0] not in done]
-    t0, ran, n_done = time.perf_counter(), 0, total_rollouts - sum(len(j[3]) for j in todo)
+    n_done = total_rollouts - sum(len(j[3]) for j in todo)
     compiled = {}  # (experiment, static group) -> the built scenarios of each seed
-    for cid, exp_name, cfg_static, rows in todo[:max_chunks]:
-        key = (exp_name, id(cfg_static))
-        if key not in compiled:
-            compiled[key] = {seed: servo.build(exp_name, cfg_static, seed=seed) for seed in spec.seeds}
-        builds = compiled[key]
-        task = builds[spec.seeds[0]].task
-        ps, scs = _batch(spec, cfg_static, builds, rows)
-        m = loop.run_batch(task, ps, scs, pad_to=spec.chunk)
-        try:
-            write_chunk(con, cid, _records(cid, exp_name, rows, m))
-        except (sqlite3.Error, OSError) as e:
-            raise StoreError(f"{out}: chunk {cid} not written ({e}); {_kept(con, work)}: {_advice(out, e)}") from None
-        ran += len(rows)
-        n_done += len(rows)
-        if progress:
-            el = time.perf_counter() - t0
-            rate = ran / el
-            eta = (total_rollouts - n_done) / rate if rate > 0 else float("inf")
-            bar = "#" * int(30 * n_done / total_rollouts)
-            progress(f"[{bar:<30}] {n_done}/{total_rollouts} rollouts  {rate:.1f} rollouts/s  ETA {eta:.0f} s")
+    with progress_lib.bar(total_rollouts, "sweep", "rollouts", initial=n_done) as bar:
+        for cid, exp_name, cfg_static, rows in todo[:max_chunks]:
+            key = (exp_name, id(cfg_static))
+            if key not in compiled:
+                compiled[key] = {seed: servo.build(exp_name, cfg_static, seed=seed) for seed in spec.seeds}
+            builds = compiled[key]
+            task = builds[spec.seeds[0]].task
+            ps, scs = _batch(spec, cfg_static, builds, rows)
+            m = loop.run_batch(task, ps, scs, pad_to=spec.chunk)
+            try:
+                write_chunk(con, cid, _records(cid, exp_name, rows, m))
+            except (sqlite3.Error, OSError) as e:
+                raise StoreError(
+                    f"{out}: chunk {cid} not written ({e}); {_kept(con, work)}: {_advice(out, e)}"
+                ) from None
+            n_done += len(rows)
+            bar.update(len(rows))
+            if progress:
+                progress(f"chunk {cid}: {n_done}/{total_rollouts} rollouts stored")
     try:
         rows = stored_rows(con)
     except sqlite3.Error as e:

@@ -42,10 +42,8 @@ def hvs(capsys, *argv):
 
 
 def one_line(capsys, *argv, fragment=""):
-    """`hvs ARGV` must exit 2 with exactly one stderr line holding `fragment` (besides the
-    progress bar of the chunks it ran before); returns the line."""
-    rc, lines = hvs(capsys, *argv)
-    lines = [x for x in lines if not x.startswith("[")]
+    """`hvs ARGV --quiet` must exit 2 with exactly one stderr line holding `fragment`; returns the line."""
+    rc, lines = hvs(capsys, *argv, "--quiet")
     assert rc == 2 and len(lines) == 1, lines
     assert fragment in lines[0] and "Traceback" not in lines[0], lines[0]
     return lines[0]
@@ -593,5 +591,6 @@ def test_a_later_calls_error_does_not_undo_an_earlier_calls_marker(fake, spec_fi
     _files.mark_folder(first, "sweep")
     bad = _folder(tmp_path, {"results.csv": "mine\n"})
     assert cli.main(["sweep", spec_file, "--out", str(tmp_path / "second")]) == 0  # a successful call
+    capsys.readouterr()  # its progress lines
     one_line(capsys, "sweep", spec_file, "--out", bad, fragment="holds a results.csv but no sweep.sqlite")
     assert (first / _files.MARKER).is_file()

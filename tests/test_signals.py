@@ -54,7 +54,15 @@ def test_a_signal_at_start_up_is_one_line():
 )
 def test_a_signal_during_a_compile_keeps_the_store(sweep_spec_path, tmp_path, capsys, monkeypatch, sig, status, name):
     out = tmp_path / "out"
-    cmd = [sys.executable, str(FAKE), "sweep", str(sweep_spec_path), "--out", str(out)]
+    cmd = [
+        sys.executable,
+        str(FAKE),
+        "sweep",
+        str(sweep_spec_path),
+        "--out",
+        str(out),
+        "--quiet",
+    ]  # the signal's line only
     p = subprocess.Popen(cmd, env=_env(FAKE_SLOW_COMPILE="1"), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     seen = []
     for line in p.stderr:  # chunk 0 stored, chunk 1 compiling

@@ -22,6 +22,7 @@ import numpy as np
 
 from hvs_jax import config as config_lib
 from hvs_jax import loop, parallel, sizes, stats
+from hvs_jax import progress as progress_lib
 from hvs_jax._files import atomic_write_text
 from hvs_jax.config import ConfigError
 from hvs_jax.experiments import servo
@@ -137,11 +138,13 @@ def run(
         n = len(e.labels) * repeats[name] * len(servo.MODES)
         sizes.check(parallel.padded_size(n), per, f"table1 {name}")
     rows = []
-    for k, name in enumerate(experiments):
-        exp = one[name] if repeats[name] == 1 else servo.build(name, cfg, repeats=repeats[name], seed=seed)
-        if progress:
-            progress(f"[{k + 1}/{len(experiments)}] {name}: {len(exp.labels)} rollouts x {len(servo.MODES)} modes")
-        rows += rows_for(name, servo.run(exp))
+    with progress_lib.bar(len(experiments), "table1", "experiments") as bar:
+        for k, name in enumerate(experiments):
+            exp = one[name] if repeats[name] == 1 else servo.build(name, cfg, repeats=repeats[name], seed=seed)
+            if progress:
+                progress(f"[{k + 1}/{len(experiments)}] {name}: {len(exp.labels)} rollouts x {len(servo.MODES)} modes")
+            rows += rows_for(name, servo.run(exp))
+            bar.update(1)
     return rows
 
 
