@@ -2,8 +2,9 @@
 
 - `code_identity`: the code a result came from: a hash of the package's source files, and the
   git commit and dirty flag when the package runs from a checkout. A sweep store keeps the
-  hash in its fingerprint (a resume under other code is refused); every summary.json carries
-  the whole identity (`write_summary`).
+  hash in its fingerprint (a resume under other code is refused).
+- `provenance`: the code identity, the lock's hash and whether the installed set equals it,
+  the devices, the command line and its times: every summary.json carries it (`write_summary`).
 - `claim`: every command's --out folder carries a marker, `hvs_owner.json`, naming the command
   that made it. A folder of another command, or one holding files no command of that name
   writes, is refused, so that no command overwrites or deletes what is not its own.
@@ -13,11 +14,13 @@
 from __future__ import annotations
 
 import contextlib
+import datetime
 import functools
 import hashlib
 import json
 import os
 import subprocess
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -111,9 +114,58 @@ def describe_code(ident: dict) -> str:
     return text
 
 
-def write_summary(path: Path, summary: dict) -> None:
-    """summary.json: `summary` with the code identity added, written whole."""
-    atomic_write_text(path, json.dumps({**summary, "code": code_identity()}, indent=2) + "\n")
+# What the command line started (`begin`): its argv and start time, for `provenance`.
+_RUN: dict = {"argv": None, "started": None, "started_utc": None}
+
+
+def _utc_now() -> str:
+    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+
+
+def begin(argv) -> None:
+    """Note the command line and its start time (cli.main calls this first)."""
+    _RUN.update(argv=["hvs", *(str(a) for a in argv)], started=time.perf_counter(), started_utc=_utc_now())
+
+
+def file_sha256(path: Path) -> str | None:
+    try:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
+def provenance(**extra) -> dict:
+    """What produced a result: the code (`code_identity`), the package lock (its sha256 and whether
+    the installed set equals it), the Python, the jax devices, the command line and its start and
+    end (UTC) and wall time; `extra` (e.g. a sweep's executor) is added."""
+    import platform
+    import sys
+
+    import jax
+
+    from hvs_jax import _lock
+
+    lock = _lock.lock_status()
+    started = _RUN["started"]
+    return {
+        "code": code_identity(),
+        "lock_sha256": file_sha256(_lock.LOCK_FILE) if lock["lock"] else None,
+        "lock_matches": lock["matches"],
+        "lock_differs": sorted(lock["differ"]),
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "jax_devices": [f"{d.platform}:{d.id} {d.device_kind}" for d in jax.devices()],
+        "argv": _RUN["argv"] or list(sys.argv),
+        "started_utc": _RUN["started_utc"],
+        "finished_utc": _utc_now(),
+        "wall_s": None if started is None else round(time.perf_counter() - started, 3),
+        **extra,
+    }
+
+
+def write_summary(path: Path, summary: dict, **extra) -> None:
+    """summary.json: `summary` with its `provenance` block added, written whole."""
+    atomic_write_text(path, json.dumps({**summary, "provenance": provenance(**extra)}, indent=2) + "\n")
 
 
 # ------------------------------------------------------------------------- folder ownership

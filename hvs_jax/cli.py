@@ -333,6 +333,7 @@ def cmd_tracking(args) -> int:
 def cmd_calibrate(args) -> int:
     import jax
 
+    from hvs_jax import config as config_lib
     from hvs_jax import progress as progress_lib
     from hvs_jax.experiments import calibrate
 
@@ -360,6 +361,7 @@ def cmd_calibrate(args) -> int:
         )
     res = family["base"]
     res["seed"] = args.seed
+    res["config"] = config_lib.to_dict(wc.config)
     _write_summary(out / "summary.json", res)
     lines = [
         f"{k.split('.')[1]} = {v}  # {k.split('.')[0]}; fitted by `hvs calibrate --seed {args.seed}`"
@@ -703,6 +705,9 @@ def check_packages() -> None:
 def main(argv=None) -> int:
     _MARKED.clear()  # what an earlier call in this process marked is not this call's to undo
     _CREATED.clear()
+    from hvs_jax import _files
+
+    _files.begin(sys.argv[1:] if argv is None else argv)
     try:
         args = build_parser().parse_args(argv)
         from hvs_jax import progress

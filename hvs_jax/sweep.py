@@ -594,6 +594,8 @@ def _run(spec: SweepSpec, out: Path, con: sqlite3.Connection, work: list, progre
     summary = summarise(spec, rows)
     summary["complete"] = summary["complete"] and len(rows) == total_rollouts
     summary["rollouts"] = {"done": len(rows), "total": total_rollouts}
+    summary["seeds"] = list(spec.seeds)
+    summary["config"] = config_lib.to_dict(spec.base)  # the base config; each setting's keys in "settings"
     for name, write in (
         ("results.csv", lambda p: atomic_write_text(p, results_csv(spec, rows))),
         ("summary.json", lambda p: _files.write_summary(p, summary)),
@@ -605,7 +607,6 @@ def _run(spec: SweepSpec, out: Path, con: sqlite3.Connection, work: list, progre
                 f"{out}: {name} not written ({e.strerror}); {_kept(con, work)}, the previous {name} is kept: "
                 f"{_advice(out, e)} to export"
             ) from None
-    summary["code"] = _files.code_identity()
     return summary
 
 

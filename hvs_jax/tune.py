@@ -639,6 +639,7 @@ def run(spec: TuneSpec, out: Path, progress=None) -> dict:
         "cases": None if spec.cases is None else list(spec.cases),
         "steps": spec.steps,
         "learning_rate": spec.learning_rate,
+        "config": config_lib.to_dict(spec.base),
     }
     write_summary(out / "summary.json", summary)
     return summary

@@ -87,18 +87,18 @@ def test_a_resume_under_other_code_is_refused_and_fresh_starts_over(fake, spec_f
     out = tmp_path / "out"
     assert hvs(capsys, "sweep", spec_file, "--out", out)[0] == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["code"] == _files.code_identity()  # the summary names the code that made it
+    assert summary["provenance"]["code"] == _files.code_identity()  # the summary names the code that made it
     before = tree(out)
 
     other = {"version": "0.1.0", "source_sha256": "f" * 64, "commit": "a" * 40, "dirty": True}
     monkeypatch.setattr(_files, "code_identity", lambda: other)  # an edit, or a git pull
     line = one_line(capsys, "sweep", spec_file, "--out", out, fragment="holds a sweep made by other code")
     now = _files.describe_code(other)
-    assert f"source {summary['code']['source_sha256'][:12]}" in line and now in line and "--fresh" in line
+    assert f"source {summary['provenance']['code']['source_sha256'][:12]}" in line and now in line and "--fresh" in line
     assert tree(out) == before  # nothing lost, nothing mixed
 
     assert hvs(capsys, "sweep", spec_file, "--out", out, "--fresh")[0] == 0
-    assert json.loads((out / "summary.json").read_text())["code"] == other
+    assert json.loads((out / "summary.json").read_text())["provenance"]["code"] == other
     with sqlite3.connect(out / sweep.STORE) as con:
         assert json.loads(dict(con.execute("SELECT key, value FROM meta"))["code"]) == other
 
