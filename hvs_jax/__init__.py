@@ -18,6 +18,7 @@ use, so `import hvs_jax` stays cheap:
     build_experiment                        a paper experiment: Task and Scenario batch (Sec. 3.2-3.5)
     rollout, Task, Scenario, Metrics, Trace one rollout, pure (Sec. 2.1-2.4)
     run_batch, cross                        a batch of rollouts over every device
+    load_results                            any output folder's rows as a pandas DataFrame
 """
 
 from hvs_jax import _env
@@ -50,6 +51,7 @@ _API = {
     "Trace": ("hvs_jax.loop", "Trace"),
     "run_batch": ("hvs_jax.loop", "run_batch"),
     "cross": ("hvs_jax.loop", "cross"),
+    "load_results": ("hvs_jax.results", "load_results"),
 }
 __all__ = sorted(_API)
 

@@ -34,8 +34,16 @@ OUTPUTS = {
     "bench": ("summary.json",),
     "tracking": ("summary.json", "tracking_errors.csv"),
     "calibrate": ("summary.json", "fitted.toml", "family.json", "family.csv"),
-    "table1": ("summary.json", "table1.csv", "table1.md", "table1_band.csv", "table1_band.md"),
-    "run": ("summary.json", "table1.csv", "table1.md"),
+    "table1": (
+        "summary.json",
+        "table1.csv",
+        "table1.md",
+        "table1_band.csv",
+        "table1_band.md",
+        "results.csv",
+        "results.parquet",
+    ),
+    "run": ("summary.json", "summary.md", "results.csv", "results.parquet", "table1.csv", "table1.md"),
     "sweep": (
         "summary.json",
         "results.csv",

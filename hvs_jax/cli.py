@@ -387,6 +387,7 @@ def cmd_calibrate(args) -> int:
 def cmd_table1(args) -> int:
     import time
 
+    from hvs_jax import results
     from hvs_jax.experiments import table1
 
     cfg = _config(args)
@@ -395,13 +396,16 @@ def cmd_table1(args) -> int:
     t0 = time.perf_counter()
     if members is not None:
         return _table1_band(args, cfg, members, out, t0)
+    per_rollout = []
     rows = table1.run(
         cfg,
         seed=args.seed,
         rollouts=args.rollouts,
         progress=lambda m: _status(f"{m}  ({time.perf_counter() - t0:.0f} s)"),
+        per_rollout=per_rollout,
     )
     table1.write(rows, out)
+    results.write(per_rollout, out)
     mard, n_numbers = table1.mean_abs_relative_difference(rows)
     _table1_summary(
         args,
@@ -409,13 +413,13 @@ def cmd_table1(args) -> int:
         out,
         t0,
         experiment="table1 (paper Table 1, Sec. 3.4-3.5)",
-        rows=rows,
+        rows=table1.rounded(rows),
         mean_abs_relative_difference=mard,
         paper_numbers=n_numbers,
     )
     print((out / "table1.md").read_text(), end="")
     print(f"mean |relative difference| over the paper's {n_numbers} numbers: {mard:.3f}")
-    print(f"wrote {out / 'summary.json'}, table1.csv, table1.md")
+    print(f"wrote {out / 'summary.json'}, table1.csv, table1.md, results.csv (per rollout), results.parquet")
     return 0
 
 
@@ -471,8 +475,7 @@ def _table1_band(args, cfg, members, out, t0) -> int:
 
 def cmd_run(args) -> int:
     from hvs_jax import config as config_lib
-    from hvs_jax import loop, parallel, sizes
-    from hvs_jax import metrics as metrics_lib
+    from hvs_jax import loop, parallel, results, sizes
     from hvs_jax.experiments import servo, table1
 
     cfg = _config(args)
@@ -483,19 +486,16 @@ def cmd_run(args) -> int:
     sizes.check(parallel.padded_size(len(exp.labels) * len(modes)), per, f"hvs run {exp.name}")
     _status(f"{exp.name}: {len(exp.labels)} rollouts x {len(modes)} modes")
     metrics = servo.run(exp, modes=modes)
-    rows = table1.rows_for(exp.name, metrics, modes)
-    table1.write(rows, out)
-    per = [
-        {"mode": m, "label": lab, **metrics_lib.reported(metrics, i, j)}
-        for i, m in enumerate(modes)
-        for j, lab in enumerate(exp.labels)
-    ]
+    rows = table1.rows_for(exp.name, metrics, modes, criterion=exp.task.criterion)
+    results.write(results.rollout_rows(exp.name, metrics, modes, exp.labels, args.seed, exp.task.criterion), out)
+    table = table1.markdown(rows)
+    atomic_write_text(out / "summary.md", table)
     _write_summary(
         out / "summary.json",
-        {"experiment": exp.name, "rows": rows, "rollouts": per, "seed": args.seed, "config": config_lib.to_dict(cfg)},
+        {"experiment": exp.name, "rows": table1.rounded(rows), "seed": args.seed, "config": config_lib.to_dict(cfg)},
     )
-    print((out / "table1.md").read_text(), end="")
-    print(f"wrote {out / 'summary.json'}")
+    print(table, end="")
+    print(f"wrote {out / 'summary.json'}, summary.md, results.csv (per rollout), results.parquet")
     return 0
 
 

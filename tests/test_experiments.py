@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import hvs_jax
 from hvs_jax import cli, stats, workcell
 from hvs_jax import config as C
 from hvs_jax.experiments import servo, table1
@@ -140,10 +141,17 @@ def test_hvs_run_end_to_end(tmp_path, capsys):
     out = tmp_path / "out"
     assert cli.main(["run", str(cfg), "--out", str(out), "--mode", "hybrid"]) == 0
     s = json.loads((out / "summary.json").read_text())
-    assert s["experiment"] == "bullseye" and len(s["rollouts"]) == 12
-    for r in s["rollouts"]:
-        assert all(np.isfinite(v) for k, v in r.items() if isinstance(v, float))
-    assert (out / "table1.md").read_text().startswith("| scenario")
+    assert s["experiment"] == "bullseye" and [r["rollouts"] for r in s["rows"]] == [12]
+    assert s["provenance"]["argv"][:2] == ["hvs", "run"] and s["provenance"]["lock_matches"]
+    assert (out / "summary.md").read_text().startswith("| scenario")
+    assert not (out / "table1.md").exists()  # one experiment's rows are not Table 1
+    df = hvs_jax.load_results(out)  # per rollout, the same from the CSV and the parquet file
+    assert len(df) == 12 and set(df["mode"]) == {"hybrid"} and df.attrs["command"] == "run"
+    done = df["success"] & ~df["failed"]
+    assert df.loc[done, "time_to_goal_s"].notna().all() and df.loc[~done, "time_to_goal_s"].isna().all()
+    assert np.isfinite(df["min_distance_mm"]).all()
+    with open(out / "results.csv") as f:
+        assert sum(1 for _ in f) == 13
 
 
 def test_unknown_experiment_exits_2(tmp_path, capsys):

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from hvs_jax import config as config_lib
-from hvs_jax import loop, parallel, sizes, stats
+from hvs_jax import loop, parallel, results, sizes, stats
 from hvs_jax import progress as progress_lib
 from hvs_jax._files import atomic_write_text
 from hvs_jax.config import ConfigError
@@ -57,8 +57,10 @@ def _median(x) -> float | None:
     return float(np.median(x)) if x.size else None
 
 
-def rows_for(name: str, metrics: dict, modes=servo.MODES) -> list[dict]:
-    """One row per mode from servo.run's metrics ((mode, rollout) arrays)."""
+def rows_for(name: str, metrics: dict, modes=servo.MODES, criterion: str | None = None) -> list[dict]:
+    """One row per mode from servo.run's metrics ((mode, rollout) arrays); no accuracy for a
+    touch (`criterion`, the Task's: `results.reports_accuracy`)."""
+    accuracy = criterion is None or results.reports_accuracy(criterion)
     rows = []
     for i, mode in enumerate(modes):
         ok = metrics["success"][i] & ~metrics["failed"][i]
@@ -73,14 +75,14 @@ def rows_for(name: str, metrics: dict, modes=servo.MODES) -> list[dict]:
             "success_ci95_hi": hi,
             "time_to_goal_s": _median(metrics["time_to_goal_s"][i][ok]),
             "iterations": _median(metrics["iterations"][i][ok]),
-            "accuracy_mm": _median(metrics["accuracy_m"][i][ok] * 1e3),
+            "accuracy_mm": _median(metrics["accuracy_m"][i][ok] * 1e3) if accuracy else None,
         }
         for col, field in HAND_RATES.items():
             row[col] = float(np.mean(metrics[field][i])) if name == "hand" and field in metrics else None
         for m, x in (
             ("time_to_goal_s", metrics["time_to_goal_s"][i][ok]),
             ("iterations", metrics["iterations"][i][ok]),
-            ("accuracy_mm", metrics["accuracy_m"][i][ok] * 1e3),
+            ("accuracy_mm", metrics["accuracy_m"][i][ok] * 1e3 if accuracy else []),
         ):
             lo_m, hi_m = stats.bootstrap_median(x) if np.asarray(x).size else (None, None)
             row[f"{m}_ci95_lo"], row[f"{m}_ci95_hi"] = lo_m, hi_m
@@ -124,8 +126,10 @@ def run(
     rollouts: int | None = None,
     experiments=servo.PAPER_EXPERIMENTS,
     progress=None,
+    per_rollout: list | None = None,
 ) -> list[dict]:
     """Every experiment in both modes; `rollouts` (per experiment and mode, exactly) sets the repeats.
+    `per_rollout`, a list, is extended by every rollout's row (`results.rollout_rows`).
 
     Every experiment's count and memory are checked before anything runs."""
     one = {name: servo.build(name, cfg, repeats=1, seed=seed) for name in experiments}
@@ -143,7 +147,10 @@ def run(
             exp = one[name] if repeats[name] == 1 else servo.build(name, cfg, repeats=repeats[name], seed=seed)
             if progress:
                 progress(f"[{k + 1}/{len(experiments)}] {name}: {len(exp.labels)} rollouts x {len(servo.MODES)} modes")
-            rows += rows_for(name, servo.run(exp))
+            metrics = servo.run(exp)
+            rows += rows_for(name, metrics, criterion=exp.task.criterion)
+            if per_rollout is not None:
+                per_rollout += results.rollout_rows(name, metrics, servo.MODES, exp.labels, seed, exp.task.criterion)
             bar.update(1)
     return rows
 
@@ -156,14 +163,36 @@ def _fmt(v, digits=2) -> str:
     return str(v)
 
 
+def _rounded_value(key: str, v):
+    if not isinstance(v, float) or not math.isfinite(v):
+        return v
+    if key.endswith("_mm"):
+        return round(v, 2)  # a hundredth of a millimetre
+    if key.endswith("_s"):
+        return round(v, 3)  # a millisecond (the tick is 10 ms)
+    return round(v, 4)  # rates, interval bounds, iterations' medians
+
+
+def rounded(rows: list[dict]) -> list[dict]:
+    """The rows with each float rounded to what it resolves (as table1.csv and summary.json hold them)."""
+    return [
+        {k: _rounded_value(k.removesuffix("_ci95_lo").removesuffix("_ci95_hi"), v) for k, v in r.items()} for r in rows
+    ]
+
+
 def write(rows: list[dict], out: Path) -> None:
-    """table1.csv and table1.md in `out`."""
+    """table1.csv (rounded: `rounded`) and table1.md in `out`."""
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=FIELDS)
     w.writeheader()
-    for r in rows:
+    for r in rounded(rows):
         w.writerow({k: ("" if r[k] is None else r[k]) for k in FIELDS})
     atomic_write_text(out / "table1.csv", buf.getvalue())
+    atomic_write_text(out / "table1.md", markdown(rows))
+
+
+def markdown(rows: list[dict]) -> str:
+    """The rows as a markdown table beside the paper's numbers (table1.md)."""
     lines = [
         "| scenario | mode | n | success (ours / paper) | time to goal s (ours / paper) | iterations (ours / paper) "
         "| accuracy mm (ours / paper) |",
@@ -178,7 +207,7 @@ def write(rows: list[dict], out: Path) -> None:
             f"| {_fmt(r['iterations'], 0)} / {_fmt(r['paper_iterations'], 0)} "
             f"| {_fmt(r['accuracy_mm'], 1)} / {_fmt(r['paper_accuracy_mm'], 1)} |"
         )
-    atomic_write_text(out / "table1.md", "\n".join(lines) + "\n")
+    return "\n".join(lines) + "\n"
 
 
 # The band: each number's range over the family, beside the seed-to-seed interval.
@@ -196,7 +225,7 @@ def load_family(path) -> list[dict]:
     try:
         data = json.loads(path.read_text())
     except FileNotFoundError:
-        raise ConfigError(f"--band: no family file {path}") from None
+        raise ConfigError(f"--band: {config_lib.not_found(path, 'family')}") from None
     except (OSError, ValueError) as e:
         raise ConfigError(f"--band: cannot read the family file {path}: {e}") from None
     members = data.get("members") if isinstance(data, dict) else None
