@@ -91,7 +91,7 @@ def plot(summary: dict):
     ax = axes[0, 1]
     acc_sc = [s for s in scenarios if s == "bullseye"] or scenarios[:1]
     _bars(ax, rows, acc_sc, "accuracy_mm", digits=1)
-    ax.set_ylabel("distance to disc centre at contact (mm)")
+    ax.set_ylabel("distance to disc centre at rest (mm)")
     ax.set_title("Bulls-eye accuracy (median over reached discs)")
     ax.set_xlim(-1.0, 1.0)
     ax.margins(y=0.15)

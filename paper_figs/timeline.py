@@ -164,7 +164,7 @@ def plot(tr: dict):
                 alpha=0.12,
                 lw=0,
                 zorder=0,
-                label="after the touch (the rollout runs on)" if ax is ax_d else None,
+                label="after convergence, the time to goal (the rollout runs on)" if ax is ax_d else None,
             )
 
     ax_d.plot(t, np.maximum(tr["distance_m"] * 1e3, FLOOR_MM), color="k", lw=2, label="tip to ball surface (true)")
@@ -216,13 +216,27 @@ def plot(tr: dict):
                 labels.append(lab)
     fig.legend(handles, labels, loc="outside lower center", ncol=4, fontsize=8)
     mode_name = C.MODE_LABEL.get(str(tr["mode_name"]), str(tr["mode_name"]))
-    verdict = f"touched at {tr['time_to_goal_s']:.1f} s" if tr["success"] else "not touched"
+    verdict = verdict_of(tr)
     fig.suptitle(
         f"One ball-touching rollout (Sec. 3.2): {tr['label']}, {mode_name}, seed {tr['seed']}, "
         f"{tr['planning']} planning: {len(bounds)} segments, {verdict}",
         fontsize=12,
     )
     return fig
+
+
+def verdict_of(tr) -> str:
+    """The title's outcome: when the tip first came within the tolerance of the ball's surface (on
+    the plot's time axis), and the time to goal, later: the action's end at convergence (Sec. 2.3,
+    "until convergence")."""
+    within = np.flatnonzero(np.asarray(tr["distance_m"]) <= tr["success_tol_m"])
+    tol_mm = tr["success_tol_m"] * 1e3
+    if not tr["success"]:
+        return "no success" + (
+            f" (first within {tol_mm:.0f} mm at {within[0] * tr['tick_s']:.1f} s)" if within.size else ""
+        )
+    first = f"first within {tol_mm:.0f} mm at {within[0] * tr['tick_s']:.1f} s, " if within.size else ""
+    return f"{first}converged (time to goal) at {tr['time_to_goal_s']:.1f} s"
 
 
 def main(argv=None) -> Path:
