@@ -51,6 +51,7 @@ import optax
 
 from hvs_jax import config as config_lib
 from hvs_jax import estimators, loop, parallel, stats
+from hvs_jax import progress as progress_lib
 from hvs_jax import spec as spec_lib
 from hvs_jax._files import atomic_write_text, write_summary
 from hvs_jax.config import ConfigError
@@ -504,23 +505,25 @@ def optimise(estimate, params, scale: Scale, u0, steps: int, learning_rate: floa
     state = opt.init(u)
     history, used = [], 0
     t0 = time.perf_counter()
-    for step in range(steps + 1):
-        est = estimate(np.asarray(u))
-        used += est["rollouts"]
-        g = np.asarray(est["grad"], np.float64)
-        values = dict(zip(params, scale.values(u).tolist()))
-        row = {"step": step, "objective": est["value"], "rollouts": used, "grad_norm": float(np.linalg.norm(g))}
-        row |= {"grad_std": float(np.sqrt(est["variance"])), "weight": est.get("weight", float("nan"))}
-        history.append(row | values)
-        if progress:
-            vals = ", ".join(f"{k}={v:.4g}" for k, v in values.items())
-            took = time.perf_counter() - t0
-            progress(f"step {step}/{steps}  J={est['value']:.4f}  {vals}  ({used} rollouts, {took:.0f} s)")
-        if step == steps:
-            break
-        g = jnp.where(jnp.isfinite(g), g, 0.0).astype(jnp.float32)  # a non-finite gradient is no step, never a NaN
-        updates, state = opt.update(g, state, u)
-        u = jnp.clip(optax.apply_updates(u, updates), 0.0, 1.0)
+    with progress_lib.bar(steps + 1, "tune", "steps") as bar:
+        for step in range(steps + 1):
+            est = estimate(np.asarray(u))
+            used += est["rollouts"]
+            g = np.asarray(est["grad"], np.float64)
+            values = dict(zip(params, scale.values(u).tolist()))
+            row = {"step": step, "objective": est["value"], "rollouts": used, "grad_norm": float(np.linalg.norm(g))}
+            row |= {"grad_std": float(np.sqrt(est["variance"])), "weight": est.get("weight", float("nan"))}
+            history.append(row | values)
+            if progress:
+                vals = ", ".join(f"{k}={v:.4g}" for k, v in values.items())
+                took = time.perf_counter() - t0
+                progress(f"step {step}/{steps}  J={est['value']:.4f}  {vals}  ({used} rollouts, {took:.0f} s)")
+            bar.update(1)
+            if step == steps:
+                break
+            g = jnp.where(jnp.isfinite(g), g, 0.0).astype(jnp.float32)  # a non-finite gradient is no step, never a NaN
+            updates, state = opt.update(g, state, u)
+            u = jnp.clip(optax.apply_updates(u, updates), 0.0, 1.0)
     return history
 
 

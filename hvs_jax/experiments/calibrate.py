@@ -41,6 +41,7 @@ import numpy as np
 import optax
 
 from hvs_jax import config as config_lib
+from hvs_jax import progress as progress_lib
 from hvs_jax import sizes, workcell
 from hvs_jax.experiments import tracking
 from hvs_jax.sensing import kinect, stereo
@@ -74,23 +75,27 @@ def _fit(loss_fn, steps: int, learning_rate: float, progress=None, name: str = "
     state = opt.init(log_k)
     step = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))
     history = []
-    for i in range(steps):
-        (loss, (stat, detected)), g = step(log_k)
-        if i == 0 and int(detected) == 0:
-            raise tracking.Undefined(f"calibrate: the {name} statistic has no detection to fit (a median of nothing)")
-        updates, state = opt.update(g, state)
-        log_k = optax.apply_updates(log_k, updates)
-        history.append(
-            {
-                "step": i,
-                "scale": value(jnp.exp(log_k - updates)),
-                "stat_mm": value(jnp.asarray(stat) * 1e3),
-                "loss": float(loss),
-                "grad": value(g),
-            }
-        )
-        if progress:
-            progress(history[-1])
+    with progress_lib.bar(steps, f"calibrate {name}", "steps") as bar:
+        for i in range(steps):
+            (loss, (stat, detected)), g = step(log_k)
+            if i == 0 and int(detected) == 0:
+                raise tracking.Undefined(
+                    f"calibrate: the {name} statistic has no detection to fit (a median of nothing)"
+                )
+            updates, state = opt.update(g, state)
+            log_k = optax.apply_updates(log_k, updates)
+            history.append(
+                {
+                    "step": i,
+                    "scale": value(jnp.exp(log_k - updates)),
+                    "stat_mm": value(jnp.asarray(stat) * 1e3),
+                    "loss": float(loss),
+                    "grad": value(g),
+                }
+            )
+            bar.update(1)
+            if progress:
+                progress(history[-1])
     return value(jnp.exp(log_k)), history
 
 
