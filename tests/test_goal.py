@@ -216,3 +216,37 @@ def test_discount_soft_tends_to_hard():
     assert bool(jnp.all(jnp.isfinite(g) & (g <= 0.0)))
     # A zero temperature does not produce NaN.
     assert bool(jnp.all(jnp.isfinite(G.discount_soft(jnp.array([0.0, 0.02, 1.0]), 0.8, 0.02, 0.0))))
+
+
+STANDOFF_ATOL_M = 1e-6  # float32 positions of ~1 m
+
+
+def test_the_tip_aims_at_the_standoff_before_the_target_along_the_approach_axis():
+    # Sec. 2.3 with the tool's standoff: the aim is s - standoff a*, the surface facing the tool.
+    # s is 0.3 m straight ahead in y from y: gamma* = 0, a* = [0, 1, 0], the aim 0.05 m short of s
+    # in y; alpha = 0.8 of the 0.25 m to it: y* = y + [0, 0.2, 0]. "down": a* = -z, the aim 0.05 m
+    # above s; 0.01 m away (within near_m) y* is the aim itself.
+    y, s, standoff = jnp.array([0.1, 0.2, 0.6]), jnp.array([0.1, 0.5, 0.6]), 0.05
+    g = G.goal(y, s, PARAMS, standoff_m=standoff)
+    np.testing.assert_allclose(g.a, [0.0, 1.0, 0.0], atol=STANDOFF_ATOL_M)
+    np.testing.assert_allclose(g.y_m, [0.1, 0.4, 0.6], atol=STANDOFF_ATOL_M)
+    near = jnp.array([0.1, 0.2, 0.56])  # 0.01 m above the aim
+    s_down = jnp.array([0.1, 0.2, 0.5])  # aim = s + [0, 0, 0.05] = [0.1, 0.2, 0.55]
+    g = G.goal(near, s_down, PARAMS, standoff_m=standoff, approach="down")
+    np.testing.assert_allclose(g.a, [0.0, 0.0, -1.0])
+    np.testing.assert_allclose(g.y_m, [0.1, 0.2, 0.55], atol=STANDOFF_ATOL_M)
+
+
+def test_the_approach_axis_is_held_only_closer_than_yaw_hold_horizontally():
+    # 'operator' with a_prev: a* = a_prev (held) when s - y is shorter than yaw_hold_m in x-y,
+    # else [sin gamma*, cos gamma*, 0]. s is 0.01 m away in x (gamma* = pi/2 clipped to pi/4),
+    # then 0.10 m away, against yaw_hold_m = 0.03.
+    a_prev = jnp.array([0.0, 1.0, 0.0])
+    y = jnp.array([0.0, 0.3, 0.6])
+    kw = dict(a_prev=a_prev, yaw_hold_m=0.03)
+    near = G.goal(y, y + jnp.array([0.01, 0.0, 0.0]), PARAMS, **kw)
+    far = G.goal(y, y + jnp.array([0.10, 0.0, 0.0]), PARAMS, **kw)
+    assert bool(near.yaw_held) and not bool(far.yaw_held)
+    np.testing.assert_allclose(near.a, a_prev)
+    s45 = math.sin(math.pi / 4)
+    np.testing.assert_allclose(far.a, [s45, s45, 0.0], atol=STANDOFF_ATOL_M)

@@ -553,3 +553,24 @@ def test_a_rest_on_an_estimate_the_ball_has_left_is_not_convergence():
     assert bool(m["ended"]) and bool(m["success"])
     assert float(m["time_to_goal_s"]) > arrival_s + 1.0
     assert float(m["min_distance_m"]) <= M.SUCCESS_TOL_M
+
+
+AIM_GEO = M.Geometry(
+    ball_radius_m=0.04, disc_radius_m=0.05, face_half_x_m=0.1, face_z_m=(-0.1, 0.1), mouth_half_m=(0.03, 0.02)
+)
+
+
+def test_aim_succeeds_on_the_disc_only():
+    # 'aim' (Sec. 3.3): the tip at the disc's plane (local y >= -tol) and within its radius in the
+    # plane (local x, z). The disc faces -y with identity rotation: 4 cm off centre is on the 5 cm
+    # disc, 6 cm is off it; 1 cm in front of the plane is short of the 5 mm tolerance.
+    aim, rot, tol = jnp.zeros(3), jnp.eye(3), 0.005
+    hit = lambda tip: bool(M.criterion("aim", AIM_GEO, tol, jnp.asarray(tip), aim, aim, rot)[0])  # noqa: E731
+    assert (hit([0.04, 0.0, 0.0]), hit([0.0, 0.0, 0.06]), hit([0.0, -0.01, 0.0])) == (True, False, False)
+
+
+def test_the_gripper_releases_once():
+    # release_step: settled and still, and not released before; a second converged rest opens nothing.
+    t, f = jnp.array(True), jnp.array(False)
+    got = [bool(M.release_step(r, s, st)) for r, s, st in [(f, t, t), (t, t, t), (f, f, t), (f, t, f)]]
+    assert got == [True, False, False, False]

@@ -221,3 +221,24 @@ def test_the_law_is_differentiable_in_its_gain_and_damping(wc, arm):
         fd = (d(x[0] + h[0], x[1] + h[1]) - d(x[0] - h[0], x[1] - h[1])) / (2 * max(h))
         assert np.isfinite(float(got)) and abs(float(fd)) > 1e-5
         np.testing.assert_allclose(float(got), float(fd), rtol=GRAD_RTOL)
+
+
+def test_the_stillness_clock_counts_still_ticks_and_restarts_on_a_move():
+    # dwell_step: +1 while engaged and the commanded tip stays within near_m (1 cm here) of the
+    # anchor; a move past it (or disengaging) restarts the clock at 0 from the new tip.
+    anchor, near = jnp.array([0.4, 0.1, 0.6]), 0.01
+    n, a = rate.dwell_step(jnp.int32(3), anchor, anchor + jnp.array([0.005, 0.0, 0.0]), True, near)
+    assert int(n) == 4
+    np.testing.assert_array_equal(a, anchor)
+    moved = anchor + jnp.array([0.02, 0.0, 0.0])
+    n, a = rate.dwell_step(jnp.int32(3), anchor, moved, True, near)
+    assert int(n) == 0
+    np.testing.assert_array_equal(a, moved)
+    n, _ = rate.dwell_step(jnp.int32(3), anchor, anchor, False, near)
+    assert int(n) == 0
+
+
+def test_the_law_has_settled_after_exactly_settle_ticks_still_ticks():
+    st = rate.RateState.init(jnp.zeros(6), jnp.array([0.0, 1.0, 0.0]))
+    at = lambda n, engaged=True: bool(st.replace(engaged=jnp.array(engaged), dwell_ticks=jnp.int32(n)).settled(5))  # noqa: E731
+    assert (at(4), at(5), at(6), at(5, engaged=False)) == (False, True, True, False)

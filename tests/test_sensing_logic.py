@@ -162,3 +162,54 @@ def test_exit_margin_leaves_einh_earlier():
     stay = master.switch(master.EINH, _pair(0.2), True, 0.03, 0.05, False, 0.0)
     leave = master.switch(master.EINH, _pair(0.2), True, 0.03, 0.05, False, 0.04)
     assert int(stay) == master.EINH and int(leave) == master.ETOH
+
+
+def _step(st, etoh_m, etoh_ok, einh_m, einh_ok, etoh_margin=(0.1, 0.1), einh_margin=0.1):
+    return master.master_step(
+        st,
+        jnp.asarray(etoh_m, jnp.float32),
+        jnp.asarray(etoh_ok),
+        jnp.asarray(etoh_margin, jnp.float32),
+        jnp.asarray(einh_m, jnp.float32),
+        jnp.asarray(einh_ok),
+        jnp.asarray(einh_margin, jnp.float32),
+        0.05,
+        jnp.asarray(False),
+    )
+
+
+def test_the_master_keeps_its_last_estimate_when_no_sensor_has_one():
+    # Sec. 2.1-2.2: with no EtoH and no EinH estimate this tick (the delay lines hand out zeros
+    # or stale rows) the Master's s stays the last one, and the tick has no estimate.
+    s_last = jnp.array([0.3, 0.4, 0.5])
+    st = master.MasterState.init(s_last)
+    new, have = _step(st, [0.0, 0.0, 0.0], False, [0.9, 0.9, 0.9], False, etoh_margin=(-1.0, -1.0))
+    np.testing.assert_array_equal(new.s_m, s_last)
+    assert not bool(have) and int(new.mode) == master.ETOH
+
+
+def test_the_master_uses_einhs_estimate_only_when_the_stereo_has_one():
+    # EtoH -> EinH depends on the EtoH estimate alone (it is past the 5 cm threshold here), so the
+    # Master can pick EinH on a tick the stereo has no detection: s is then EtoH's, not EinH's.
+    st = master.MasterState.init(jnp.zeros(3))
+    etoh, einh = [0.1, 0.2, 0.3], [0.7, 0.8, 0.9]
+    new, have = _step(st, etoh, True, einh, False)
+    assert int(new.mode) == master.EINH and bool(have)
+    np.testing.assert_array_equal(new.s_m, np.float32(etoh))
+    new, _ = _step(new, etoh, True, einh, True)
+    np.testing.assert_array_equal(new.s_m, np.float32(einh))
+
+
+SIGMA_RTOL = 1e-5  # float32
+
+
+def test_the_fused_error_is_the_root_of_the_weighted_squares():
+    # fuse_with_sigma: sigma = sqrt(sum_i w_i^2 sigma_i^2) (independent detections). closest2 picks
+    # cameras 1 (1.0 m, sigma 2 cm) and 3 (1.5 m, 1 cm), w = 1/2 each: sqrt(0.25 (4e-4 + 1e-4));
+    # inverse variance over the three detecting ones: 1 / sqrt(sum 1 / sigma_i^2).
+    d = _dets([2.0, 1.0, 3.0, 1.5], [True, True, False, True], sigma_m=[0.01, 0.02, 0.02, 0.01])
+    _, ok, sigma = fusion.fuse_with_sigma(d, "closest2")
+    assert bool(ok)
+    np.testing.assert_allclose(sigma, np.sqrt(0.25 * (4e-4 + 1e-4)), rtol=SIGMA_RTOL)
+    _, _, sigma = fusion.fuse_with_sigma(d, "inverse_variance")
+    np.testing.assert_allclose(sigma, 1 / np.sqrt(1e4 + 2.5e3 + 1e4), rtol=SIGMA_RTOL)
