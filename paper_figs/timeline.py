@@ -155,7 +155,7 @@ def plot(tr: dict):
                 color=C.PAPER,
                 lw=1.5,
                 zorder=0,
-                label=f"touch (success) at {tr['time_to_goal_s']:.1f} s" if ax is ax_d else None,
+                label=f"converged (time to goal) at {tr['time_to_goal_s']:.1f} s" if ax is ax_d else None,
             )
             ax.axvspan(
                 tr["time_to_goal_s"],
@@ -219,24 +219,23 @@ def plot(tr: dict):
     verdict = verdict_of(tr)
     fig.suptitle(
         f"One ball-touching rollout (Sec. 3.2): {tr['label']}, {mode_name}, seed {tr['seed']}, "
-        f"{tr['planning']} planning: {len(bounds)} segments, {verdict}",
+        f"{tr['planning']} planning, {len(bounds)} segments\n{verdict}",
         fontsize=12,
     )
     return fig
 
 
 def verdict_of(tr) -> str:
-    """The title's outcome: when the tip first came within the tolerance of the ball's surface (on
-    the plot's time axis), and the time to goal, later: the action's end at convergence (Sec. 2.3,
-    "until convergence")."""
-    within = np.flatnonzero(np.asarray(tr["distance_m"]) <= tr["success_tol_m"])
+    """The title's outcome: when the tip first came within the tolerance of the ball's surface
+    once the ball had arrived (the goal tick; on the plot's time axis), and the time to goal,
+    later: the action's end at convergence (Sec. 2.3, "until convergence")."""
+    d = np.asarray(tr["distance_m"])
+    within = np.flatnonzero((d <= tr["success_tol_m"]) & (np.arange(d.size) >= tr["goal_tick"]))
     tol_mm = tr["success_tol_m"] * 1e3
+    first = f"first within {tol_mm:.0f} mm at {within[0] * tr['tick_s']:.1f} s" if within.size else ""
     if not tr["success"]:
-        return "no success" + (
-            f" (first within {tol_mm:.0f} mm at {within[0] * tr['tick_s']:.1f} s)" if within.size else ""
-        )
-    first = f"first within {tol_mm:.0f} mm at {within[0] * tr['tick_s']:.1f} s, " if within.size else ""
-    return f"{first}converged (time to goal) at {tr['time_to_goal_s']:.1f} s"
+        return "no success" + (f" ({first})" if first else "")
+    return (f"{first}, " if first else "") + f"converged (time to goal) at {tr['time_to_goal_s']:.1f} s"
 
 
 def main(argv=None) -> Path:

@@ -412,12 +412,13 @@ def test_workcell(tmp_path, backend):
 
 
 def test_timeline_title_tells_first_touch_from_convergence():
-    tr = {"distance_m": np.array([0.3, 0.01, 0.004, 0.0, 0.0]), "success_tol_m": 0.005, "tick_s": 0.5}
-    assert timeline.verdict_of({**tr, "success": True, "time_to_goal_s": 2.0}) == (
-        "first within 5 mm at 1.0 s, converged (time to goal) at 2.0 s"
+    d = np.array([0.0, 0.3, 0.01, 0.004, 0.0, 0.0])  # at the tip before the ball arrives at tick 1: not counted
+    tr = {"distance_m": d, "success_tol_m": 0.005, "tick_s": 0.5, "goal_tick": 1}
+    assert timeline.verdict_of({**tr, "success": True, "time_to_goal_s": 2.5}) == (
+        "first within 5 mm at 1.5 s, converged (time to goal) at 2.5 s"
     )
-    assert timeline.verdict_of({**tr, "success": False, "time_to_goal_s": 2.5}) == (
-        "no success (first within 5 mm at 1.0 s)"
+    assert timeline.verdict_of({**tr, "success": False, "time_to_goal_s": 3.0}) == (
+        "no success (first within 5 mm at 1.5 s)"
     )
-    far = {**tr, "distance_m": np.full(5, 0.2), "success": False, "time_to_goal_s": 2.5}
+    far = {**tr, "distance_m": np.full(6, 0.2), "success": False, "time_to_goal_s": 3.0}
     assert timeline.verdict_of(far) == "no success"
