@@ -53,7 +53,14 @@ OUTPUTS = {
         "sweep.sqlite-shm",
         "sweep.lock",
     ),
-    "tune": ("summary.json", "history.csv"),
+    "tune": (
+        "summary.json",
+        "history.csv",
+        "optuna.sqlite",
+        "optuna.sqlite-journal",
+        "optuna.sqlite-wal",
+        "optuna.sqlite-shm",
+    ),
 }
 
 

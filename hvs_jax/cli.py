@@ -681,8 +681,9 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--out", required=True, help="output folder")
     tu.add_argument(
         "--estimator",
-        choices=("pathwise", "smoothed", "blend"),
-        help="gradient estimator (docs/estimators.md); default: the tune file's tune.estimator, else pathwise",
+        choices=("pathwise", "smoothed", "blend", "optuna"),
+        help="gradient estimator, or optuna's TPE on the hard loop (docs/estimators.md); "
+        "default: the tune file's tune.estimator, else pathwise",
     )
     tu.set_defaults(fn=cmd_tune)
     for cmd in (info, t, c, t1, r, rec, sw, tu):  # every command that takes a config

@@ -33,6 +33,10 @@ Three gradient estimators (`--estimator`, hvs_jax/estimators.py, docs/estimators
 
 Adam takes `steps` steps; the tuned setting is the last iterate (a noisy estimate of J is
 no basis for picking the best step).
+
+The baseline a user would pick instead, `--estimator optuna` (hvs_jax/tune_optuna.py): Optuna's
+TPE on the hard objective f, ask/tell with one batch of the hard loop per generation, its study
+in DIR/optuna.sqlite so that a rerun resumes; the tuned setting is its best trial.
 """
 
 from __future__ import annotations
@@ -75,11 +79,12 @@ FD_STEP = 3e-5  # central-difference step in units of the range: most rollouts k
 # path, 95% under 2.1e-6 (alpha) and 0.9e-6 (hysteresis), the largest 3.5e-6 (float32 rounding
 # of the loop); two one-sided jumps of 7.8e-6 and 1.4e-5.
 GRAD_CHECK_JUMP = 6e-6
-ESTIMATORS = ("pathwise", "smoothed", "blend")  # hvs_jax/estimators.py
+ESTIMATORS = ("pathwise", "smoothed", "blend", "optuna")  # hvs_jax/estimators.py; optuna: hvs_jax/tune_optuna.py
 EXECUTIONS = ("kinematic", "physics")  # the pathwise estimator's relaxed loop
 SIGMA = 0.05  # smoothing radius, in units of each parameter's range (alpha: 0.05; hysteresis: 2.5 cm)
 BLEND_GAMMA = 0.1  # the blend's bias budget on ||g_pathwise - g_smoothed||, in dJ per unit of range
 HARD_CHUNK = 264  # the hard loop's compiled batch (every hard evaluation runs in chunks of this size)
+OPTUNA_TRIALS = 32  # --estimator optuna: complete trials the study runs to (tune.trials)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,6 +112,8 @@ class TuneSpec:
     blend_gamma: float = BLEND_GAMMA
     sample_seed: int = 0  # the smoothed estimator's perturbations (numpy Generator seed)
     chunk: int = HARD_CHUNK
+    trials: int = OPTUNA_TRIALS  # optuna: complete trials the study runs to
+    trials_per_batch: int | None = None  # optuna: trials per generation; None: as many as fill one chunk
 
 
 def bounds(key: str) -> tuple[float, float]:
@@ -153,6 +160,8 @@ def load_spec(path: str | Path, sets=(), estimator: str | None = None) -> TuneSp
             "blend_gamma",
             "sample_seed",
             "chunk",
+            "trials",
+            "trials_per_batch",
         },
     )
     exp = s.get("experiment", "ball")
@@ -213,7 +222,15 @@ def load_spec(path: str | Path, sets=(), estimator: str | None = None) -> TuneSp
         blend_gamma=spec_lib.number(s, "blend_gamma", BLEND_GAMMA, 0.0, 1e3),
         sample_seed=spec_lib.integer(s, "sample_seed", 0, 0, SEED_MAX),
         chunk=spec_lib.integer(s, "chunk", HARD_CHUNK, 1, 65_536),
+        trials=spec_lib.integer(s, "trials", OPTUNA_TRIALS, 1, 100_000),
+        trials_per_batch=None
+        if s.get("trials_per_batch") is None
+        else spec_lib.integer(s, "trials_per_batch", None, 1, 65_536),
     )
+    if spec.estimator == "optuna":
+        from hvs_jax import tune_optuna
+
+        tune_optuna.import_optuna()  # a missing optuna is one line before any work
     n = len(servo.build(exp, base, seed=train[0], horizon_s=horizon).labels)
     if spec.cases and max(spec.cases) >= n:
         raise ConfigError(f"tune.cases: index {max(spec.cases)} is out of range ({exp} has {n} rollouts)")
@@ -560,8 +577,8 @@ def _g(x) -> str:
 
 
 def run(spec: TuneSpec, out: Path, progress=None) -> dict:
-    """Gradient check (pathwise, blend), Adam with spec.estimator, the grid's best, held-out hard
-    metrics; writes history.csv and summary.json."""
+    """Gradient check (pathwise, blend), Adam with spec.estimator (or Optuna's study,
+    `tune_optuna.tune`), the grid's best, held-out hard metrics; writes history.csv and summary.json."""
     say = progress or (lambda m: None)
     out.mkdir(parents=True, exist_ok=True)
     defaults = {k: float(config_lib.get(spec.base, k)) for k in spec.params}
@@ -580,15 +597,26 @@ def run(spec: TuneSpec, out: Path, progress=None) -> dict:
                 f"{_g(r['relative_error'])} ({'ok' if r['ok'] else 'FAIL'}); whole batch, jumps included: "
                 f"{_g(r['finite_difference_all'])}"
             )
-    say(f"estimator {spec.estimator}: {spec.steps} Adam steps")
-    history = optimise(estimator_fn(spec, obj, hard), spec.params, scale, u0, spec.steps, spec.learning_rate, say)
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=list(history[0]))
-    w.writeheader()
-    w.writerows(history)
-    atomic_write_text(out / "history.csv", buf.getvalue())
-    last = history[-1]
-    tuned = {k: float(last[k]) for k in spec.params}
+    study = None
+    if spec.estimator == "optuna":
+        from hvs_jax import tune_optuna
+
+        say(f"estimator optuna (TPE): {spec.trials} trials on the hard loop, {hard.n} training rollouts each")
+        study = tune_optuna.tune(spec, hard, out, defaults, say)
+        history, tuned = study["history"], study["tuned"]
+        start, end, tuned_step = study["start"], study["best"], None
+        used = len(history) * hard.n
+    else:
+        say(f"estimator {spec.estimator}: {spec.steps} Adam steps")
+        history = optimise(estimator_fn(spec, obj, hard), spec.params, scale, u0, spec.steps, spec.learning_rate, say)
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=list(history[0]))
+        w.writeheader()
+        w.writerows(history)
+        atomic_write_text(out / "history.csv", buf.getvalue())
+        last = history[-1]
+        tuned = {k: float(last[k]) for k in spec.params}
+        start, end, tuned_step, used = history[0]["objective"], last["objective"], int(last["step"]), last["rollouts"]
 
     grid_best, grid_rollouts = None, 0
     grid = spec_lib.grid_settings(spec.grid) if spec.grid else []
@@ -615,22 +643,24 @@ def run(spec: TuneSpec, out: Path, progress=None) -> dict:
         "execution": spec.execution if obj is not None else None,
         "params": list(spec.params),
         "tuned": tuned,
-        "tuned_step": int(last["step"]),
+        "tuned_step": tuned_step,
         "defaults": defaults,
         "grid_best": grid_best,
-        "rollouts": {"tuning": int(last["rollouts"]), "grid": grid_rollouts},
+        "rollouts": {"tuning": int(used), "grid": grid_rollouts},
         "held_out": [
             {"setting": name, **{k: v for k, v in r.items() if k != "params"}, "params": r["params"]}
             for name, r in zip(settings, held)
         ],
         "gradient_check": check,
+        "optuna": None if study is None else study["info"],
         "objective": {
-            "start": history[0]["objective"],
-            "tuned": last["objective"],
+            "start": start,
+            "tuned": end,
             "formula": {
                 "pathwise": "mean(-soft_success + time_weight * soft_time_s / horizon_s), relaxed loop",
                 "smoothed": "mean(-success + time_weight * time_to_goal_s / horizon_s) at u +- sigma eps, hard loop",
                 "blend": "the smoothed estimator's (hard loop)",
+                "optuna": "mean(-success + time_weight * time_to_goal_s / horizon_s) at each trial, hard loop",
             }[spec.estimator],
             "time_weight": spec.time_weight,
         },
