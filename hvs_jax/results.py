@@ -134,7 +134,7 @@ TABLES = {
 def load_results(folder: str | Path):
     """The per-row results of any hvs output folder as a pandas DataFrame: one row per rollout
     (run, table1, sweep: with each setting's parameters as columns), per tracking sample
-    (tracking), per Adam step (tune) or per family member (calibrate). Undefined values are
+    (tracking), per Adam step or Optuna trial (tune) or per family member (calibrate). Undefined values are
     NaN. `df.attrs` holds the folder's summary.json (provenance included) and its command.
 
     >>> df = load_results("runs/alpha_hysteresis")
