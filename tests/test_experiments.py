@@ -31,6 +31,18 @@ def test_moving_path_speed_and_arrival():
     assert np.diff(p[:, 0]).max() == pytest.approx(0.01, abs=1e-6)
 
 
+def test_the_goal_tick_is_the_first_from_which_the_target_stays_where_it_ends():
+    # Hand-made paths (ticks down the rows): the first tick from which every position is the last.
+    a, b = [0.0, 0.0, 0.0], [0.1, 0.0, 0.0]
+    assert servo.arrival_tick(np.array([a, b, b, b])) == 1  # moves on tick 1 and stays
+    assert servo.arrival_tick(np.array([b, a, b, b, b])) == 2  # passes its end before it arrives
+    assert servo.arrival_tick(np.array([a, a, b])) == 2  # arrives on the last tick
+    assert servo.arrival_tick(np.array([b, b, b])) == 0  # never moves: from the start
+    # Within the 1 um still tolerance: at rest; beyond it: moving.
+    assert servo.arrival_tick(np.array([a, [5e-7, 0.0, 0.0], a])) == 0
+    assert servo.arrival_tick(np.array([a, [2e-6, 0.0, 0.0], a])) == 2
+
+
 def test_smooth_path_keeps_its_speed_and_box():
     rng = np.random.default_rng(0)
     lo, hi = np.array([-0.5, -0.4, 0.45]), np.array([0.5, 0.1, 0.95])

@@ -199,3 +199,70 @@ def test_duration_model_against_hand_trapezoids():
     j = int(np.argmax(np.abs(dq) / a))
     np.testing.assert_allclose(np.abs(qd[:, j]).max(), a[j] * T / 2, rtol=1e-3)
     assert (np.abs(np.asarray(qdd)) <= a * (1 + 1e-4)).all()
+
+
+# --- which segment is Eq. 1's last --------------------------------------------------------
+
+FINAL_OFFSET_M = 0.01  # the second estimate 1 cm from the first segment's y*: inside near_m (2 cm)
+
+
+def test_a_final_plan_waiting_behind_a_non_final_segment_does_not_make_its_rest_converged(wc):
+    """The running segment is final when it started as the final one (segments.PlanState).
+
+    Hand-worked sequence in `parallel`: tick 0 plans and starts segment 1 towards an estimate
+    25 cm away (alpha = 0.8: not final); tick 1, while it runs, plans segment 2 towards an
+    estimate 1 cm from segment 1's y* (within near_m: final), which waits. Segment 1's rest is
+    then no convergence: not settled at any tick start until segment 2 has started and rests.
+    """
+    p = loop.default_params(wc.config)
+    v = p.values
+    q0 = jnp.asarray(wc.home_q)
+    y0, R0 = kinematics.tip_pose(wc, q0)
+    tick_s = wc.config.sim.tick_s
+
+    @jax.jit
+    def step(st, s_m):
+        return segments.plan_step(
+            wc,
+            "parallel",
+            wc.config.planner.path,
+            "operator",
+            0.0,
+            None,
+            st,
+            s_m,
+            jnp.array(True),
+            p.goal,
+            p.weights,
+            v.goal.yaw_hold_m,
+            wc.config.planner.planning_s,
+            wc.config.planner.cycle_s,
+            v.arm.max_velocity_rad_s,
+            v.arm.max_acceleration_rad_s2,
+            tick_s,
+        )
+
+    st = segments.PlanState.init(q0, y0, R0[:, 2], v.arm.max_velocity_rad_s, v.arm.max_acceleration_rad_s2)
+    st, pl = step(st, y0 + jnp.array([-0.15, 0.1, -0.1]))
+    assert bool(pl.boundary) and not bool(pl.final) and int(st.n_segments) == 1
+    assert not bool(st.final_running)
+    s_final = st.y_goal_m + jnp.array([FINAL_OFFSET_M, 0.0, 0.0])
+    st, pl = step(st, s_final)
+    assert bool(pl.plan_now) and bool(pl.final) and not bool(pl.boundary)
+    assert bool(st.final_next) and not bool(st.final_running)  # final waits; the running one is not
+    rest_of_first = None
+    for k in range(2, 60):
+        if int(st.n_segments) == 1 and bool(st.at_rest()):
+            rest_of_first = k
+        if int(st.n_segments) == 1:
+            assert not bool(st.settled()), f"tick {k}: segment 1 (not final) read as converged"
+        st, pl = step(st, s_final)
+        if int(st.n_segments) == 2:
+            break
+    assert rest_of_first is not None  # segment 1 came to rest (and segment 2 started there)
+    assert bool(st.final_running)  # segment 2 started as the final one
+    for _ in range(60):
+        if bool(st.at_rest()):
+            break
+        st, pl = step(st, s_final)
+    assert bool(st.settled())  # converged: at rest after Eq. 1's last segment

@@ -574,3 +574,28 @@ def test_the_gripper_releases_once():
     t, f = jnp.array(True), jnp.array(False)
     got = [bool(M.release_step(r, s, st)) for r, s, st in [(f, t, t), (t, t, t), (f, f, t), (f, t, f)]]
     assert got == [True, False, False, False]
+
+
+# ----------------------------------------------------------------- straw to the mouth (Sec. 3.4)
+
+MOUTH = np.array([0.0, 0.6, 0.8], np.float32)  # the mouth site; GEO's mouth ellipse is 5 cm x 2 cm (x, z)
+
+
+def test_a_contact_beside_the_mouth_fails_and_a_later_contact_inside_it_is_no_success():
+    # 'mouth' (Sec. 3.4): a contact with the face (local y >= -tol, |x| < 10 cm, z in the box) is a
+    # success inside the mouth's ellipse and a failure outside it. 8 cm to the side: on the face,
+    # (0.08 / 0.05)^2 = 2.56 > 1, outside the mouth; the mouth's centre: inside. The failed attempt
+    # has ended the action's chance: the later contact inside the mouth does not make it a success.
+    beside = MOUTH + np.array([0.08, 0.0, 0.0], np.float32)
+    ok, bad, _, _ = M.criterion("mouth", GEO, TOL_M, jnp.asarray(beside), MOUTH, MOUTH, jnp.asarray(EYE))
+    assert (bool(ok), bool(bad)) == (False, True)
+    for action_end in M.ACTION_ENDS:
+        m = M.init_metrics(10.0)
+        m = _tick(m, "mouth", beside, MOUTH, t_s=1.0, action_end=action_end)
+        assert bool(m.failed) and not bool(m.success)
+        m = _tick(m, "mouth", MOUTH, MOUTH, t_s=1.1, settled=True, action_end=action_end)
+        assert bool(m.failed) and not bool(m.success), action_end
+        assert float(m.time_to_goal_s) == 10.0  # no successful action's end: the horizon
+    # The same contact inside the mouth without the failure before it is a success (the control).
+    m = _tick(M.init_metrics(10.0), "mouth", MOUTH, MOUTH, t_s=1.1, settled=True, action_end="contact")
+    assert bool(m.success) and not bool(m.failed)
