@@ -314,7 +314,10 @@ def run_batch(task: Task, params: LoopParams, scenarios: Scenario, pad_to: int |
     """Rollouts of a batch (leading axis of every leaf), padded and sharded over all devices.
 
     pad_to fixes the compiled batch size (chunks of a sweep share one shape); returns the
-    Metrics fields as numpy arrays of the real batch size.
+    Metrics fields as numpy arrays of the real batch size, as the loop carries them: a rollout
+    that never succeeded has the horizon as its time to goal (a censored time, what the tuner's
+    objective takes). `results.rollout_rows` and `load_results` give the analysis view, where a
+    value that is not defined is None / NaN.
     """
     n = jax.tree.leaves(scenarios)[0].shape[0]
     size = parallel.padded_size(max(n, pad_to or 0))
