@@ -242,3 +242,111 @@ def test_the_law_has_settled_after_exactly_settle_ticks_still_ticks():
     st = rate.RateState.init(jnp.zeros(6), jnp.array([0.0, 1.0, 0.0]))
     at = lambda n, engaged=True: bool(st.replace(engaged=jnp.array(engaged), dwell_ticks=jnp.int32(n)).settled(5))  # noqa: E731
     assert (at(4), at(5), at(6), at(5, engaged=False)) == (False, True, True, False)
+
+
+# ---- the law with a delayed estimate in the loop (docs/beyond.md, "Stability")
+
+DELAY_S = (0.104, 0.304)  # the stereo's 0.1 s and the Kinects' 0.3 s latency, in whole 125 Hz periods
+HOLD_STEPS = (12, 25)  # estimates at ~10 Hz (EinH) and 5 Hz (EtoH), held between frames
+DELAYED_STEPS = 700  # 5.6 s at 125 Hz
+SHIFT_ATOL_M = 1e-6  # the delayed and undelayed programs fuse differently: float32 tip rounding, ~1e-7 m
+RAMP_M_S = 0.005  # m/s: slow enough that no limit acts (a frame moves the aim by v T <= 1 mm: K v T < a dt)
+RAMP_RTOL = 0.03  # the mean lag against v (L + 1/K + (T - dt) / 2); the kinematics are nearly linear over 2 cm
+
+
+def _delayed_loop(wc, arm, k_dt, delay, hold, target, world_frame=True, steps=DELAYED_STEPS):
+    """The law at 125 Hz on the arm's kinematics, its aim an estimate of target(c) (3,) captured every
+    `hold` periods and delivered `delay` periods later through the sense stage's delay line
+    (`sense.push`), held between frames. world_frame: the estimate is the target's world position at
+    capture (the model: the EinH pose from the joints at capture, Sec. 2.1; the Kinects are fixed);
+    else the target relative to the tip at capture, added to the tip now (the delay then enters the
+    loop). Returns the x error target(c) - y(q_c) of the commanded tip before each update (steps,)."""
+    K = k_dt / arm["dt"]
+    y0 = arm["y0"]
+    first = jnp.where(world_frame, y0, jnp.zeros(3))  # what the line holds before the first frame arrives
+    buf0 = jnp.broadcast_to(first, (delay + 1, 3))
+
+    def f(c, i):
+        q, qd, buf = c
+        y = ik.tip_and_axis(wc, q)[0]
+        x = target(i)
+        capture = jnp.where(world_frame, x, x - y)
+        entry = jnp.where(i % hold == 0, capture, buf[-1])  # a frame, or the last one held
+        est, buf = sense.push(buf, entry)
+        aim = jnp.where(world_frame, est, y + est)
+        q, qd = rate.control_step(wc, q, qd, aim, arm["a0"], True, K, DAMPING_M, arm["v_max"], arm["a_max"], arm["dt"])
+        return (q, qd, buf), (x - y)[0]
+
+    _, e = jax.lax.scan(f, (arm["q0"], jnp.zeros(6), buf0), jnp.arange(steps))
+    return np.asarray(e)
+
+
+def _in_loop_bound(delay: int) -> float:
+    """The largest k = K dt for which e_{c+1} = e_c - k e_{c-D} decays: its roots cross the unit circle
+    at z = exp(i w), w = pi / (2 D + 1), where |z - 1| = k, so k* = 2 sin(pi / (2 (2 D + 1)))."""
+    return 2.0 * np.sin(np.pi / (2 * (2 * delay + 1)))
+
+
+@pytest.mark.parametrize("delay_s, hold", list(zip(DELAY_S, HOLD_STEPS)))
+def test_a_delayed_estimate_keeps_the_bound_of_the_undelayed_law(wc, arm, delay_s, hold):
+    """docs/beyond.md, "Stability": the estimate is a world-frame position, so its age (0.1 s EinH,
+    0.3 s EtoH) and its frame rate lie outside the law's loop. On a target 2 cm away, the response
+    once the first frame arrives is the undelayed law's, shifted by the delay (to float32 rounding of
+    the two programs): monotone
+    at K dt = 0.5, a decaying alternation at 1.5, bounded at 2.5, as
+    test_the_law_is_monotone_below_its_bound_and_oscillates_above shows without the delay."""
+    delay = round(delay_s / arm["dt"])
+    step = lambda i: arm["y0"] + jnp.array([0.02, 0.0, 0.0])  # noqa: E731
+    for k_dt in (0.5, 1.5, 2.5):
+        now = _delayed_loop(wc, arm, k_dt, 0, 1, step, steps=DELAYED_STEPS - delay)
+        late = _delayed_loop(wc, arm, k_dt, delay, hold, step)
+        assert np.all(np.abs(np.diff(late[: delay + 1])) == 0.0)  # at rest until the frame arrives
+        np.testing.assert_allclose(late[delay:], now, rtol=0, atol=SHIFT_ATOL_M)
+    below, above = (_delayed_loop(wc, arm, k, delay, hold, step)[delay:] for k in (0.5, 1.5))
+    assert _sign_changes(below) == 0 and np.abs(below[-50:]).max() < CONVERGED_M
+    assert _sign_changes(above) >= 2 and np.abs(above[-50:]).max() < CONVERGED_M
+
+
+@pytest.mark.parametrize("delay_s, hold", list(zip(DELAY_S, HOLD_STEPS)))
+def test_a_delayed_estimate_of_a_moving_target_costs_a_lag_not_stability(wc, arm, delay_s, hold):
+    """A target moving at v: the linear law y_{c+1} = y_c + K dt (s_c - y_c) on s_c = x(t_c - L - tau_c),
+    tau_c the hold's sawtooth (mean (T - dt) / 2), settles at a mean lag v (L + 1/K + (T - dt) / 2),
+    its error periodic with the frames and never growing (planner.velocity_lead_s leads by such a lag)."""
+    delay, dt, k_dt = round(delay_s / arm["dt"]), arm["dt"], 0.1
+    ramp = lambda i: arm["y0"] + jnp.array([RAMP_M_S * i * dt, 0.0, 0.0])  # noqa: E731
+    e = _delayed_loop(wc, arm, k_dt, delay, hold, ramp)
+    lag = RAMP_M_S * (delay * dt + dt / k_dt + (hold - 1) * dt / 2)
+    tail = e[-4 * hold :]  # four whole frame periods, long after the transient (~1 / K = 0.08 s)
+    np.testing.assert_allclose(tail.mean(), lag, rtol=RAMP_RTOL)
+    assert np.ptp(e[-4 * hold :]) <= np.ptp(e[-8 * hold : -4 * hold]) * (1 + 1e-3)  # periodic, not growing
+
+
+def test_a_delay_inside_the_loop_would_cut_the_bound():
+    """The counterfactual the world-frame estimate avoids: were the estimate relative to the tip at
+    capture and added to the tip now, the loop would be e_{c+1} = e_c - k e_{c-D}, stable only for
+    k < 2 sin(pi / (2 (2 D + 1))): K < 14.5 1/s for the stereo's 0.104 s (D = 13), 5.1 1/s for the
+    Kinects' 0.304 s (D = 38), far below the 125 1/s of the world-frame law (and below
+    configs/moving_fast.toml's K = 16). The scalar loop decays at 0.9 k* and grows at 1.1 k*."""
+    for delay in (13, 38):
+        k_star = _in_loop_bound(delay)
+        for factor, grows in ((0.9, False), (1.1, True)):
+            e = np.zeros(delay + 1 + 4000)
+            e[: delay + 1] = 1.0
+            for c in range(delay, len(e) - 1):
+                e[c + 1] = e[c] - factor * k_star * e[c - delay]
+            assert (np.abs(e[-200:]).max() > 1.0) == grows
+    assert abs(_in_loop_bound(13) / 0.008 - 14.5) < 0.05 and abs(_in_loop_bound(38) / 0.008 - 5.1) < 0.05
+
+
+def test_the_delay_inside_the_loop_oscillates_on_the_arm_where_the_world_frame_law_converges(wc, arm):
+    """On the arm's kinematics at K = 12.5 1/s (K dt = 0.1) and the Kinects' 0.304 s: the world-frame
+    estimate converges without a sign change; the relative one, beyond its bound of 5.1 1/s, keeps
+    oscillating (held to a limit cycle by the joint limits), and decays at K dt = 0.03, below it."""
+    delay = round(DELAY_S[1] / arm["dt"])
+    step = lambda i: arm["y0"] + jnp.array([0.02, 0.0, 0.0])  # noqa: E731
+    world = _delayed_loop(wc, arm, 0.1, delay, 1, step)[delay:]
+    relative = _delayed_loop(wc, arm, 0.1, delay, 1, step, world_frame=False)[delay:]
+    assert _sign_changes(world) == 0 and np.abs(world[-50:]).max() < CONVERGED_M
+    assert _sign_changes(relative) >= 4 and np.abs(relative[-200:]).max() > 1e-3
+    slow = _delayed_loop(wc, arm, 0.03, delay, 1, step, world_frame=False)[delay:]  # K dt below its 0.041
+    assert np.abs(slow[-100:]).max() < 0.1 * np.abs(slow).max()  # decays
