@@ -625,6 +625,16 @@ class PlannerConfig:
         2.0,
         role=TUNABLE,
     )
+    velocity_lead_s: float = param(
+        0.0,
+        "s",
+        "assumed (beyond the paper): planning=velocity with master.prediction on, the law steers to the filter's "
+        "target this far ahead of the tick's start (p + v lead); 0 = the target now (docs/fidelity.md "
+        "F-ns-velocity-lead)",
+        0.0,
+        1.0,
+        role=TUNABLE,
+    )
     velocity_settle_s: float = param(
         1.0,
         "s",

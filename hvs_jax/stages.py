@@ -96,7 +96,7 @@ class Estimate:
     """The estimate the planner and the velocity law use this tick (the predict stage's output)."""
 
     s_plan_m: jax.Array  # (3,) world: the estimate Eq. 1 gets (predicted to the segment's end when on)
-    s_now_m: jax.Array  # (3,) world: the estimate for now
+    s_now_m: jax.Array  # (3,) world: the estimate for now (with prediction: planner.velocity_lead_s ahead)
     s_ok: jax.Array  # bool: the Master has an estimate
 
 
@@ -238,7 +238,8 @@ def predict(
 
     prediction: the filter takes in the Master's estimate (EtoH or EinH, as it switches) and Eq. 1 gets
     the target predicted for the end of the segment planned now: it starts once the running one has
-    ended and its start rule allows, and is assumed to last as long as the running one. kalman_all:
+    ended and its start rule allows, and is assumed to last as long as the running one; the velocity
+    law gets it planner.velocity_lead_s past the tick's start (0: now). kalman_all:
     the filter takes in every EtoH and EinH estimate as it arrives, each with its own noise, and the
     estimate is the filter's (for now; predicted as above when prediction is on too), whatever the
     Master's mode (which still decides the velocity law's take-over).
@@ -277,7 +278,8 @@ def predict(
             position_planning(task), plan.seg_t_s, plan.n_segments, 0.0, pl.planning_s, pl.cycle_s
         )
         s_plan = predict_lib.predicted(pst, jnp.maximum(remaining, wait) + seg.duration_s)
-        return pst, Estimate(s_plan_m=s_plan, s_now_m=pst.p_m, s_ok=master_st.s_ok)
+        s_now = predict_lib.predicted(pst, pl.velocity_lead_s)  # the velocity law's aim, led (0: now)
+        return pst, Estimate(s_plan_m=s_plan, s_now_m=s_now, s_ok=master_st.s_ok)
 
 
 def plan(
