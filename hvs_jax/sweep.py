@@ -7,6 +7,9 @@ task: rates, tools, timing), and each group is cut into chunks of one compiled s
 The `--out` folder is a store (SQLite, `sweep.sqlite`): each finished chunk's rows are
 written in one transaction, beside the chunk's id, so a sweep killed at any point (even by
 SIGKILL, mid-write) keeps whole chunks only and a rerun runs the rest, nothing lost or repeated.
+The chunks are computed by an executor: this process (`LocalExecutor`, the default) or the
+workers of a Dask cluster (`hvs_jax.dask_executor`, `hvs sweep --executor dask`); either way
+this process alone writes the store, each chunk as it arrives, its rows by their plan position.
 The store keeps the spec's fingerprint (every setting, the chunking, seeds, modes, the base
 config, the package lock, the hash of the package's source): resuming under another spec or
 other code is refused, naming what differs (`fresh=True`, `hvs sweep --fresh`, starts over).
@@ -471,18 +474,21 @@ def results_csv(spec: SweepSpec, rows: list[dict]) -> str:
 # ------------------------------------------------------------------------- running
 
 
-def jobs(spec: SweepSpec) -> list[tuple]:
+def jobs(spec: SweepSpec, concurrent: int = 1) -> list[tuple]:
     """[(chunk id, experiment, static config, [(seq, setting, mode, seed, case)])] in plan order.
 
     Each group's compiled batch (the chunk) is checked against the machine's memory first
-    (`sizes.check`), before anything is compiled.
+    (`sizes.check`), before anything is compiled: `concurrent` chunks at once (the workers of a
+    local Dask cluster each hold one).
     """
     out, seq = [], 0
     for (exp_name, static), items in _rows_plan(spec).items():
         cfg_static = config_lib.replace(spec.base, {k: json.loads(v) for k, v in static})
         e0 = servo.build(exp_name, cfg_static, seed=0)
         per = sizes.loop_rollout_bytes(e0.task, loop.default_params(cfg_static), e0.scenarios)
-        sizes.check(parallel.padded_size(spec.chunk), per, f"sweep.chunk = {spec.chunk} ({exp_name})")
+        where = f" on {concurrent} local workers" if concurrent > 1 else ""
+        what = f"sweep.chunk = {spec.chunk} ({exp_name}){where}"
+        sizes.check(concurrent * parallel.padded_size(spec.chunk), per, what)
         cases = len(e0.labels)
         rows = []
         for si, mode, seed in items:
@@ -510,6 +516,38 @@ def _batch(spec: SweepSpec, cfg_static, builds: dict, rows: list[tuple]):
     return jax.tree.map(lambda x: x[p_idx], p_all), jax.tree.map(lambda x: x[sc_idx], sc_all)
 
 
+def builds_of(spec: SweepSpec, exp_name: str, cfg_static) -> dict:
+    """The experiment built for each of the spec's seeds (its Task and scenarios), for one static group."""
+    return {seed: servo.build(exp_name, cfg_static, seed=seed) for seed in spec.seeds}
+
+
+def compute_chunk(spec: SweepSpec, cid: str, exp_name: str, cfg_static, builds: dict, rows: list[tuple]) -> list[tuple]:
+    """One chunk's records, as `write_chunk` stores them: a pure function of its arguments
+    (run on the driver by the local executor, on a worker by `hvs_jax.dask_executor`)."""
+    task = builds[spec.seeds[0]].task
+    ps, scs = _batch(spec, cfg_static, builds, rows)
+    m = loop.run_batch(task, ps, scs, pad_to=spec.chunk)
+    return _records(cid, exp_name, rows, m)
+
+
+class LocalExecutor:
+    """The default executor: each chunk computed in this process, over its devices, in plan order."""
+
+    concurrent = 1  # chunks held in this machine's memory at once (`jobs`)
+
+    def chunks(self, spec: SweepSpec, todo: list):
+        """Yield (chunk id, records) of each job of `todo`, one after the other."""
+        compiled = {}  # (experiment, static group) -> the built scenarios of each seed
+        for cid, exp_name, cfg_static, rows in todo:
+            key = (exp_name, id(cfg_static))
+            if key not in compiled:
+                compiled[key] = builds_of(spec, exp_name, cfg_static)
+            yield cid, compute_chunk(spec, cid, exp_name, cfg_static, compiled[key], rows)
+
+    def info(self) -> dict:
+        return {"name": "local", "devices": parallel.n_devices()}
+
+
 def _records(cid: str, exp_name: str, rows: list[tuple], m: dict) -> list[tuple]:
     recs = []
     for j, (seq, si, mode, seed, c) in enumerate(rows):
@@ -530,9 +568,18 @@ def _records(cid: str, exp_name: str, rows: list[tuple], m: dict) -> list[tuple]
     return recs
 
 
-def run(spec: SweepSpec, out: Path, progress=None, max_chunks: int | None = None, fresh: bool = False) -> dict:
-    """Run (or resume) the sweep into the store in `out`; returns the summary (also exported)."""
-    work = jobs(spec)  # builds and size checks first: a refused sweep leaves nothing behind
+def run(
+    spec: SweepSpec, out: Path, progress=None, max_chunks: int | None = None, fresh: bool = False, executor=None
+) -> dict:
+    """Run (or resume) the sweep into the store in `out`; returns the summary (also exported),
+    with "code" and "executor" (what computed the chunks: `LocalExecutor`, the default, or a
+    `hvs_jax.dask_executor.DaskExecutor`) added.
+
+    Whatever computes the chunks, this process alone writes the store, one transaction per
+    chunk, as each arrives: rows are stored by their plan position, so results.csv and
+    summary.json do not depend on the order chunks finish in."""
+    executor = executor or LocalExecutor()
+    work = jobs(spec, executor.concurrent)  # builds and size checks first: a refused sweep leaves nothing behind
     out.mkdir(parents=True, exist_ok=True)
     refuse_exports_without_store(out, fresh)  # before the claim: a refused folder is left as it was
     _files.claim(out, "sweep")  # a folder of another command, or of files not a sweep's, is refused
@@ -551,12 +598,12 @@ def run(spec: SweepSpec, out: Path, progress=None, max_chunks: int | None = None
             con.close()
             raise StoreError(f"{out}: {_files.MARKER} not written ({e.strerror}): {_advice(out, e)}") from None
         try:
-            return _run(spec, out, con, work, progress, max_chunks)
+            return _run(spec, out, con, work, progress, max_chunks, executor)
         finally:
             con.close()
 
 
-def _run(spec: SweepSpec, out: Path, con: sqlite3.Connection, work: list, progress, max_chunks) -> dict:
+def _run(spec: SweepSpec, out: Path, con: sqlite3.Connection, work: list, progress, max_chunks, executor) -> dict:
     try:
         done = dict(con.execute("SELECT id, rollouts FROM chunks"))
     except sqlite3.Error as e:
@@ -567,26 +614,26 @@ def _run(spec: SweepSpec, out: Path, con: sqlite3.Connection, work: list, progre
     total_rollouts = sum(len(j[3]) for j in work)
     todo = [j for j in work if j[0] not in done]
     n_done = total_rollouts - sum(len(j[3]) for j in todo)
-    compiled = {}  # (experiment, static group) -> the built scenarios of each seed
-    with progress_lib.bar(total_rollouts, "sweep", "rollouts", initial=n_done) as bar:
-        for cid, exp_name, cfg_static, rows in todo[:max_chunks]:
-            key = (exp_name, id(cfg_static))
-            if key not in compiled:
-                compiled[key] = {seed: servo.build(exp_name, cfg_static, seed=seed) for seed in spec.seeds}
-            builds = compiled[key]
-            task = builds[spec.seeds[0]].task
-            ps, scs = _batch(spec, cfg_static, builds, rows)
-            m = loop.run_batch(task, ps, scs, pad_to=spec.chunk)
-            try:
-                write_chunk(con, cid, _records(cid, exp_name, rows, m))
-            except (sqlite3.Error, OSError) as e:
-                raise StoreError(
-                    f"{out}: chunk {cid} not written ({e}); {_kept(con, work)}: {_advice(out, e)}"
-                ) from None
-            n_done += len(rows)
-            bar.update(len(rows))
-            if progress:
-                progress(f"chunk {cid}: {n_done}/{total_rollouts} rollouts stored")
+    written = set(done)
+    source = executor.chunks(spec, todo[:max_chunks])  # a generator: computes nothing before it is read
+    try:
+        with progress_lib.bar(total_rollouts, "sweep", "rollouts", initial=n_done) as bar:
+            for cid, records in source:
+                if cid in written:  # a chunk computed twice (a task rerun after its worker was lost) is stored once
+                    continue
+                try:
+                    write_chunk(con, cid, records)
+                except (sqlite3.Error, OSError) as e:
+                    raise StoreError(
+                        f"{out}: chunk {cid} not written ({e}); {_kept(con, work)}: {_advice(out, e)}"
+                    ) from None
+                written.add(cid)
+                n_done += len(records)
+                bar.update(len(records))
+                if progress:
+                    progress(f"chunk {cid}: {n_done}/{total_rollouts} rollouts stored")
+    finally:
+        source.close()  # a cluster the executor started is shut down, its tasks cancelled
     try:
         rows = stored_rows(con)
     except sqlite3.Error as e:
@@ -607,6 +654,7 @@ def _run(spec: SweepSpec, out: Path, con: sqlite3.Connection, work: list, progre
                 f"{out}: {name} not written ({e.strerror}); {_kept(con, work)}, the previous {name} is kept: "
                 f"{_advice(out, e)} to export"
             ) from None
+    summary["executor"] = executor.info()  # for the caller's provenance; not in summary.json's body
     return summary
 
 

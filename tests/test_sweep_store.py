@@ -81,7 +81,10 @@ def test_sigkill_anywhere_then_resume(spec_dir, uninterrupted, tmp_path, capsys)
     mine = _csv_rows(out / "results.csv")
     assert len(mine) == 48 == len(set(mine))
     assert (out / "results.csv").read_bytes() == (ref_out / "results.csv").read_bytes()
-    assert json.loads((out / "summary.json").read_text()) == json.loads(json.dumps(ref_summary))
+    stored = json.loads((out / "summary.json").read_text())
+    stored.pop("provenance")  # how each run was made: its command line and times differ by design
+    body = {k: v for k, v in ref_summary.items() if k != "executor"}  # the run's executor: not in the body
+    assert stored == json.loads(json.dumps(body))
     names = sorted(x.name for x in out.iterdir())
     assert names == ["hvs_owner.json", "results.csv", "summary.json", "sweep.lock", "sweep.sqlite"]
 
