@@ -538,6 +538,7 @@ def cmd_sweep(args) -> int:
     from hvs_jax import sweep
     from hvs_jax._files import MARKER
 
+    executor = _sweep_executor(args)
     spec = sweep.load_spec(args.sweep, sets=args.set)
     out = out_dir(args.out, "sweep")
     try:  # exports without a store are not a sweep's: refused, the folder left as it was
@@ -547,7 +548,7 @@ def cmd_sweep(args) -> int:
             (out / MARKER).unlink(missing_ok=True)
             _MARKED.remove(out)
         raise
-    summary = sweep.run(spec, out, fresh=args.fresh)  # its bar: hvs_jax.progress
+    summary = sweep.run(spec, out, fresh=args.fresh, executor=executor)  # its bar: hvs_jax.progress
     for name, e in summary["experiments"].items():
         b = e["best"]
         if b:
@@ -556,6 +557,23 @@ def cmd_sweep(args) -> int:
             print(f"{name}: no setting has a {e['metric']} (no successful rollout, or none run yet)")
     print(f"wrote {out / 'summary.json'} and {out / 'results.csv'}")
     return 0
+
+
+def _sweep_executor(args):
+    """`hvs sweep`'s executor: None (local, no Dask import) or a DaskExecutor; UsageError on a bad mix."""
+    dask_opts = [o for o, v in (("--scheduler", args.scheduler), ("--workers", args.workers)) if v is not None]
+    if args.executor == "local":
+        if dask_opts:
+            raise UsageError(f"hvs sweep: {dask_opts[0]} needs --executor dask")
+        return None
+    if len(dask_opts) != 1:
+        raise UsageError(
+            "hvs sweep: --executor dask needs one of --scheduler ADDRESS (a running Dask scheduler) "
+            "and --workers N (a local cluster of N processes)"
+        )
+    from hvs_jax import dask_executor
+
+    return dask_executor.DaskExecutor(scheduler=args.scheduler, workers=args.workers)
 
 
 def cmd_tune(args) -> int:
@@ -673,6 +691,17 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="discard the sweep store --out holds (another spec's, or other code's) and start over; "
         "never files that are not a sweep's",
+    )
+    sw.add_argument(
+        "--executor",
+        choices=("local", "dask"),
+        default="local",
+        help="local: this process, over its devices (default); dask: chunks computed on Dask workers, "
+        "the store written here (docs/distributed.md)",
+    )
+    sw.add_argument("--scheduler", metavar="ADDRESS", help="with --executor dask: a running scheduler, tcp://HOST:PORT")
+    sw.add_argument(
+        "--workers", type=positive_int, metavar="N", help="with --executor dask: start a local cluster of N processes"
     )
     sw.set_defaults(fn=cmd_sweep)
 

@@ -7,6 +7,9 @@ included), so that a sweep's store runs in a subprocess (under `ulimit -f`, or s
 without compiling the loop. With FAKE_SLOW_COMPILE=K the K-th chunk (0-based) first prints
 "fake: compiling" on stderr and compiles a program of its own for a few seconds (a chain of
 1500 ops, unique to the process so that no compilation cache holds it).
+
+A Dask worker started with this file as its preload (`LocalCluster(preload=[this file])`, or
+DASK_DISTRIBUTED__WORKER__PRELOAD naming it) computes its chunks with the fake too (`dask_setup`).
 """
 
 import os
@@ -51,6 +54,11 @@ def fake_run_batch(task, ps, scs, pad_to=None):
         "einh_ticks": i,
         "lost_ticks": np.zeros(n, int),
     }
+
+
+def dask_setup(worker) -> None:
+    """Dask's preload hook, run in each worker process at its start: the fake batch there too."""
+    loop.run_batch = fake_run_batch
 
 
 if __name__ == "__main__":

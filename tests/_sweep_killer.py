@@ -8,6 +8,9 @@ sends this process SIGKILL (SIGSTOP with :STOP) at POINT of the K-th chunk this 
 between (committed). The sweep calls `sweep.write_chunk` once per computed chunk, so the points
 are reached by replacing that function here, from the test side: before the real one (compute),
 with a connection that signals before the middle row's INSERT (write), after it (between).
+
+`kill_worker_at` is run in each Dask worker of a test's cluster (`Client.run`): the first worker
+to compute a given chunk SIGKILLs itself mid-chunk (tests/test_dask_sweep.py).
 """
 
 import os
@@ -57,6 +60,27 @@ def install(at: str) -> None:
             fire()
 
     sweep.write_chunk = write_chunk
+
+
+def kill_worker_at(cid: str, marker: str) -> None:
+    """In a Dask worker: SIGKILL this process once it has computed chunk `cid`, before the rows
+    go back to the driver, if `marker` does not exist yet (created first, naming the pid: one
+    kill in all)."""
+    real = sweep.compute_chunk
+
+    def compute_chunk(spec, chunk_id, *args):
+        records = real(spec, chunk_id, *args)
+        if chunk_id == cid:
+            try:
+                fd = os.open(marker, os.O_WRONLY | os.O_CREAT | os.O_EXCL)
+            except FileExistsError:
+                return records
+            os.write(fd, f"{os.getpid()}\n".encode())
+            os.close(fd)
+            os.kill(os.getpid(), signal.SIGKILL)
+        return records
+
+    sweep.compute_chunk = compute_chunk
 
 
 if __name__ == "__main__":
