@@ -572,8 +572,8 @@ def run(
     spec: SweepSpec, out: Path, progress=None, max_chunks: int | None = None, fresh: bool = False, executor=None
 ) -> dict:
     """Run (or resume) the sweep into the store in `out`; returns the summary (also exported),
-    with "code" and "executor" (what computed the chunks: `LocalExecutor`, the default, or a
-    `hvs_jax.dask_executor.DaskExecutor`) added.
+    with "executor" (what computed the chunks: `LocalExecutor`, the default, or a
+    `hvs_jax.dask_executor.DaskExecutor`; in summary.json, its provenance block) added.
 
     Whatever computes the chunks, this process alone writes the store, one transaction per
     chunk, as each arrives: rows are stored by their plan position, so results.csv and
@@ -645,7 +645,7 @@ def _run(spec: SweepSpec, out: Path, con: sqlite3.Connection, work: list, progre
     summary["config"] = config_lib.to_dict(spec.base)  # the base config; each setting's keys in "settings"
     for name, write in (
         ("results.csv", lambda p: atomic_write_text(p, results_csv(spec, rows))),
-        ("summary.json", lambda p: _files.write_summary(p, summary)),
+        ("summary.json", lambda p: _files.write_summary(p, summary, executor=executor.info())),
     ):
         try:
             write(out / name)
@@ -654,7 +654,7 @@ def _run(spec: SweepSpec, out: Path, con: sqlite3.Connection, work: list, progre
                 f"{out}: {name} not written ({e.strerror}); {_kept(con, work)}, the previous {name} is kept: "
                 f"{_advice(out, e)} to export"
             ) from None
-    summary["executor"] = executor.info()  # for the caller's provenance; not in summary.json's body
+    summary["executor"] = executor.info()  # in summary.json's provenance block, not in its body
     return summary
 
 
