@@ -328,5 +328,4 @@ def run_batch(task: Task, params: LoopParams, scenarios: Scenario, pad_to: int |
         what = f"compiling the loop for {size} rollouts (cached on disk after the first run), then {what}"
     with progress.working(f"  {what}"):
         metrics = fn(*args)
-        host = {k: parallel.to_host(v)[:n] for k, v in dataclasses.asdict(metrics).items()}
-    return host
+        return {k: parallel.to_host(v)[:n] for k, v in dataclasses.asdict(metrics).items()}

@@ -38,9 +38,6 @@ class _NoBar:
     def update(self, n: int = 1) -> None:
         self.n += n
 
-    def set_postfix_str(self, s: str) -> None:
-        pass
-
 
 class Reporter:
     """Phase lines and bars on `stream` (stderr by default).
