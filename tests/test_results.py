@@ -75,6 +75,11 @@ def test_blank_in_the_csv_null_in_parquet_nan_in_pandas(tmp_path):
     table = pq.read_table(tmp_path / "results.parquet")
     assert table.column("time_to_goal_s").to_pylist() == [5.0, None]
     assert table.column("iterations").to_pylist() == [4, None]
+    table1 = tmp_path / "table1"  # hvs table1 writes the same per-rollout files
+    table1.mkdir()
+    _files.mark_folder(table1, "table1")
+    results.write(rows, table1)
+    assert hvs_jax.load_results(table1).attrs["command"] == "table1" and len(hvs_jax.load_results(table1)) == 2
     df = hvs_jax.load_results(tmp_path)
     assert df["time_to_goal_s"].iloc[0] == 5.0 and np.isnan(df["time_to_goal_s"].iloc[1])
     assert np.isnan(df["iterations"].iloc[1]) and df["success"].dtype == bool
