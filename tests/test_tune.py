@@ -25,6 +25,7 @@ TUNED_VALUES = {
     "planner.velocity_gain_1_s": 6.0,
     "planner.velocity_damping_m": 0.08,
     "planner.velocity_switch_m": 0.1,
+    "planner.velocity_lead_s": 0.2,
 }
 WEIGHT_RTOL = 1e-6  # 1 / v^2 in float32 on the device against float64 on the host, then cast
 
