@@ -475,12 +475,13 @@ def _table1_band(args, cfg, members, out, t0) -> int:
 
 def cmd_run(args) -> int:
     from hvs_jax import config as config_lib
-    from hvs_jax import loop, parallel, results, sizes
+    from hvs_jax import loop, parallel, progress, results, sizes
     from hvs_jax.experiments import servo, table1
 
     cfg = _config(args)
     out = out_dir(args.out, "run")
-    exp = _config_experiment(cfg, args.seed)
+    with progress.transient(f"hvs run: building {cfg.experiment.name}'s scenarios (seed {args.seed})"):
+        exp = _config_experiment(cfg, args.seed)
     modes = servo.MODES if args.mode == "both" else (args.mode,)
     per = sizes.loop_rollout_bytes(exp.task, loop.default_params(cfg), exp.scenarios)
     sizes.check(parallel.padded_size(len(exp.labels) * len(modes)), per, f"hvs run {exp.name}")
@@ -518,7 +519,8 @@ def cmd_record(args) -> int:
     spawn = args.spawn and record.display_available()
     if args.spawn and not spawn:
         _status(f"hvs record: no display (DISPLAY and WAYLAND_DISPLAY unset): saving only; view it with `rerun {out}`")
-    exp = _config_experiment(cfg, args.seed)
+    with progress.transient(f"hvs record: building {cfg.experiment.name}'s scenarios (seed {args.seed})"):
+        exp = _config_experiment(cfg, args.seed)
     if not 0 <= args.rollout < len(exp.labels):
         raise UsageError(f"--rollout {args.rollout}: {exp.name} has rollouts 0..{len(exp.labels) - 1}")
     with progress.working(
@@ -577,9 +579,10 @@ def _sweep_executor(args):
 
 
 def cmd_tune(args) -> int:
-    from hvs_jax import tune
+    from hvs_jax import progress, tune
 
-    spec = tune.load_spec(args.tune, sets=args.set, estimator=args.estimator)
+    with progress.transient(f"hvs tune: reading {args.tune} and checking its experiment"):
+        spec = tune.load_spec(args.tune, sets=args.set, estimator=args.estimator)
     out = out_dir(args.out, "tune")
     s = tune.run(spec, out, progress=_status)
     check = s["gradient_check"]

@@ -5,6 +5,9 @@ One reporter serves every command (`configure`, called by `hvs`'s main):
 - `phase(msg)`: one line ("compiling the loop for 44 rollouts (cached after the first run)").
 - `working(msg)`: a phase that takes a while; on a terminal its line is followed by a live
   elapsed-time counter until the block ends (an XLA compile gives no finer progress).
+- `transient(msg)`: on a terminal only, `msg` with the elapsed time, erased when the block ends:
+  for the first seconds of a command (building its scenarios), before any check that may still
+  refuse it in one line.
 - `bar(total, desc, unit)`: a bar over rollouts, chunks, steps or experiments, with rate and ETA.
 
 On a terminal, bars and counters redraw in place. When stderr is not a terminal (a log file, CI,
@@ -72,9 +75,25 @@ class Reporter:
         if not self.live:
             yield
             return
+        with self._counter("  {elapsed} elapsed"):
+            yield
+
+    @contextlib.contextmanager
+    def transient(self, msg: str):
+        """Live only: `msg` and the elapsed time, redrawn in place and erased when the block ends
+        (work that may still end in a one-line refusal, such as building the scenarios before a
+        size check: the refusal stays the only line). Not live: nothing."""
+        if not self.live:
+            yield
+            return
+        with self._counter(f"{msg}  {{elapsed}}"):
+            yield
+
+    @contextlib.contextmanager
+    def _counter(self, bar_format: str):
         from tqdm import tqdm
 
-        counter = tqdm(total=None, bar_format="  {elapsed} elapsed", file=self.stream, leave=False)
+        counter = tqdm(total=None, bar_format=bar_format, file=self.stream, leave=False)
         stop = threading.Event()
 
         def redraw():
@@ -135,6 +154,10 @@ def phase(msg: str) -> None:
 
 def working(msg: str):
     return _CURRENT.working(msg)
+
+
+def transient(msg: str):
+    return _CURRENT.transient(msg)
 
 
 def bar(total: int, desc: str, unit: str, initial: int = 0):

@@ -579,7 +579,8 @@ def run(
     chunk, as each arrives: rows are stored by their plan position, so results.csv and
     summary.json do not depend on the order chunks finish in."""
     executor = executor or LocalExecutor()
-    work = jobs(spec, executor.concurrent)  # builds and size checks first: a refused sweep leaves nothing behind
+    with progress_lib.transient(f"sweep: building {len(spec.experiments)} experiments' scenarios"):
+        work = jobs(spec, executor.concurrent)  # builds and size checks first: a refused sweep leaves nothing behind
     out.mkdir(parents=True, exist_ok=True)
     refuse_exports_without_store(out, fresh)  # before the claim: a refused folder is left as it was
     _files.claim(out, "sweep")  # a folder of another command, or of files not a sweep's, is refused

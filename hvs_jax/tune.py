@@ -581,6 +581,7 @@ def run(spec: TuneSpec, out: Path, progress=None) -> dict:
     `tune_optuna.tune`), the grid's best, held-out hard metrics; writes history.csv and summary.json."""
     say = progress or (lambda m: None)
     out.mkdir(parents=True, exist_ok=True)
+    say(f"tune {spec.experiment} ({spec.mode}): building the rollouts of seeds {list(spec.train_seeds)} (training)")
     defaults = {k: float(config_lib.get(spec.base, k)) for k in spec.params}
     scale = Scale.of(spec.params)
     u0 = scale.units([defaults[k] for k in spec.params])

@@ -70,6 +70,24 @@ def test_a_live_counter_runs_while_a_phase_works(monkeypatch):
     assert frames(out.getvalue())[0] == "compiling"
 
 
+def test_a_transient_line_shows_only_live_and_is_erased(monkeypatch):
+    monkeypatch.setattr(progress, "REFRESH_S", 0.01)
+    out = Terminal()
+    with progress.Reporter(stream=out).transient("building ball's scenarios"):
+        for _ in range(500):  # until it has redrawn, at most 5 s
+            if out.getvalue().count("building") >= 2:
+                break
+            threading.Event().wait(0.01)
+    shown = frames(out.getvalue())
+    assert shown[0].startswith("building ball's scenarios  00:0") and len(shown) >= 2
+    assert out.getvalue().endswith("\r") and shown[-1].startswith("building")  # the last draw, then erased
+    assert not out.getvalue().rstrip("\r").split("\r")[-1].strip()  # blanked: a refusal after it stays alone
+    quiet_log = io.StringIO()
+    with progress.Reporter(stream=quiet_log).transient("building"):
+        pass
+    assert quiet_log.getvalue() == ""  # off a terminal, nothing
+
+
 def test_off_a_terminal_one_line_per_phase_and_no_bar():
     out = io.StringIO()
     rep = progress.Reporter(stream=out)

@@ -132,7 +132,8 @@ def run(
     `per_rollout`, a list, is extended by every rollout's row (`results.rollout_rows`).
 
     Every experiment's count and memory are checked before anything runs."""
-    one = {name: servo.build(name, cfg, repeats=1, seed=seed) for name in experiments}
+    with progress_lib.transient(f"table1: building {len(experiments)} experiments' scenarios (seed {seed})"):
+        one = {name: servo.build(name, cfg, repeats=1, seed=seed) for name in experiments}
     if rollouts is None:
         repeats = {name: DEFAULT_REPEATS[name] for name in experiments}
     else:
