@@ -5,7 +5,6 @@ order the chunks arrive in; a worker of other code or other packages refused in 
 
 import json
 import os
-import sqlite3
 import subprocess
 import sys
 from pathlib import Path
@@ -18,6 +17,7 @@ TESTS = Path(__file__).parent
 FAKE = TESTS / "_fake_batch.py"
 sys.path.insert(0, str(TESTS))
 from _fake_batch import fake_run_batch  # noqa: E402
+from _store import stored_in  # noqa: E402
 
 from benchmarks.dask_scaling import summary_body  # noqa: E402  (summary.json less its provenance)
 
@@ -41,13 +41,6 @@ def cluster():
         n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None, preload=[str(FAKE)]
     ) as c:
         yield c
-
-
-def _stored(out):
-    with sqlite3.connect(out / sweep.STORE) as con:
-        chunks = [r[0] for r in con.execute("SELECT id FROM chunks")]
-        rows = con.execute('SELECT experiment, setting, mode, seed, "case" FROM rows').fetchall()
-    return chunks, rows
 
 
 def _error_lines(capsys) -> list[str]:
@@ -76,7 +69,7 @@ def test_chunks_in_any_order_and_twice_store_the_same_rows_once(sweep_spec_path,
     spec = sweep.load_spec(sweep_spec_path)
     s = sweep.run(spec, tmp_path / "out", executor=_Shuffled())
     assert s["complete"] and s["rollouts"] == {"done": 48, "total": 48}
-    chunks, rows = _stored(tmp_path / "out")
+    chunks, rows = stored_in(tmp_path / "out")
     assert sorted(chunks) == sorted(j[0] for j in sweep.jobs(spec)) and len(rows) == 48 == len(set(rows))
     _same_results(tmp_path / "out", fake_local)
 
@@ -107,7 +100,7 @@ def test_a_worker_of_other_code_or_packages_is_refused(
     err = _error_lines(capsys)
     assert len(err) == 1 and err[0].startswith("hvs: error: dask worker tcp://"), err
     assert says(real) in err[0] and err[0].endswith("restart the workers"), err
-    assert _stored(out) == ([], [])
+    assert stored_in(out) == ([], [])
 
 
 @pytest.mark.parametrize(

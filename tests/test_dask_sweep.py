@@ -10,7 +10,6 @@ loaded from the shared persistent compilation cache.
 
 import os
 import signal
-import sqlite3
 import subprocess
 import sys
 from pathlib import Path
@@ -24,6 +23,7 @@ ROOT = TESTS.parent
 KILLER = TESTS / "_sweep_killer.py"  # `hvs sweep`, SIGKILLed at one point of the store's writes
 sys.path.insert(0, str(TESTS))
 import _sweep_killer  # noqa: E402
+from _store import stored_in  # noqa: E402
 
 from benchmarks.dask_scaling import summary_body  # noqa: E402  (summary.json less its provenance)
 
@@ -40,16 +40,9 @@ def _argv(spec_path, out, cluster):
     return ["sweep", str(spec_path), "--out", str(out), "--executor", "dask", "--scheduler", cluster.scheduler_address]
 
 
-def _stored(out):
-    with sqlite3.connect(out / sweep.STORE) as con:
-        chunks = [r[0] for r in con.execute("SELECT id FROM chunks")]
-        rows = con.execute('SELECT experiment, setting, mode, seed, "case" FROM rows').fetchall()
-    return chunks, rows
-
-
 def _complete_and_same(out, sweep_one_shot):
     """Every chunk once, every row once, and the local executor's results.csv and summary.json."""
-    chunks, rows = _stored(out)
+    chunks, rows = stored_in(out)
     assert len(chunks) == 3 == len(set(chunks)) and len(rows) == 48 == len(set(rows))
     ref = sweep_one_shot[0]
     assert (out / "results.csv").read_bytes() == (ref / "results.csv").read_bytes()
@@ -71,7 +64,7 @@ def test_a_killed_driver_resumes_from_the_store(sweep_spec_path, sweep_one_shot,
     cmd = [sys.executable, str(KILLER), "between:0", *_argv(sweep_spec_path, out, cluster)]
     p = subprocess.run(cmd, env=dict(os.environ, PYTHONPATH=str(ROOT)), capture_output=True, text=True, timeout=600)
     assert p.returncode == -signal.SIGKILL, p.stderr[-2000:]
-    chunks, rows = _stored(out)
+    chunks, rows = stored_in(out)
     assert len(chunks) == 1 and len(rows) == 16
     assert cli.main(_argv(sweep_spec_path, out, cluster)) == 0, capsys.readouterr().err[-2000:]
     _complete_and_same(out, sweep_one_shot)

@@ -467,7 +467,7 @@ def test_a_file_size_limit_ulimit_f(fake, spec_file, tmp_path, capsys):
     script = f"ulimit -f 16 && exec {sys.executable} {FAKE} sweep {spec_file} --out {out}"
     env = dict(os.environ, PYTHONPATH=str(FAKE.parents[1]))
     r = subprocess.run(["bash", "-c", script], capture_output=True, text=True, env=env)
-    lines = [x for x in r.stderr.splitlines() if not x.startswith("[")]
+    lines = r.stderr.splitlines()
     assert r.returncode == 2 and len(lines) == 1 and "refused the write" in lines[0], r.stderr[-2000:]
     assert hvs(capsys, "sweep", spec_file, "--out", out)[0] == 0 and chunks_in(out) == 3
 

@@ -6,7 +6,6 @@ import json
 import os
 import shutil
 import signal
-import sqlite3
 import subprocess
 import sys
 from pathlib import Path
@@ -17,6 +16,8 @@ from hvs_jax import cli, sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 KILLER = Path(__file__).with_name("_sweep_killer.py")  # `hvs sweep`, signalled at one point of the store's writes
+sys.path.insert(0, str(KILLER.parent))
+from _store import stored_in  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -42,13 +43,6 @@ def _killed_at(spec_dir, out, at):
     assert p.returncode == -signal.SIGKILL, err[-2000:]
 
 
-def _stored(out):
-    with sqlite3.connect(out / sweep.STORE) as con:
-        chunks = [r[0] for r in con.execute("SELECT id FROM chunks")]
-        rows = con.execute('SELECT experiment, setting, mode, seed, "case" FROM rows').fetchall()
-    return chunks, rows
-
-
 def _csv_rows(path):
     with open(path) as f:
         return [tuple(r.values()) for r in csv.DictReader(f)]
@@ -58,14 +52,14 @@ def _csv_rows(path):
 def test_sigkill_anywhere_then_resume(spec_dir, uninterrupted, tmp_path, capsys):
     out = tmp_path / "out"
     _killed_at(spec_dir, out, "compute:0")  # chunk 0 computed, not written
-    assert _stored(out) == ([], [])
+    assert stored_in(out) == ([], [])
     _killed_at(spec_dir, out, "write:0")  # half of chunk 0's rows inserted, not committed
-    assert _stored(out) == ([], [])
+    assert stored_in(out) == ([], [])
 
     p = _start(spec_dir, out, "between:0:STOP")  # chunk 0 committed; the owner stops, holding the folder
     assert os.WIFSTOPPED(os.waitpid(p.pid, os.WUNTRACED)[1])
     try:
-        chunks, rows = _stored(out)
+        chunks, rows = stored_in(out)
         assert len(chunks) == 1 and len(rows) == 16
         assert cli.main(["sweep", str(spec_dir / "s.toml"), "--out", str(out)]) == 2  # a second writer
         err = capsys.readouterr().err.strip()
@@ -75,7 +69,7 @@ def test_sigkill_anywhere_then_resume(spec_dir, uninterrupted, tmp_path, capsys)
         p.communicate()
 
     assert cli.main(["sweep", str(spec_dir / "s.toml"), "--out", str(out)]) == 0  # resumes: chunks 1 and 2
-    chunks, rows = _stored(out)
+    chunks, rows = stored_in(out)
     assert len(chunks) == 3 and len(rows) == 48 == len(set(rows))
     ref_out, ref_summary = uninterrupted
     mine = _csv_rows(out / "results.csv")
@@ -122,7 +116,7 @@ def test_fresh_starts_over_and_old_folders_are_refused(spec_dir, uninterrupted, 
     shutil.copy(uninterrupted[0] / sweep.STORE, out / sweep.STORE)  # a whole sweep's store: cleared by fresh
     s = sweep.run(spec, out, fresh=True, max_chunks=0)
     assert s["rollouts"] == {"done": 0, "total": 48} and not s["complete"]
-    assert _stored(out) == ([], []) and len(_csv_rows(out / "results.csv")) == 0
+    assert stored_in(out) == ([], []) and len(_csv_rows(out / "results.csv")) == 0
 
 
 def test_a_chunk_beyond_memory_is_refused_before_compiling(spec_dir, tmp_path, capsys):

@@ -7,7 +7,6 @@ batch is tests/_fake_batch.py's).
 
 import dataclasses
 import itertools
-import sqlite3
 import sys
 from pathlib import Path
 from types import SimpleNamespace
@@ -25,6 +24,7 @@ from hvs_jax.sensing.detection import Detection
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _fake_batch import fake_run_batch  # noqa: E402  (tests/: the loop's batch without a compile)
+from _store import stored_in  # noqa: E402
 
 # ------------------------------------------------------------------ sensor latency (Sec. 3)
 
@@ -474,13 +474,6 @@ def store_log(monkeypatch):
     return log
 
 
-def _stored(out):
-    with sqlite3.connect(out / sweep.STORE) as con:
-        chunks = [r[0] for r in con.execute("SELECT id FROM chunks")]
-        rows = con.execute('SELECT experiment, setting, mode, seed, "case" FROM rows').fetchall()
-    return chunks, rows
-
-
 @pytest.fixture(scope="module")
 def resume_reference(resume_spec, tmp_path_factory):
     """The sweep run whole, once: (its job ids, its results.csv)."""
@@ -496,7 +489,7 @@ def _check_once(out, log, reference):
     ids, csv_bytes = reference
     assert len(ids) == 6 and len(set(ids)) == 6
     assert sorted(log.committed) == sorted(ids), "a chunk skipped or written twice"
-    chunks, rows = _stored(out)
+    chunks, rows = stored_in(out)
     assert sorted(chunks) == sorted(ids) and len(rows) == 96 == len(set(rows))
     assert (out / "results.csv").read_bytes() == csv_bytes
 
@@ -511,7 +504,7 @@ def test_a_sweep_interrupted_at_any_chunk_stores_each_chunk_once_after_resume(
     store_log.stop_at = k
     with pytest.raises(Interrupted):
         sweep.run(resume_spec, out)
-    assert len(_stored(out)[0]) == k == len(store_log.committed)
+    assert len(stored_in(out)[0]) == k == len(store_log.committed)
     summary = sweep.run(resume_spec, out)
     assert summary["complete"] and summary["rollouts"] == {"done": 96, "total": 96}
     _check_once(out, store_log, resume_reference)
