@@ -58,6 +58,8 @@ METRIC_OF = {
     "hand": "success_rate",
     "free": "success_rate",
     "moving": "success_rate",
+    "moving_hand": "success_rate",
+    "drifting_head": "success_rate",
 }
 COLUMNS = [
     "chunk",
@@ -113,7 +115,7 @@ def load_spec(path: str | Path, sets=()) -> SweepSpec:
     """Read and check a sweep file, a path or a shipped sweep's name (`config.resolve`; `sets`:
     --set items on its base config); ConfigError names what is wrong."""
     path = config_lib.resolve(path, "sweep")
-    t = spec_lib.read(path, "sweep", {"sweep", "grid", "random"})
+    t = spec_lib.read(path, "sweep", {"sweep", "grid", "random", "cases"})
     s = spec_lib.check_table(
         t.get("sweep", {}), "sweep", {"experiments", "modes", "seeds", "chunk", "config", "samples", "sample_seed"}
     )
@@ -130,8 +132,9 @@ def load_spec(path: str | Path, sets=()) -> SweepSpec:
         for k in table:
             if k in SET_BY_THE_SWEEP:
                 raise ConfigError(f"{section}.{k} cannot vary within a sweep: {SET_BY_THE_SWEEP[k]}")
+    cases = _cases(t.get("cases", []), grid, rnd)
     if grid:
-        settings = spec_lib.grid_settings(grid)
+        settings = spec_lib.grid_settings(grid, spec_lib.MAX_SETTINGS // max(len(cases), 1))
     elif rnd:
         n = spec_lib.integer(s, "samples", 16, 1, spec_lib.MAX_SETTINGS, "sweep")
         rng = np.random.default_rng(spec_lib.integer(s, "sample_seed", 0, 0, spec_lib.SEED_MAX - 1, "sweep"))
@@ -146,7 +149,34 @@ def load_spec(path: str | Path, sets=()) -> SweepSpec:
         if len(set(values)) < len(grid[k]):
             twice = next(json.loads(v) for i, v in enumerate(values) if v in values[:i])
             raise ConfigError(f"grid.{k} lists {twice!r} twice (as written or as the key's type reads it)")
+    if cases:  # each case crossed with every setting, case-major; a key a case leaves out: the base's value
+        checked = [_normalised(base, c) for c in cases]  # each case must make a valid config
+        table, case_keys = config_lib.to_dict(base), list(dict.fromkeys(k for c in cases for k in c))
+        filled = [_normalised(base, {k: _lookup(table, k) for k in case_keys} | c) for c in checked]
+        if len({json.dumps(c, sort_keys=True) for c in filled}) < len(filled):
+            raise ConfigError("two [[cases]] make the same setting (as written or as the keys' types read them)")
+        settings = [c | st for c in filled for st in settings]
     return SweepSpec(experiments, modes, seeds, tuple(settings), chunk, base)
+
+
+def _cases(cases, grid: dict, rnd: dict) -> list[dict]:
+    """The sweep file's [[cases]]: a list of tables, each dotted key -> one value (a controller, say,
+    named by the keys it sets), crossed with the [grid] or [random] settings; ConfigError if malformed."""
+    if not isinstance(cases, list) or not all(isinstance(c, dict) for c in cases):
+        raise ConfigError("'cases' must be an array of tables ([[cases]])")
+    for i, c in enumerate(cases):
+        if not c:
+            raise ConfigError(f"[[cases]] number {i + 1} sets no key")
+        for k, v in c.items():
+            if k in SET_BY_THE_SWEEP:
+                raise ConfigError(f"cases.{k} cannot vary within a sweep: {SET_BY_THE_SWEEP[k]}")
+            if k in grid or k in rnd:
+                raise ConfigError(
+                    f"cases.{k} is also in the {'grid' if k in grid else 'random'} section: set it in one"
+                )
+            if isinstance(v, (list, dict)):
+                raise ConfigError(f"cases.{k} must be one value (a case is one setting; a list belongs in [grid])")
+    return cases
 
 
 def _normalised(base: config_lib.Config, setting: dict) -> dict:
@@ -154,13 +184,14 @@ def _normalised(base: config_lib.Config, setting: dict) -> dict:
     (a float key's 10 as 10.0, an array as a list): the fingerprint and the chunks' ids see one
     spelling of each value."""
     table = config_lib.to_dict(config_lib.replace(base, setting))
-    out = {}
-    for k in setting:
-        node = table
-        for part in k.split("."):
-            node = node[part]
-        out[k] = node
-    return out
+    return {k: _lookup(table, k) for k in setting}
+
+
+def _lookup(table: dict, key: str):
+    """A config table's (`config.to_dict`) value of a dotted key."""
+    for part in key.split("."):
+        table = table[part]
+    return table
 
 
 def _check_bounds(base: config_lib.Config, key: str, v) -> None:

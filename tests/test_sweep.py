@@ -92,6 +92,13 @@ def test_a_success_tie_is_broken_by_the_shorter_time_to_goal(tmp_path):
         ('[grid]\n"goal.alpha" = [2.0]\n', "out of range"),
         ('[grid]\n"goal.alfa" = [0.5]\n', "unknown config key"),
         ('[grid]\n"goal.alpha" = [0.5]\n[random]\n"goal.alpha" = [0.5, 1.0]\n', "not both"),
+        ('[[cases]]\n"goal.alpha" = 0.5\n[grid]\n"goal.alpha" = [0.5]\n', "also in the grid section"),
+        ('[[cases]]\n"goal.alpha" = [0.5, 0.6]\n', "must be one value"),
+        ('[[cases]]\n"goal.alpha" = 0.5\n[[cases]]\n"goal.alpha" = 0.50\n', "the same setting"),
+        ('[[cases]]\n"goal.alfa" = 0.5\n', "unknown config key"),
+        ('[[cases]]\n"master.mode" = "hybrid"\n', "cannot vary within a sweep"),
+        ("[[cases]]\n", "sets no key"),
+        ("cases = 3\n", "array of tables"),
     ],
 )
 def test_bad_sweep_files(tmp_path, text, fragment):
@@ -99,6 +106,26 @@ def test_bad_sweep_files(tmp_path, text, fragment):
     p.write_text(text)
     with pytest.raises(ConfigError, match=fragment):
         sweep.load_spec(p)
+
+
+def test_cases_cross_the_grid_each_with_every_key_any_case_sets(tmp_path):
+    """[[cases]] x [grid], case-major: a key one case leaves out takes the base config's value, so
+    every setting names the same keys (the controllers of sweeps/moving_*.toml)."""
+    p = tmp_path / "cases.toml"
+    p.write_text(
+        "[sweep]\nchunk = 22\n"
+        '[[cases]]\n"planner.planning" = "stop_and_go"\n'
+        '[[cases]]\n"planner.planning" = "velocity"\n"planner.velocity_gain_1_s" = 16\n'
+        '[grid]\n"experiment.target_speed_m_s" = [0.0, 0.2]\n'
+    )
+    spec = sweep.load_spec(p, sets=["planner.velocity_gain_1_s=8"])
+    assert list(spec.settings) == [
+        {"planner.planning": p, "planner.velocity_gain_1_s": k, "experiment.target_speed_m_s": v}
+        for p, k in (("stop_and_go", 8.0), ("velocity", 16.0))  # the base's (with --set), and the case's
+        for v in (0.0, 0.2)
+    ]
+    plan = sweep._rows_plan(spec)  # planning and the speed are static: a group per setting, in order
+    assert [rows for rows in plan.values()] == [[(si, "hybrid", 0)] for si in range(4)]
 
 
 def _summary_by_filter(spec, rows):
