@@ -645,6 +645,16 @@ class PlannerConfig:
         10.0,
         role=TRACED,
     )
+    velocity_converged: str = param(
+        "still",
+        "-",
+        "assumed (beyond the paper): planning=velocity, what the law's convergence (and the gripper's release) "
+        "asks: 'still' = the commanded tip within goal.near_m of one point for velocity_settle_s (a target at "
+        "rest); 'tracking' = within goal.near_m of the law's aim for that long, the aim moving with the target "
+        "(a delivery to a moving palm) (docs/fidelity.md F-ns-velocity-tracking)",
+        choices=("still", "tracking"),
+        role=STATIC,
+    )
     path: str = param(
         "cartesian",
         "-",
@@ -668,9 +678,10 @@ class ExperimentConfig:
     name: str = param(
         "ball",
         "-",
-        "paper Sec. 3.2 ball, 3.3 bullseye, 3.4 straw, 3.5 hand; free motion; moving: beyond the paper, the ball "
-        "carried without pause (docs/fidelity.md F-3-experiments)",
-        choices=("ball", "bullseye", "straw", "hand", "free", "moving"),
+        "paper Sec. 3.2 ball, 3.3 bullseye, 3.4 straw, 3.5 hand; free motion; beyond the paper: moving, the ball "
+        "carried without pause; moving_hand, the hand never pausing; drifting_head, the face drifting "
+        "(docs/fidelity.md F-3-experiments)",
+        choices=("ball", "bullseye", "straw", "hand", "free", "moving", "moving_hand", "drifting_head"),
         role=STATIC,
     )
     target_speed_m_s: float = param(

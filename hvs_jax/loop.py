@@ -74,6 +74,7 @@ class Task:
     path: str | None = None  # cartesian | joint; None: planner.path
     action_end: str | None = None  # converged | contact (metrics.ACTION_ENDS); None: experiment.action_end
     prediction: str | None = None  # off | constant_velocity (sensing.predict); None: master.prediction
+    velocity_converged: str | None = None  # still | tracking (planning = velocity); None: planner.velocity_converged
 
     def __post_init__(self):
         cfg = self.wc.config.planner
@@ -82,6 +83,7 @@ class Task:
         object.__setattr__(self, "path", self.path or cfg.path)
         object.__setattr__(self, "action_end", self.action_end or self.wc.config.experiment.action_end)
         object.__setattr__(self, "prediction", self.prediction or self.wc.config.master.prediction)
+        object.__setattr__(self, "velocity_converged", self.velocity_converged or cfg.velocity_converged)
         if self.prediction not in predict.PREDICTIONS:
             raise ValueError(f"unknown prediction {self.prediction!r} (known: {', '.join(predict.PREDICTIONS)})")
 

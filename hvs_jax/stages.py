@@ -385,7 +385,9 @@ def _velocity_law(task: Task, p: LoopParams, st: Arm, x: ExecuteInputs) -> tuple
     held = x.plan_before.hold(r_next.q_cmd_rad, y_end, a_end, wc.config.sim.tick_s)
     plan_st = jax.tree.map(lambda a, b: jnp.where(running, a, b), held, plan_st)
     planned = dataclasses.replace(planned, boundary=planned.boundary & ~running, plan_now=planned.plan_now & ~running)
-    dwell, anchor = rate.dwell_step(r.dwell_ticks, r.anchor_m, y_cmd, st.rate.engaged & engaged, p.goal.near_m)
+    tracking = task.velocity_converged == "tracking"  # the dwell about the moving aim, not a point
+    anchor_in = aim if tracking else r.anchor_m
+    dwell, anchor = rate.dwell_step(r.dwell_ticks, anchor_in, y_cmd, st.rate.engaged & engaged, p.goal.near_m)
     rate_st = r_next.replace(a_goal=g.a, running=running, engaged=engaged, dwell_ticks=dwell, anchor_m=anchor)
     return Arm(qpos=qpos, qvel=qvel, rate=rate_st), Executed(plan=plan_st, planned=planned)
 
@@ -431,9 +433,12 @@ def measure(
         still = master_st.s_ok & goal_lib.final_approach(plan_before.y_goal_m, aim_now, p.goal.near_m)
         settled = plan_before.settled() & still
         if task.planning == "velocity":  # or the law has held the tip at the aim (planner.rate)
-            settled = settled | inputs.rate_before.settled(settle_ticks(v.planner.velocity_settle_s, tick_s))
+            law_settled = inputs.rate_before.settled(settle_ticks(v.planner.velocity_settle_s, tick_s))
+            settled = settled | law_settled
+            if task.velocity_converged == "tracking":  # converged on the moving aim: it needs no
+                still = still | law_settled  # agreement with a rest point (there is none on a moving palm)
         release, near_centre = None, False
-        if deliver:  # one release, once servoing has converged on the hand at rest (Sec. 3.5)
+        if deliver:  # one release, once servoing has converged on the hand (at rest, or tracked: above)
             release = metrics_lib.release_step(state.released, settled, still)
             ok, bad = metrics_lib.deliver_outcome(ok, release)
             near_centre = metrics_lib.within_radius(tip, aim)

@@ -113,6 +113,7 @@ def _static_fingerprint(cfg: C.Config, monkeypatch) -> tuple:
         task.execution,
         task.action_end,
         task.prediction,
+        task.velocity_converged,
         s.fusion,
         s.hysteresis_on,
         s.pattern.shape,  # sim.kinect_rays

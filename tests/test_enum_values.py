@@ -27,7 +27,12 @@ HORIZON_S = 0.4  # four ticks: every stage runs, the Kinects fire, a plan is mad
 
 ENUM_KEYS = [k for k in C.keys() if C.field_meta(k)["choices"]]
 MODES = C.field_meta("master.mode")["choices"]
-TOOL_OF = {"straw": "straw", "hand": "gripper"}  # servo.build's tool by experiment; the others: touch
+TOOL_OF = {
+    "straw": "straw",
+    "hand": "gripper",
+    "drifting_head": "straw",
+    "moving_hand": "gripper",
+}  # servo.build's tool by experiment; the others: touch
 
 # Each value of a key in one program; values that interact in the code share a program
 # (prediction and kalman_all: the Kalman filter; ball_order: the ball only).
@@ -42,9 +47,13 @@ PROGRAMS = {
     },
     "bullseye": {"sim.integrator": "rk4", "master.fusion": "inverse_variance", "planner.path": "joint"},
     "straw": {"sim.physics": "workcell"},
-    "hand": {"planner.planning": "velocity"},
+    "hand": {"planner.planning": "velocity", "planner.velocity_converged": "tracking"},
     "free": {"planner.execution": "kinematic"},
     "moving": {"master.prediction": "constant_velocity", "master.fusion": "kalman_all"},
+    # the beyond-the-paper targets on their base experiments' values: the same program (HLO) as
+    # straw's and hand's, so the compile cache serves them
+    "moving_hand": {"planner.planning": "velocity", "planner.velocity_converged": "tracking"},
+    "drifting_head": {"sim.physics": "workcell"},
 }
 
 
@@ -60,6 +69,7 @@ def test_the_enum_keys_are_the_ones_covered():
         "planner.planning",
         "planner.path",
         "planner.execution",
+        "planner.velocity_converged",
         "experiment.name",
         "experiment.ball_order",
         "experiment.action_end",

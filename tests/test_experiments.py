@@ -9,7 +9,9 @@ import pytest
 import hvs_jax
 from hvs_jax import cli, stats, workcell
 from hvs_jax import config as C
-from hvs_jax.experiments import servo, table1
+from hvs_jax.experiments import common, drifting_head, servo, table1
+from hvs_jax.experiments import hand as hand_lib
+from hvs_jax.experiments import straw as straw_lib
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -68,6 +70,45 @@ def test_moving_starts_away_from_the_tip():
     assert exp.task.action_end == "contact" and (np.asarray(exp.scenarios.goal_tick) == 0).all()
 
 
+def test_a_tour_through_points_never_pauses_and_passes_each_in_order():
+    pts = np.array([[0.0, 0.0, 0.5], [0.3, 0.0, 0.5], [0.3, 0.3, 0.5], [0.0, 0.3, 0.6]], np.float32)
+    speed, tick_s, n = 0.1, 0.1, 400  # 40 s at 10 cm/s: 4 m, more than three laps of the ~1.3 m tour
+    path = common.through_points(pts, n, tick_s, speed)
+    step = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    assert path.shape == (n, 3) and np.allclose(path[0], pts[0])
+    assert step.max() <= speed * tick_s * (1 + 1e-4) and step.min() > 0.8 * speed * tick_s  # never pauses
+    lap = path[:125]  # the first lap (~1.3 m at 1 cm a tick)
+    near = [int(np.argmin(np.linalg.norm(lap - p, axis=1))) for p in pts]
+    assert near == sorted(near) and max(np.linalg.norm(path[i] - p) for i, p in zip(near, pts)) < speed * tick_s
+    np.testing.assert_allclose(common.through_points(pts, 5, tick_s, 0.0), np.tile(pts[0], (5, 1)))
+
+
+def test_the_moving_hand_leaves_the_previous_location_and_never_stops():
+    exp = servo.build("moving_hand", C.load(ROOT / "configs" / "moving_hand.toml"))
+    paths = np.asarray(exp.scenarios.target_pos_m)
+    locs = hand_lib.LOCATIONS_M
+    np.testing.assert_allclose(paths[:, 0], np.roll(locs, 1, axis=0), atol=1e-6)  # action i from location i - 1
+    speed = np.linalg.norm(np.diff(paths, axis=1), axis=2) / exp.task.wc.config.sim.tick_s
+    assert speed.min() > 0.08 and speed.max() < 0.1 * (1 + 1e-4)  # the config's 10 cm/s, no pause
+    passes = np.linalg.norm(paths - locs[:, None], axis=2).min(axis=1)
+    assert passes.max() < 0.01  # each action's hand passes through its own location
+    assert exp.task.criterion == "deliver" and (np.asarray(exp.scenarios.goal_tick) == 0).all()
+    np.testing.assert_allclose(np.asarray(exp.scenarios.q0), np.asarray(servo.build("hand").scenarios.q0))
+
+
+def test_the_drifting_head_stays_within_its_sway_of_each_placement():
+    exp = servo.build("drifting_head", C.load(ROOT / "configs" / "drifting_head.toml"))
+    paths = np.asarray(exp.scenarios.target_pos_m)
+    rest = np.repeat(straw_lib.FACES_M, len(straw_lib.STARTS_M), axis=0)
+    np.testing.assert_allclose(paths[:, 0], rest)
+    assert (np.abs(paths - rest[:, None]) <= drifting_head.DRIFT_HALF_M + 1e-6).all()
+    step = np.linalg.norm(np.diff(paths, axis=1), axis=2) / exp.task.wc.config.sim.tick_s
+    assert step.max() < 0.03 * (1 + 1e-4) and np.median(step) > 0.97 * 0.03  # the config's 3 cm/s
+    straw = servo.build("straw")
+    np.testing.assert_allclose(np.asarray(exp.scenarios.q0), np.asarray(straw.scenarios.q0))
+    assert exp.task.criterion == straw.task.criterion == "mouth"
+
+
 def test_start_poses_are_solved_once_per_kinematics():
     """servo._ik_starts reuses a solve when the arm's kinematics and the inputs are the same
     (configs differing elsewhere), solves again when the kinematics differ (another mount
@@ -99,7 +140,16 @@ def test_every_experiment_config_builds(name):
     n = len(exp.labels)
     assert exp.scenarios.q0.shape == (n, 6) and exp.scenarios.target_pos_m.shape == (n, exp.task.n_ticks, 3)
     assert np.all(np.isfinite(np.asarray(exp.scenarios.q0)))
-    expected = {"ball": 22, "bullseye": 24, "straw": 24, "hand": 12, "free": 8, "moving": 22}[name]
+    expected = {
+        "ball": 22,
+        "bullseye": 24,
+        "straw": 24,
+        "hand": 12,
+        "free": 8,
+        "moving": 22,
+        "moving_hand": 12,
+        "drifting_head": 24,
+    }[name]
     assert n == expected  # the paper's protocol sizes (bulls-eye: 3 x 4 x 2; straw: 24; hand: 12)
 
 

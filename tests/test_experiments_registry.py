@@ -17,7 +17,20 @@ def scratch_registry(monkeypatch):
 
 
 def test_every_experiment_has_a_builder_in_the_order_of_old():
-    assert servo.EXPERIMENTS == ("ball", "bullseye", "straw", "hand", "free", "moving") == registry.EXPERIMENTS
+    assert (
+        servo.EXPERIMENTS
+        == (
+            "ball",
+            "bullseye",
+            "straw",
+            "hand",
+            "free",
+            "moving",
+            "moving_hand",
+            "drifting_head",
+        )
+        == registry.EXPERIMENTS
+    )
     assert servo.EXPERIMENTS[: len(servo.PAPER_EXPERIMENTS)] == servo.PAPER_EXPERIMENTS
     for name in servo.EXPERIMENTS:
         b = registry.builder(name)
@@ -31,7 +44,7 @@ def test_every_experiment_has_a_builder_in_the_order_of_old():
 
 
 def test_unknown_experiment_is_refused_as_before():
-    known = "ball, bullseye, straw, hand, free, moving"
+    known = "ball, bullseye, straw, hand, free, moving, moving_hand, drifting_head"
     with pytest.raises(ValueError, match=rf"^unknown experiment 'juggle' \(known: {known}\)$"):
         servo.build("juggle")
     with pytest.raises(ValueError, match=r"^unknown experiment 'juggle'"):

@@ -238,6 +238,26 @@ def test_the_stillness_clock_counts_still_ticks_and_restarts_on_a_move():
     assert int(n) == 0
 
 
+def test_the_tracking_clock_follows_a_moving_aim_where_the_stillness_clock_restarts():
+    # planner.velocity_converged: "still" carries the anchor (a point the tip rests at); "tracking"
+    # passes the law's aim as the anchor each tick (stages._velocity_law). A tip trailing an aim that
+    # moves 1 cm a tick by 0.5 cm counts up in tracking and restarts every third tick when still.
+    near, lag = 0.02, jnp.array([-0.005, 0.0, 0.0])
+    aims = [jnp.array([0.4 + 0.01 * k, 0.1, 0.6]) for k in range(8)]
+    n_track = n_still = jnp.int32(0)
+    anchor = aims[0] + lag
+    track, still = [], []
+    for aim in aims:
+        n_track, _ = rate.dwell_step(n_track, aim, aim + lag, True, near)
+        n_still, anchor = rate.dwell_step(n_still, anchor, aim + lag, True, near)
+        track.append(int(n_track))
+        still.append(int(n_still))
+    assert track == [1, 2, 3, 4, 5, 6, 7, 8]
+    assert max(still) <= 3 and still.count(0) >= 2  # the tip leaves each anchor after 2 cm of motion
+    n_far, _ = rate.dwell_step(jnp.int32(5), aims[0], aims[0] + 3 * lag * 2, True, near)  # 3 cm behind
+    assert int(n_far) == 0
+
+
 def test_the_law_has_settled_after_exactly_settle_ticks_still_ticks():
     st = rate.RateState.init(jnp.zeros(6), jnp.array([0.0, 1.0, 0.0]))
     at = lambda n, engaged=True: bool(st.replace(engaged=jnp.array(engaged), dwell_ticks=jnp.int32(n)).settled(5))  # noqa: E731

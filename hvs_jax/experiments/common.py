@@ -108,6 +108,18 @@ def smooth_path(
     return np.stack([np.interp(s, arc, line[:, k]) for k in range(3)], axis=1).astype(np.float32)
 
 
+def through_points(points_m, n_ticks: int, tick_s: float, speed_m_s: float) -> np.ndarray:
+    """(n_ticks, 3): a target leaving points_m[0] at tick 0 and carried at a constant speed_m_s,
+    never pausing, along the Catmull-Rom spline through points_m (P, 3) in order and round again
+    (the closed tour, as many times as the horizon needs); speed 0 holds points_m[0]."""
+    P = np.asarray(points_m, np.float64)
+    laps = 1 + int(n_ticks * tick_s * speed_m_s / max(np.linalg.norm(np.diff(P, axis=0), axis=1).sum(), 1e-9))
+    line = catmull_rom(np.concatenate([np.tile(P, (laps + 1, 1)), P[:1]]))
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
+    s = np.arange(n_ticks) * tick_s * speed_m_s
+    return np.stack([np.interp(s, arc, line[:, k]) for k in range(3)], axis=1).astype(np.float32)
+
+
 # Start poses solved in this process, by a digest of all that the IK reads (`_ik_key`): builds
 # whose configs differ only outside the arm's kinematics (horizon, seed, rates, execution, ...)
 # share them; the op-by-op IK costs 2-4 s on 2 cores per build.

@@ -50,7 +50,7 @@ from hvs_jax.experiments.common import (  # noqa: F401  (re-exported: servo's na
 MODES = ("hybrid", "kinect_only")
 PAPER_EXPERIMENTS = ("ball", "bullseye", "straw", "hand", "free")  # Table 1 and Sec. 3.4-3.5 (and free motion)
 # Every registered experiment, in registry order (the package's import registers them all first):
-# PAPER_EXPERIMENTS, then moving (beyond the paper, a target that never stops).
+# PAPER_EXPERIMENTS, then moving, moving_hand and drifting_head (beyond the paper: targets that never stop).
 EXPERIMENTS = registry.names()
 _NOT_REPORTED = dict(success_rate=None, time_to_goal_s=None, iterations=None, accuracy_mm=None)
 # Paper Table 1 and Sec. 3.4-3.5 (None: not reported), (experiment, mode) -> row, from each
