@@ -168,7 +168,7 @@ def velocity_run(wc):
     f = jax.jit(jax.vmap(lambda p, s: loop.rollout(task, p, s, trace=True)))
     first = jax.tree.map(np.asarray, f(params, scs))
     again = jax.tree.map(np.asarray, f(params, scs))
-    return dict(task=task, p=p, first=first, again=again)
+    return dict(task=task, p=p, first=first, again=again, f=f, home_tip=home_tip)
 
 
 @pytest.mark.e2e
@@ -370,3 +370,99 @@ def test_the_delay_inside_the_loop_oscillates_on_the_arm_where_the_world_frame_l
     assert _sign_changes(relative) >= 4 and np.abs(relative[-200:]).max() > 1e-3
     slow = _delayed_loop(wc, arm, 0.03, delay, 1, step, world_frame=False)[delay:]  # K dt below its 0.041
     assert np.abs(slow[-100:]).max() < 0.1 * np.abs(slow).max()  # decays
+
+
+# ---- the law with the sensors' delays in the full loop (docs/beyond.md, "Stability")
+
+LOOP_SPEED_M_S = 0.02  # m/s along x: slow enough that no joint limit acts on the law
+STEADY = slice(40, N_TICKS)  # the last 4 s: the law has taken over (from the first estimate) and settled
+LOOP_GAINS_1_S = (4.0, 16.0, 62.5)  # K dt = 0.032 (the default), 0.128 and 0.5: all below 1
+STATIC_BAND_M = 0.005  # a static target: the tip stays within this of the Master's estimate (its jitter 1-4 mm)
+GAIN_LAG_RTOL = 0.15  # the lag's 1/K term between two gains
+STEADY_ATOL_M = 5e-4  # the moving target's mean lag, one 2 s half of STEADY against the other
+SERVO_LAG_MAX_S = 0.1  # the physical tip behind the commanded one (MJX servos): positive, below this
+SERVO_LAG_SPREAD_S = 0.02  # and the same at every gain: a tracking delay outside the law's loop
+AGE_ATOL_S = 0.1  # the estimate's age: the Kinects' bias of the ball drifts by ~1 mm along its path (fixed views)
+
+
+def _tick_held_law_lag_s(k_1_s, delay, every, tick_s, dt_s, n_ticks=200):
+    """The law's mean lag behind its estimate, read at tick starts, as the full loop runs it, in s of
+    target motion: the linear law y_{c+1} = y_c + K dt (s - y_c) at every control instant c dt of the
+    tick (12 or 13 of 8 ms in 0.1 s), s the Master's estimate at the tick's start, held over the tick:
+    the frame fired at the last firing (every `every` ticks) at or before tick - delay, of a target
+    moving at 1 m/s. numpy, from the schedule alone."""
+    y, c, lags = 0.0, 0, []
+    for k in range(n_ticks):
+        s = ((k - delay) // every) * every * tick_s
+        lags.append(s - y)
+        while c * dt_s < (k + 1) * tick_s - 1e-9:
+            y += k_1_s * dt_s * (s - y)
+            c += 1
+    return float(np.mean(lags[n_ticks // 2 :]))
+
+
+def _loop_runs(wc, velocity_run, mode):
+    """The velocity_run program (no new compile) on a static and a moving ball, perfect sensors, the
+    law engaged from the first estimate (planner.velocity_switch_m 2 m), at each of LOOP_GAINS_1_S:
+    {K: (Metrics, Trace)}, rollout 0 static, 1 moving at LOOP_SPEED_M_S along x."""
+    from test_loop import perfect_params
+
+    f, tick = velocity_run["f"], wc.config.sim.tick_s
+    start = velocity_run["home_tip"] + BALL_OFFSET_M
+    t = np.arange(N_TICKS)[:, None] * tick
+    paths = [np.broadcast_to(start, (N_TICKS, 3)), start + t * np.array([LOOP_SPEED_M_S, 0.0, 0.0])]
+    scs = loop.Scenario(
+        q0=jnp.broadcast_to(jnp.asarray(wc.home_q, jnp.float32), (2, 6)),
+        target_pos_m=jnp.asarray(np.stack(paths), jnp.float32),
+        target_quat=jnp.broadcast_to(jnp.array([1.0, 0.0, 0.0, 0.0], jnp.float32), (2, 4)),
+        key=jnp.stack([jax.random.PRNGKey(3), jax.random.PRNGKey(3)]),
+        goal_tick=jnp.zeros(2, jnp.int32),
+    )
+    base = loop.with_mode(perfect_params(velocity_run["p"]), mode)
+    out = {}
+    for k in LOOP_GAINS_1_S:
+        p = loop.replace_values(base, {"planner.velocity_gain_1_s": k, "planner.velocity_switch_m": 2.0})
+        out[k] = jax.tree.map(np.asarray, f(jax.tree.map(lambda x: jnp.stack([x, x]), p), scs))
+    assert f._cache_size() == 1, "the runs must reuse velocity_run's program, not compile another"
+    return out
+
+
+@pytest.mark.e2e
+@pytest.mark.parametrize("mode", ["hybrid", "kinect_only"])
+def test_the_full_loop_keeps_the_delay_out_of_the_laws_loop(wc, velocity_run, mode):
+    """docs/beyond.md, "Stability", through the whole loop under physics: the sensors' latencies (EinH
+    0.1 s at 10 Hz, the Kinects 0.3 s at 5 Hz), the sense stage's delay lines, the Master (hybrid:
+    EtoH, then EinH; kinect_only: EtoH throughout) and the law, on the ball's world-frame estimate.
+
+    - A static ball: at K dt = 0.032, 0.128 and 0.5 the tip closes on the Master's estimate and stays
+      within a few mm of it. K = 16 and 62.5 1/s are beyond the bound a delay inside the loop would
+      set (14.5 1/s at 0.104 s, 5.1 1/s at 0.304 s), where the arm falls into a ~6 cm limit cycle
+      (test_the_delay_inside_the_loop_oscillates_on_the_arm_where_the_world_frame_law_converges).
+    - A ball moving at 2 cm/s: a steady lag. The tip's lag behind the estimate it follows is the
+      law's on the tick-held estimate (numpy) plus a tracking delay of the servos the same at every
+      gain; the estimate's own lag is the target's motion over its age (the delay and the frame's
+      hold). So the delay costs a lag of v times the age, and does not change the law's dynamics."""
+    runs = _loop_runs(wc, velocity_run, mode)
+    sim, sched = wc.config.sim, velocity_run["task"].schedule
+    v, tick, dt = LOOP_SPEED_M_S, sim.tick_s, sim.control_dt_s
+    for delay_s in DELAY_S:
+        assert LOOP_GAINS_1_S[1] * dt > _in_loop_bound(round(delay_s / dt))
+    delay, every = (
+        (sched.stereo_delay, sched.stereo_every) if mode == "hybrid" else (sched.kinect_delay, sched.kinect_every)
+    )
+    law_lag, servo = {}, {}
+    for k, (_, tr) in runs.items():
+        assert tr.velocity_law[:, STEADY].all()
+        assert (tr.mode[:, STEADY] == (master.EINH if mode == "hybrid" else master.ETOH)).all()
+        static = np.linalg.norm(tr.s_m[0, STEADY] - tr.tip_m[0, STEADY], axis=1)
+        assert static.max() < STATIC_BAND_M, (k, static.max())
+        behind = tr.s_m[1, :, 0] - tr.tip_m[1, :, 0]  # the moving ball: the tip behind the estimate
+        halves = behind[40:60].mean(), behind[60:80].mean()
+        assert abs(halves[0] - halves[1]) < STEADY_ATOL_M, (k, halves)
+        law_lag[k] = behind[STEADY].mean()
+        servo[k] = law_lag[k] / v - _tick_held_law_lag_s(k, delay, every, tick, dt)
+        assert 0.0 < servo[k] < SERVO_LAG_MAX_S, (k, servo[k])
+        age = ((tr.target_m[1] - tr.s_m[1]) - (tr.target_m[0] - tr.s_m[0]))[STEADY, 0].mean() / v
+        assert abs(age - (delay + (every - 1) / 2) * tick) < AGE_ATOL_S, (k, age)
+    assert max(servo.values()) - min(servo.values()) < SERVO_LAG_SPREAD_S, servo
+    np.testing.assert_allclose(law_lag[4.0] - law_lag[16.0], v * (1 / 4.0 - 1 / 16.0), rtol=GAIN_LAG_RTOL)
