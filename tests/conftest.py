@@ -61,6 +61,7 @@ def sweep_one_shot(sweep_spec_path, tmp_path_factory):
 # do. (Without --no-loadscope-reorder xdist orders the files by their number of tests instead.)
 SLOW_FILES_FIRST = (
     "test_enum_values.py",
+    "test_rate.py",  # ~3 min cold with the lead's loop program (2026-12-22, 2 shared cores)
     "test_physics.py",
     "test_tune.py",
     "test_parallel.py",
@@ -70,7 +71,6 @@ SLOW_FILES_FIRST = (
     "test_loop.py",
     "test_dask_executor.py",
     "test_batching.py",
-    "test_rate.py",
     "test_readme.py",
     "test_experiments.py",
     "test_relax.py",

@@ -466,3 +466,91 @@ def test_the_full_loop_keeps_the_delay_out_of_the_laws_loop(wc, velocity_run, mo
         assert abs(age - (delay + (every - 1) / 2) * tick) < AGE_ATOL_S, (k, age)
     assert max(servo.values()) - min(servo.values()) < SERVO_LAG_SPREAD_S, servo
     np.testing.assert_allclose(law_lag[4.0] - law_lag[16.0], v * (1 / 4.0 - 1 / 16.0), rtol=GAIN_LAG_RTOL)
+
+
+# ---- the lead (planner.velocity_lead_s) through the loop
+
+LED_TICKS = 60
+LED_SPEED_M_S = 0.05  # m/s along x
+LED_LEAD_S = 0.2  # configs/moving_fast.toml's lead
+LED_STEADY = slice(30, LED_TICKS)  # the law has taken over and the filter has settled
+LED_RTOL = 0.15  # the tip's shift against v lead (the filter's velocity from noise-free Kinect frames)
+LED_ACROSS = 0.1  # the shift across the motion, as a fraction of v lead
+
+
+@pytest.fixture(scope="module")
+def led_run(wc):
+    """planning = velocity with master.prediction on, kinematic (the only program of this pair of
+    static keys in the suite): a ball moving at LED_SPEED_M_S along x, perfect sensors, Kinect only,
+    the law engaged from the first estimate; rollout 0 with no lead, 1 with LED_LEAD_S."""
+    from test_loop import perfect_params
+
+    task = loop.Task(
+        wc=wc,
+        sensing=sense.sensing_setup(wc, "ball"),
+        n_ticks=LED_TICKS,
+        execution="kinematic",
+        planning="velocity",
+        prediction="constant_velocity",
+    )
+    home_tip = np.asarray(ik.tip_and_axis(wc, jnp.asarray(wc.home_q, jnp.float32))[0])
+    t = np.arange(LED_TICKS)[:, None] * wc.config.sim.tick_s
+    sc = loop.Scenario(
+        q0=jnp.asarray(wc.home_q, jnp.float32),
+        target_pos_m=jnp.asarray(home_tip + BALL_OFFSET_M + t * np.array([LED_SPEED_M_S, 0.0, 0.0]), jnp.float32),
+        target_quat=jnp.array([1.0, 0.0, 0.0, 0.0], jnp.float32),
+        key=jax.random.PRNGKey(0),
+        goal_tick=jnp.asarray(0, jnp.int32),
+    )
+    base = perfect_params(loop.default_params(wc.config))
+    ps = [
+        loop.replace_values(base, {"planner.velocity_switch_m": 2.0, "planner.velocity_lead_s": lead})
+        for lead in (0.0, LED_LEAD_S)
+    ]
+    params = jax.tree.map(lambda *x: jnp.stack(x), *ps)
+    scs = jax.tree.map(lambda x: jnp.stack([x, x]), sc)
+    f = jax.jit(jax.vmap(lambda p, s: loop.rollout(task, p, s, trace=True)))
+    return jax.tree.map(np.asarray, f(params, scs))
+
+
+@pytest.mark.e2e
+def test_the_loop_steers_the_law_to_the_filters_target_led_by_velocity_lead_s(led_run):
+    """docs/beyond.md, "Keeping up at 20 cm/s": with prediction on, the law steers to the filter's
+    target p + v lead. Through the loop (sense, the Master, the filter, the law, kinematic execution)
+    the commanded tip with lead L runs v L ahead of the one without, along the motion: the lead's
+    sign, its scaling by the filter's velocity and its way from the predict stage to the law."""
+    _, tr = led_run
+    assert tr.velocity_law[:, LED_STEADY].all()
+    shift = (tr.tip_m[1, LED_STEADY] - tr.tip_m[0, LED_STEADY]).mean(axis=0)
+    v_lead = LED_SPEED_M_S * LED_LEAD_S
+    np.testing.assert_allclose(shift[0], v_lead, rtol=LED_RTOL)
+    assert np.all(np.abs(shift[1:]) < LED_ACROSS * v_lead), shift
+
+
+@pytest.mark.e2e
+def test_the_lead_has_no_effect_on_the_loop_without_prediction(wc, velocity_run):
+    """fidelity.md F-ns-velocity-lead: "No effect without prediction". velocity_run's program (the
+    law under physics, prediction off) on a ball moving at LOOP_SPEED_M_S: a lead of 0.3 s changes
+    nothing, bit for bit."""
+    from test_loop import perfect_params
+
+    tick = wc.config.sim.tick_s
+    t = np.arange(N_TICKS)[:, None] * tick
+    path = velocity_run["home_tip"] + BALL_OFFSET_M + t * np.array([LOOP_SPEED_M_S, 0.0, 0.0])
+    sc = loop.Scenario(
+        q0=jnp.asarray(wc.home_q, jnp.float32),
+        target_pos_m=jnp.asarray(path, jnp.float32),
+        target_quat=jnp.array([1.0, 0.0, 0.0, 0.0], jnp.float32),
+        key=jax.random.PRNGKey(3),
+        goal_tick=jnp.asarray(0, jnp.int32),
+    )
+    base = loop.with_mode(perfect_params(velocity_run["p"]), "hybrid")
+    f, scs = velocity_run["f"], jax.tree.map(lambda x: jnp.stack([x, x]), sc)
+    runs = []
+    for lead in (0.0, 0.3):  # each in both lanes: lanes of one batch differ in float32 rounding
+        p = loop.replace_values(base, {"planner.velocity_switch_m": 2.0, "planner.velocity_lead_s": lead})
+        runs.append(jax.tree.map(np.asarray, f(jax.tree.map(lambda x: jnp.stack([x, x]), p), scs)))
+    assert f._cache_size() == 1, "the runs must reuse velocity_run's program, not compile another"
+    assert runs[0][1].velocity_law.any()
+    for a, b in zip(jax.tree.leaves(runs[0]), jax.tree.leaves(runs[1])):
+        np.testing.assert_array_equal(a, b)

@@ -258,6 +258,84 @@ def test_the_plan_stage_hands_the_loops_weights_to_the_planner(wc, monkeypatch):
     _assert_weights(seen["weights"], "stages.plan")
 
 
+# ------------------------------------------------------------------ the velocity law's lead (planner.velocity_lead_s)
+
+LEAD_S = (0.0, 0.3)  # the default, and a lead inside the key's range
+FILTER_P_M = np.array([0.4, -0.2, 0.7])  # the filter's target at the last tick's start
+FILTER_V_M_S = np.array([0.2, -0.1, 0.05])  # and its velocity: each axis its own, one of them negative
+LEAD_ATOL_M = 1e-6  # float32 p + v h against float64
+
+
+def _predict_stage(wc, prediction: str, fusion: str, lead_s: float):
+    """stages.predict for one tick, eagerly, with the filter at FILTER_P_M, FILTER_V_M_S and no fresh
+    estimate (the Master's estimate is the one last taken in from EinH): (Estimate, the Master's s)."""
+    from hvs_jax.sensing import master, predict
+
+    task = loop.Task(
+        wc=wc,
+        sensing=sense.sensing_setup(wc, "ball", fusion=fusion),
+        n_ticks=4,
+        planning="velocity",
+        prediction=prediction,
+    )
+    p = loop.replace_values(loop.default_params(wc.config), {"planner.velocity_lead_s": lead_s})
+    st = loop.init_state(
+        task,
+        p,
+        loop.Scenario(
+            jnp.asarray(wc.home_q), jnp.zeros((4, 3)), jnp.array([1.0, 0, 0, 0]), jax.random.PRNGKey(0), jnp.int32(0)
+        ),
+    )
+    z = jnp.array([0.41, -0.21, 0.69])  # the estimate last taken in: not new, so no update this tick
+    pst = dataclasses.replace(
+        st.predict,
+        p_m=jnp.asarray(FILTER_P_M, jnp.float32),
+        v_m_s=jnp.asarray(FILTER_V_M_S, jnp.float32),
+        last_z_m=jnp.stack([z, z]),
+        source=jnp.int32(master.EINH),
+        started=jnp.array(True),
+    )
+    ms = master.MasterState(mode=jnp.int32(master.EINH), p_einh=jnp.float32(1.0), s_m=z, s_ok=jnp.array(True))
+    seen = SimpleNamespace(
+        etoh_m=z,
+        etoh_ok=jnp.array(False),
+        einh_m=z,
+        einh_ok=jnp.array(True),
+        etoh_sigma_m=jnp.float32(0.01),
+        einh_sigma_m=jnp.float32(0.01),
+    )
+    assert not bool(predict.is_new(pst, z, master.EINH))
+    _, est = stages.predict(task, p, pst, stages.PredictInputs(st.plan, ms, seen))
+    return est, np.asarray(z)
+
+
+@pytest.mark.parametrize("lead_s", LEAD_S)
+def test_the_velocity_law_gets_the_filters_target_led_by_velocity_lead_s(wc, lead_s):
+    """docs/beyond.md, "Keeping up at 20 cm/s": with master.prediction on, the velocity law's estimate
+    (Estimate.s_now_m) is the filter's target p + v (tick + lead), predicted over this tick and then
+    planner.velocity_lead_s past its start: each axis by its own velocity, forward, not the lead
+    alone. Eq. 1's estimate (s_plan_m) does not follow the lead."""
+    tick = wc.config.sim.tick_s
+    est, _ = _predict_stage(wc, "constant_velocity", "master", lead_s)
+    expected = FILTER_P_M + (tick + lead_s) * FILTER_V_M_S
+    np.testing.assert_allclose(np.asarray(est.s_now_m), expected, rtol=0, atol=LEAD_ATOL_M)
+    unled, _ = _predict_stage(wc, "constant_velocity", "master", 0.0)
+    np.testing.assert_array_equal(np.asarray(est.s_plan_m), np.asarray(unled.s_plan_m))
+
+
+@pytest.mark.parametrize("fusion", ["master", "kalman_all"])
+def test_the_lead_has_no_effect_without_prediction(wc, fusion):
+    """fidelity.md F-ns-velocity-lead: "No effect without prediction". Off, the law gets the Master's
+    estimate (fusion master) or the filter's target now (kalman_all: the filter runs, unpredicted),
+    whatever planner.velocity_lead_s."""
+    tick = wc.config.sim.tick_s
+    for lead_s in LEAD_S:
+        est, z = _predict_stage(wc, "off", fusion, lead_s)
+        expected = z if fusion == "master" else FILTER_P_M + tick * FILTER_V_M_S
+        np.testing.assert_allclose(np.asarray(est.s_now_m), expected, rtol=0, atol=LEAD_ATOL_M)
+        np.testing.assert_array_equal(np.asarray(est.s_plan_m), np.asarray(est.s_now_m))
+
+
 # ------------------------------------------------------------------ the rollouts' random keys
 
 
