@@ -65,9 +65,10 @@ from hvs_jax.experiments import servo
 # (loop.default_params(cfg, overrides)).
 TUNABLE = config_lib.tunable_keys()
 # Experiments whose surrogate matches the hard criterion: touching, success iff the distance to
-# the ball's surface comes within the tolerance (metrics.criterion). The others' criteria (aim,
-# mouth, deliver) are not a distance against a tolerance.
-SUCCESS_EXPERIMENTS = ("ball", "free")
+# the ball's surface comes within the tolerance (metrics.criterion); on "moving" the ball never
+# stops and its first touch ends the action. The others' criteria (aim, mouth, deliver) are not a
+# distance against a tolerance.
+SUCCESS_EXPERIMENTS = ("ball", "free", "moving")
 LOG_SCALE_DECADES = 2.0  # a range wider than this (hi / lo > 100) is optimised in log(theta)
 SEED_MAX = spec_lib.SEED_MAX
 GRAD_CHECK_RTOL = 0.1  # |autodiff - central FD| / max(|FD|, |autodiff|, floor), per parameter (gradient_check)

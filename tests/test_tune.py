@@ -10,6 +10,7 @@ import pytest
 
 from hvs_jax import cli, loop, tune
 from hvs_jax import config as config_lib
+from hvs_jax.experiments import servo
 
 DATA = Path(__file__).parent / "data"
 
@@ -100,6 +101,13 @@ def test_traced_mapping_matches_the_config(key):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=WEIGHT_RTOL)
 
 
+@pytest.mark.parametrize("name", tune.SUCCESS_EXPERIMENTS)
+def test_tuned_experiments_are_judged_by_the_touch(name):
+    """The surrogate is a soft minimum of the distance to the ball's surface against the
+    tolerance: every experiment hvs tune accepts is judged by that criterion, "touch"."""
+    assert servo.build(name, config_lib.Config(), horizon_s=1.0).task.criterion == "touch"
+
+
 def _spec_file(tmp_path, text):
     p = tmp_path / "t.toml"
     p.write_text(text)
@@ -118,7 +126,7 @@ def _spec_file(tmp_path, text):
         ("[relax]\nswitch_temperature_m = 0\n", "relax.switch_temperature_m = 0.0 is out of range"),
         ("[grid]\n'goal.alpha' = [2.0]\n", "out of range"),
         ("[tune]\nparams = ['goal.alpha']\n[grid]\n'master.hysteresis_m' = [0.0]\n", "unknown key 'grid.master"),
-        ("[tune]\nexperiment = 'straw'\n", "is not one of ball, free"),
+        ("[tune]\nexperiment = 'straw'\n", "is not one of ball, free, moving"),
         ("[tune]\nheldout_seeds = [-1]\n", "list of seeds in"),
         ("[tune]\nparams = [['goal.alpha']]\n", "list of config keys"),
         ("[tune]\nparams = ['goal.alpha', 'goal.alpha']\n", "twice"),
