@@ -108,6 +108,19 @@ def test_tuned_experiments_are_judged_by_the_touch(name):
     assert servo.build(name, config_lib.Config(), horizon_s=1.0).task.criterion == "touch"
 
 
+def test_tune_moving_starts_at_the_package_defaults():
+    """sweeps/tune_moving.toml tunes the moving ball at 20 cm/s with the law on EtoH and the
+    prediction on, from the package defaults of the keys it tunes (docs/estimators.md)."""
+    spec = tune.load_spec(DATA.parent.parent / "sweeps" / "tune_moving.toml")
+    assert spec.experiment == "moving" and spec.base.experiment.name == "moving"
+    assert spec.base.experiment.target_speed_m_s == 0.2 and spec.base.planner.velocity_switch_m == 1.0
+    assert (spec.base.planner.planning, spec.base.master.prediction) == ("velocity", "constant_velocity")
+    assert "planner.velocity_lead_s" in spec.params
+    for k in spec.params:
+        assert config_lib.get(spec.base, k) == config_lib.get(config_lib.Config(), k), k
+    assert all(config_lib.get(config_lib.Config(), k) in v for k, v in spec.grid.items())  # the grid holds the start
+
+
 def _spec_file(tmp_path, text):
     p = tmp_path / "t.toml"
     p.write_text(text)
