@@ -6,7 +6,7 @@ A figure whose input cannot be made (say, a command that does not exist yet) is 
 and skipped; the exit status is 1 if any failed. From empty runs/, the inputs take about
 8 minutes on 2 cores with a warm compile cache (table1 ~3 min, the sweep ~3 min, the tune
 ~1.5 min, tracking, one traced rollout) and about 22 more for the estimators figure's two
-studies (benchmarks/estimators.py) and ~20 for the moving-target sweep; longer cold.
+studies (benchmarks/estimators.py) and ~30 for the three moving-target sweeps; longer cold.
 """
 
 from __future__ import annotations

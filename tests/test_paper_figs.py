@@ -195,28 +195,42 @@ def test_heatmap(tmp_path):
     assert_png(heatmap.main(["--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out")]))
 
 
-def write_moving_sweep(runs: Path) -> None:
-    """A results.csv of the moving sweep: 2 speeds x 2 planning x 2 prediction x 4 actions, as hvs sweep writes it."""
-    d = runs / "sweep_moving_speed"
-    d.mkdir(parents=True)
-    keys = ["experiment.target_speed_m_s", "master.prediction", "planner.planning"]
-    with open(d / "results.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["chunk", "experiment", "setting", "mode", "seed", "case", "success", "time_to_goal_s"] + keys)
-        for speed in (0.0, 0.2):
-            for pred in ("off", "constant_velocity"):
-                for plan in ("stop_and_go", "velocity"):
+def write_moving_sweeps(runs: Path) -> None:
+    """results.csv of the three moving sweeps, as hvs sweep writes them: 2 speeds x 4 controllers x 4 rollouts
+    (the hand's with the law's release rule among the keys)."""
+    cases = [  # planning, prediction, lead, converged
+        ("stop_and_go", "off", 0.0, "still"),
+        ("velocity", "off", 0.0, "still"),
+        ("velocity", "constant_velocity", 0.0, "tracking"),
+        ("velocity", "constant_velocity", 0.2, "tracking"),
+    ]
+    for name in moving.BENCHMARKS:
+        d = runs / f"sweep_{name}"
+        d.mkdir(parents=True)
+        keys = ["planner.planning", "master.prediction", "planner.velocity_lead_s"]
+        keys += ["planner.velocity_converged"] * (name == "moving_hand") + ["experiment.target_speed_m_s"]
+        with open(d / "results.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(
+                ["chunk", "experiment", "setting", "mode", "seed", "case", "success", "failed", "time_to_goal_s"] + keys
+            )
+            for si, (plan, pred, lead, conv) in enumerate(cases):
+                for speed in (0.0, 0.2):
                     for case in range(4):
-                        ok = case < (3 if plan == "velocity" else 1)
+                        ok = case < 1 + si  # controller i succeeds in i + 1 of 4
                         t = f"{2.0 + case:.3f}" if ok else ""
-                        w.writerow(["c", "moving", 0, "hybrid", 0, case, int(ok), t, speed, pred, plan])
+                        extra = [conv] * (name == "moving_hand")
+                        w.writerow(["c", name, si, "hybrid", 0, case, int(ok), 0, t, plan, pred, lead, *extra, speed])
 
 
 def test_moving(tmp_path):
-    write_moving_sweep(tmp_path / "runs")
-    tab = moving.table(tmp_path / "runs" / "sweep_moving_speed" / "results.csv")
-    assert tab[("velocity", "off")][0.2] == (3, 4, 3.0)  # 3 of 4, median of 2, 3, 4 s
-    assert tab[("stop_and_go", "constant_velocity")][0.0] == (1, 4, 2.0)
+    write_moving_sweeps(tmp_path / "runs")
+    tab = moving.table(tmp_path / "runs" / "sweep_moving_hand" / "results.csv")
+    assert set(tab) == {"stop_and_go", "velocity_still", "velocity_predicted", "moving_fast"}
+    assert tab["moving_fast"][0.2] == (4, 4, 3.5) and tab["stop_and_go"][0.0] == (1, 4, 2.0)
+    assert tab["velocity_predicted"][0.2] == (3, 4, 3.0)  # 3 of 4, median of 2, 3, 4 s
+    ball = moving.table(tmp_path / "runs" / "sweep_moving_ball" / "results.csv")
+    assert "velocity" in ball and "velocity_still" not in ball  # no release rule among the keys: the law
     assert_png(moving.main(["--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out")]))
 
 
