@@ -7,16 +7,8 @@ each, in the order of `BUILDER_MODULES`: the order `registry.EXPERIMENTS` and
 
 import importlib
 
-BUILDER_MODULES = (
-    "ball",
-    "bullseye",
-    "straw",
-    "hand",
-    "free",
-    "moving",
-    "moving_hand",
-    "drifting_head",
-)  # each registers its experiment
+# Each registers its experiment.
+BUILDER_MODULES = ("ball", "bullseye", "straw", "hand", "free", "moving", "moving_hand", "drifting_head")
 
 for _module in BUILDER_MODULES:
     importlib.import_module(f"{__name__}.{_module}")
