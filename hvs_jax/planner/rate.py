@@ -70,7 +70,7 @@ class RateState:
     running: jax.Array  # bool: the law drives the arm (engaged, or braking to rest)
     engaged: jax.Array  # bool: the law steers to the estimate (EinH, or within the switch distance)
     dwell_ticks: jax.Array  # int32: tick starts, engaged throughout, with the tip within near_m of anchor_m
-    anchor_m: jax.Array  # (3,) world: the commanded tip where the current dwell began
+    anchor_m: jax.Array  # (3,) world: the commanded tip where the current dwell began (tracking: the law's aim)
 
     def replace(self, **kw) -> RateState:
         return dataclasses.replace(self, **kw)
@@ -98,7 +98,8 @@ def dwell_step(
 ) -> tuple[jax.Array, jax.Array]:
     """The stillness clock (`RateState.settled`): (dwell_ticks + 1, anchor) while engaged and the
     commanded tip y_m (3,) [m] is within near_m [m] of the anchor (3,) [m]; else (0, y_m), the dwell
-    starting anew. dwell_ticks: int32 ticks."""
+    starting anew. dwell_ticks: int32 ticks. With planner.velocity_converged = "tracking" the caller
+    passes the law's aim as the anchor each tick, so the clock counts ticks the tip follows it."""
     still = engaged & (safe_norm(y_m - anchor_m) < near_m)
     return jnp.where(still, dwell_ticks + 1, 0).astype(jnp.int32), jnp.where(still, anchor_m, y_m)
 
