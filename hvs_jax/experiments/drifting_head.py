@@ -24,8 +24,8 @@ def build(s: Setup) -> Experiment:
     (criterion "mouth") counts from tick 0.
     """
     mouth = s.wc.mj_model.site("mouth").pos.astype(np.float32)
-    starts, _, labels = still_targets(s, FACES_M, STARTS_M, "drifting face", aim_m=mouth)
-    rest = np.repeat(FACES_M, len(STARTS_M), axis=0)
+    starts, holds, labels = still_targets(s, FACES_M, STARTS_M, "drifting face", aim_m=mouth)
+    rest = [hold[0] for hold in holds]  # each case's face placement, in still_targets' order
     paths = [smooth_path(s.rng, f, s.n_ticks, s.tick_s, s.speed_m_s, f - DRIFT_HALF_M, f + DRIFT_HALF_M) for f in rest]
     task = s.task("face", criterion="mouth", operator_holds=False)
     return s.experiment(task, starts, TOWARD_OPERATOR, paths, labels, count_from_arrival=False)
